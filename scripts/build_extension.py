@@ -1,14 +1,18 @@
 #!/usr/bin/env python3
-"""Build the installable Blender extension zip of deformation_transfer.
+"""Build the installable Blender extension zips of deformation_transfer.
 
     python scripts/build_extension.py [--platforms linux-x64 windows-x64 macos-x64 macos-arm64]
-                                      [--python-versions 3.11] [--out dist/] [--no-validate]
+                                      [--python-versions 3.11 3.13] [--out dist/] [--no-validate]
 
-Steps:
+By default it builds one zip per platform (Linux x64, Windows x64, macOS x64 and arm64), each
+with the wheels for Python 3.11 (Blender 4.2-5.0) and Python 3.13 (Blender 5.1 and later), so
+every supported Blender installs it and any other Blender refuses it at install.
+
+Steps, per platform:
 1. download the scipy wheels, and the optional cholespy and threadpoolctl (binary only, no
-   dependencies, so never numpy: Blender ships it)
-   for every requested platform and Python version into the git-ignored ``wheels/`` cache
-   (a wheel already there is reused; nothing is downloaded then);
+   dependencies, so never numpy: Blender ships it; never free-threaded ``cp313t`` builds), for
+   every requested Python version into the git-ignored ``wheels/`` cache, exactly as the
+   package index serves them (a wheel already there is reused; nothing is downloaded then);
 2. copy the source tree, minus the manifest's ``[build] paths_exclude_pattern``, into a staging
    folder ``build/stage/deformation_transfer/`` with the wheels under ``wheels/`` and a manifest
    copy that lists ``platforms`` and ``wheels``;
@@ -17,8 +21,8 @@ Steps:
    ``EXE --command extension build`` instead);
 4. validate the zip with the same tool and check that it holds no development files and no numpy.
 
-The last line printed on stdout is the path of the zip.  Exit status 0 on success, 1 on a
-build/validation failure, 2 on bad arguments.  Runs with Python 3.11+ (``tomllib``).
+One zip path per line is printed on stdout, the last one for the last platform.  Exit status 0
+on success, 1 on a build/validation failure, 2 on bad arguments.  Runs with Python 3.11+.
 """
 
 from __future__ import annotations
@@ -38,9 +42,12 @@ import zipfile
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-#: scipy version bundled in the zip.  1.15.x accepts numpy >= 1.23.5, so it imports against the
-#: numpy of every Blender from 4.2 (numpy 1.24/1.26) to 5.0; 1.16+ needs numpy >= 1.25.2.
-SCIPY_VERSION = "1.15.3"
+#: Python versions bundled by default: 3.11 is the Python of Blender 4.2-5.0, 3.13 of 5.1 and later.
+DEFAULT_PYTHONS = ["3.11", "3.13"]
+#: scipy per Python.  Blender 4.2-5.0 ship numpy 1.x: scipy 1.15.x accepts numpy >= 1.23.5 (and
+#: < 2.5); Blender 5.1+ ship numpy 2.x: scipy 1.18.x accepts numpy >= 2.0 and < 2.8 (bpy 5.3.1
+#: installs numpy 2.5.5, which makes scipy 1.15 warn).  These are the requirements-dev pins.
+SCIPY_VERSIONS = {"3.11": "1.15.3", "3.13": "1.18.1"}
 CHOLESPY_VERSION = "2.2.0"
 THREADPOOLCTL_VERSION = "3.6.0"
 
@@ -48,7 +55,9 @@ THREADPOOLCTL_VERSION = "3.6.0"
 PLATFORM_PIP_TAGS: dict[str, list[str]] = {
     "linux-x64": ["manylinux_2_17_x86_64", "manylinux2014_x86_64"],
     "windows-x64": ["win_amd64"],
-    "macos-x64": ["macosx_10_13_x86_64"],
+    # pip takes these as "this macOS or older": Blender 4.2+ needs macOS 11.2, so any wheel
+    # built for 11.0 or earlier loads on every Mac that runs a supported Blender
+    "macos-x64": ["macosx_11_0_x86_64"],
     "macos-arm64": ["macosx_12_0_arm64"],
 }
 #: Blender platform -> regular expression on a wheel's platform tag.
@@ -61,7 +70,6 @@ PLATFORM_WHEEL_RE: dict[str, str] = {
 #: Further tags accepted for the optional packages (cholespy publishes manylinux_2_28 wheels).
 EXTRA_PIP_TAGS: dict[str, list[str]] = {
     "linux-x64": ["manylinux_2_28_x86_64"],
-    "macos-x64": ["macosx_10_14_x86_64"],
 }
 ALL_PLATFORMS = list(PLATFORM_PIP_TAGS)
 
@@ -86,14 +94,29 @@ def _py_tag(version: str) -> str:
     return f"cp{major}{minor}"
 
 
-#: Bundled packages: (name, version, kind). scipy is required; cholespy (CHOLMOD, the fast sparse
-#: Cholesky) and threadpoolctl (one BLAS thread around SuperLU's back-substitution) are optional
-#: speed-ups the core uses when importable, so a platform without a cholespy wheel still builds.
+#: Bundled packages: (name, version or {python: version}, kind). scipy is required; cholespy
+#: (CHOLMOD, the fast sparse Cholesky) and threadpoolctl (one BLAS thread around SuperLU's
+#: back-substitution) are optional speed-ups the core uses when importable, so a platform without
+#: a cholespy wheel still builds.
 BUNDLED = [
-    ("scipy", SCIPY_VERSION, "binary"),
+    ("scipy", SCIPY_VERSIONS, "binary"),
     ("cholespy", CHOLESPY_VERSION, "optional"),
     ("threadpoolctl", THREADPOOLCTL_VERSION, "pure"),
 ]
+
+
+def scipy_version(python: str) -> str:
+    try:
+        return SCIPY_VERSIONS[python]
+    except KeyError:
+        raise BuildError(f"no scipy version chosen for Python {python} "
+                         f"(supported: {', '.join(SCIPY_VERSIONS)})") from None
+
+
+def _version_for(version, python: str | None) -> str:
+    if isinstance(version, dict):
+        return scipy_version(python) if version is SCIPY_VERSIONS else version[python]
+    return version
 
 
 def _cache_dir(wheels_dir: str, name: str, version: str, platform: str | None, py: str | None) -> str:
@@ -112,7 +135,9 @@ def _download(name: str, version: str, folder: str, platform: str | None, py: st
     cmd = [sys.executable, "-m", "pip", "download", f"{name}=={version}", "--only-binary=:all:",
            "--no-deps", "--disable-pip-version-check", "-q", "-d", folder]
     if platform is not None:
-        cmd += ["--python-version", py, "--implementation", "cp"]
+        # explicit ABIs: the GIL build's own ABI and the stable ABI, never free-threaded (cp313t)
+        cmd += ["--python-version", py, "--implementation", "cp",
+                "--abi", _py_tag(py), "--abi", "abi3", "--abi", "none"]
         for tag in PLATFORM_PIP_TAGS[platform] + EXTRA_PIP_TAGS.get(platform, []):
             cmd += ["--platform", tag]
     res = subprocess.run(cmd, capture_output=True, text=True)
@@ -127,9 +152,10 @@ def fetch_wheels(platforms: list[str], pythons: list[str], wheels_dir: str) -> l
     """Return the wheel paths to bundle (per platform and Python), downloading missing ones."""
     os.makedirs(wheels_dir, exist_ok=True)
     out = []
-    for name, version, kind in BUNDLED:
+    for name, versions, kind in BUNDLED:
         targets = [(None, None)] if kind == "pure" else [(p, py) for p in platforms for py in pythons]
         for platform, py in targets:
+            version = _version_for(versions, py)
             folder = _cache_dir(wheels_dir, name, version, platform, py)
             path = _cached(folder)
             if path is None:
@@ -142,9 +168,12 @@ def fetch_wheels(platforms: list[str], pythons: list[str], wheels_dir: str) -> l
                 raise BuildError(f"pip downloaded no {name} wheel matching {platform or 'any'}/py{py or '-'}")
             out.append(path)
     for path in out:
-        if os.path.basename(path).lower().startswith("numpy-"):
+        base = os.path.basename(path).lower()
+        if base.startswith("numpy-"):
             raise BuildError("refusing to bundle numpy: Blender ships its own")
-    return out
+        if re.search(r"-cp3\d+t-", base):
+            raise BuildError(f"refusing to bundle the free-threaded wheel {base}")
+    return list(dict.fromkeys(out))
 
 
 # --------------------------------------------------------------------------- staging
@@ -337,9 +366,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--platforms", nargs="+", default=ALL_PLATFORMS, choices=ALL_PLATFORMS,
                     metavar="PLATFORM", help=f"Blender platforms (default: all: "
                     f"{' '.join(ALL_PLATFORMS)})")
-    ap.add_argument("--python-versions", nargs="+", default=["3.11"], metavar="X.Y",
-                    help="Python versions to bundle scipy wheels for (default 3.11, the Python "
-                    "of Blender 4.2-5.0; add 3.13 for Blender 5.1+)")
+    ap.add_argument("--python-versions", nargs="+", default=DEFAULT_PYTHONS, metavar="X.Y",
+                    help="Python versions to bundle wheels for (default: 3.11 3.13, the Pythons "
+                    "of Blender 4.2-5.0 and of 5.1 and later)")
     ap.add_argument("--out", default=os.path.join(REPO, "dist"), help="output folder (dist/)")
     ap.add_argument("--wheels-dir", default=None, help="wheel cache (default: wheels/)")
     ap.add_argument("--no-validate", action="store_true", help="skip Blender's validator")
@@ -350,14 +379,18 @@ def main(argv: list[str] | None = None) -> int:
         if not re.fullmatch(r"3\.\d+", py):
             ap.error(f"--python-versions: expected X.Y, got {py!r}")
     platforms = list(dict.fromkeys(args.platforms))
+    pythons = list(dict.fromkeys(args.python_versions))
     try:
-        path = build(platforms, list(dict.fromkeys(args.python_versions)), args.out,
-                     validate=not args.no_validate, blender=args.blender,
-                     wheels_dir=args.wheels_dir)
+        for py in pythons:
+            scipy_version(py)
+        # one zip per platform: each holds only its own wheels (for every Python)
+        for platform in platforms:
+            path = build([platform], pythons, args.out, validate=not args.no_validate,
+                         blender=args.blender, wheels_dir=args.wheels_dir)
+            print(path, flush=True)
     except BuildError as exc:
         print(f"build_extension: error: {exc}", file=sys.stderr)
         return 1
-    print(path)
     return 0
 
 

@@ -13,16 +13,48 @@ scipy imports, run the operator checks (``run_operator_checks``), then disable i
 is gone.  Any failure raises, so ``--python-exit-code 1`` makes Blender exit 1; success prints
 ``BLENDER SMOKE OK`` as the last line.
 
+With ``DT_SMOKE_HIDE_ENV_PACKAGES=1`` (the pytest lanes set it: their environment has its own
+scipy) the environment's scipy, cholespy and threadpoolctl are hidden before Blender starts, as
+in an installed Blender that has none of its own, and the script checks that the add-on ran on
+the bundled wheels that Blender's installer put into the extensions' site-packages.
+
 The functions are importable too (e.g. from a pytest test using the ``bpy`` module).
 """
 
+import importlib.machinery
 import os
+import site
 import subprocess
 import sys
 import time
 
-import bpy  # first: under the bpy module, addon_utils is importable only after bpy
-import addon_utils
+BUNDLED = ("scipy", "cholespy", "threadpoolctl")
+
+
+class _HideEnvironmentPackages:
+    """Meta-path finder: the bundled packages are looked up everywhere but the environment's own
+    site-packages, so only the copies Blender installs from the zip can be imported."""
+
+    def __init__(self, names):
+        self.names = set(names)
+        self.hidden = {os.path.realpath(p) for p in site.getsitepackages()}
+
+    def find_spec(self, name, path=None, target=None):
+        if path is not None or name.partition(".")[0] not in self.names:
+            return None
+        visible = [p for p in sys.path if os.path.realpath(p or ".") not in self.hidden]
+        spec = importlib.machinery.PathFinder.find_spec(name, visible)
+        if spec is None:
+            raise ModuleNotFoundError(f"No module named {name!r} (environment copy hidden)", name=name)
+        return spec
+
+
+HIDE_ENV = os.environ.get("DT_SMOKE_HIDE_ENV_PACKAGES") == "1"
+if HIDE_ENV:
+    sys.meta_path.insert(0, _HideEnvironmentPackages(BUNDLED))
+
+import bpy  # noqa: E402  first: under the bpy module, addon_utils is importable only after bpy
+import addon_utils  # noqa: E402
 
 EXT_ID = "deformation_transfer"
 REPO_ID = "user_default"
@@ -77,6 +109,21 @@ def _raise(exc):
     raise exc
 
 
+def check_bundled_imports(local):
+    """Every bundled package that is imported came from Blender's extension site-packages."""
+    import warnings  # noqa: F401
+    root = os.path.realpath(local)
+    for name in BUNDLED:
+        mod = sys.modules.get(name)
+        if mod is None:
+            __import__(name)
+            mod = sys.modules[name]
+        where = os.path.realpath(mod.__file__)
+        if not where.startswith(root + os.sep):
+            raise RuntimeError(f"{name} was imported from {where}, not from the bundled wheel in {root}")
+    log(f"bundled {', '.join(BUNDLED)} imported from {root}")
+
+
 def check_registered(module_name=MODULE):
     """The add-on module is imported, listed as enabled and its bundled scipy imports."""
     if module_name not in sys.modules:
@@ -97,6 +144,8 @@ def check_registered(module_name=MODULE):
     import numpy
     import scipy
     import scipy.sparse.linalg  # noqa: F401  (the solver's factorisation)
+    if HIDE_ENV:
+        check_bundled_imports(local)
     log(f"registered {module_name} from {os.path.dirname(mod.__file__)}")
     log(f"Blender {bpy.app.version_string}, Python {sys.version.split()[0]}, "
         f"numpy {numpy.__version__}, scipy {scipy.__version__} from "
@@ -208,9 +257,51 @@ def run_operator_checks(mod):
     log(f"operator checks: weights {weights}, {len(corr.pairs)} pairs, {n_frames} frames; "
         f"max error shape keys {err_keys:.2g}, point cache {err_pc2:.2g} (diag {diag:.3g}); "
         f"{s.transfer_timings}")
+    n_edit = check_propagate(src, frames, world, rest, triangles, n_frames)
     for ob in list(scene.objects):
         bpy.data.objects.remove(ob)
-    return f"Fit + Transfer OK ({n_frames} keys, PC2 playback)"
+    return f"Fit + Transfer OK ({n_frames} keys, PC2 playback); Propagate OK ({n_edit} keys)"
+
+
+def check_propagate(src, frames, world, rest, triangles, n_frames):
+    """Animation editing from the installed add-on: copy a frame, sculpt it, Propagate; the result
+    reproduces the sculpt on its frame, moves the other frames, and the source is untouched."""
+    import numpy as np
+    scene = bpy.context.scene
+    e = scene.deformation_editing
+    e.obj = src
+    e.output = 'SHAPE_KEYS'
+    before = [world(src, f) for f in frames]
+    scene.frame_set(frames[-1])
+    if bpy.ops.deformation_transfer.edit_make_copy() != {'FINISHED'}:
+        raise RuntimeError("edit_make_copy failed")
+    copy = bpy.context.view_layer.objects.active
+    co = np.empty(len(copy.data.vertices) * 3, dtype=np.float32)
+    copy.data.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3)
+    top = co[:, 2] > np.percentile(co[:, 2], 80)
+    co[top, 2] += 0.05 * float(np.ptp(co[:, 2]))   # a bump on the back
+    copy.data.vertices.foreach_set("co", co.ravel())
+    copy.data.update()
+    sculpt = rest(copy)
+    if bpy.ops.deformation_transfer.edit_propagate() != {'FINISHED'}:
+        raise RuntimeError("edit_propagate failed")
+    res = e.result
+    if res is None or res == src or res.data.shape_keys is None:
+        raise RuntimeError("Propagate made no result object with shape keys")
+    diag = float(np.linalg.norm(sculpt.max(0) - sculpt.min(0)))
+    err = float(np.abs(world(res, frames[-1]) - sculpt).max())
+    if not err <= 1e-4 * diag:
+        raise RuntimeError(f"Propagate: the edited frame differs from the sculpt by {err:.3g}")
+    if not float(np.abs(world(res, frames[0]) - before[0]).max()) > 1e-3 * diag:
+        raise RuntimeError("Propagate: the first frame does not carry the edit")
+    if any(float(np.abs(world(src, f) - b).max()) > 0 for f, b in zip(frames, before)):
+        raise RuntimeError("Propagate changed the source's animation")
+    n_keys = len(res.data.shape_keys.key_blocks) - 1
+    if n_keys != n_frames:
+        raise RuntimeError(f"Propagate wrote {n_keys} keys for {n_frames} frames")
+    log(f"propagate: edited frame error {err:.2g} (diag {diag:.3g}), {n_keys} keys on '{res.name}'")
+    return n_keys
 
 
 def disable_and_check(module_name=MODULE):

@@ -4,3 +4,39 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import shutil  # noqa: E402
+
+import pytest  # noqa: E402
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+#: which ./dev lane runs the suite ("current" or "4.2"; "" when pytest is run by hand)
+LANE = os.environ.get("DT_TEST_LANE", "")
+
+
+def _build_extension_module():
+    sys.path.insert(0, os.path.join(REPO, "scripts"))
+    try:
+        import build_extension
+    finally:
+        sys.path.pop(0)
+    return build_extension
+
+
+@pytest.fixture(scope="session")
+def build_extension():
+    """scripts/build_extension.py as a module."""
+    return _build_extension_module()
+
+
+@pytest.fixture(scope="session")
+def default_zip(tmp_path_factory, build_extension):
+    """The default build for linux-x64 (wheels for every supported Python), made entirely under a
+    temporary folder: the checkout's wheel cache is only read (hard-linked), never written."""
+    tmp = tmp_path_factory.mktemp("default_zip")
+    wheels = tmp / "wheels"
+    cache = os.path.join(REPO, "wheels")
+    if os.path.isdir(cache):
+        shutil.copytree(cache, wheels, copy_function=os.link)
+    return build_extension.build(["linux-x64"], build_extension.DEFAULT_PYTHONS, str(tmp / "dist"),
+                                 validate=True, wheels_dir=str(wheels), stage_root=str(tmp / "stage"))

@@ -37,15 +37,12 @@ def _blender():
 
 
 @pytest.fixture(scope="module")
-def installed(tmp_path_factory):
+def installed(tmp_path_factory, default_zip):
+    if os.environ.get("DT_TEST_LANE") == "4.2":
+        pytest.skip("the real Blender binary does not depend on the bpy lane: run once, in the current lane")
     blender, pyver = _blender()
     base = tmp_path_factory.mktemp("real_blender")
-    build = subprocess.run([sys.executable, os.path.join(REPO, "scripts", "build_extension.py"),
-                            "--platforms", "linux-x64", "--python-versions",
-                            *sorted({"3.11", pyver}), "--out", str(base / "dist")],
-                           capture_output=True, text=True, timeout=600)
-    assert build.returncode == 0, build.stderr[-2000:]
-    zip_path = build.stdout.strip().splitlines()[-1]
+    zip_path = default_zip
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(base / "user"))
     os.makedirs(env["BLENDER_USER_RESOURCES"])
     inst = subprocess.run([blender, "--command", "extension", "install-file", "-r",

@@ -21,18 +21,22 @@ if not os.path.isfile(os.path.join(REPO, "blender_addon.py")):
 pytest.importorskip("bpy")
 
 
-def test_zip_installs_enables_and_disables_in_bpy(tmp_path):
-    zip_path = be.build(["linux-x64"], ["3.11"], str(tmp_path / "dist"), validate=False,
-                        stage_root=str(tmp_path / "stage"))
+def test_zip_installs_enables_and_disables_in_bpy(tmp_path, default_zip):
+    """The default zip in this lane's bpy, with the environment's own scipy, cholespy and
+    threadpoolctl hidden (as in a Blender that has none): the add-on must run on the bundled ones."""
+    zip_path = default_zip
     user = tmp_path / "user"
     user.mkdir()
-    env = dict(os.environ, BLENDER_USER_RESOURCES=str(user))
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(user), DT_SMOKE_HIDE_ENV_PACKAGES="1")
     res = subprocess.run([sys.executable, "-P", os.path.join(REPO, "tests", "blender_smoke.py"),
                           "--", zip_path], capture_output=True, text=True, env=env,
                          timeout=600, cwd=str(tmp_path))
     out = res.stdout + res.stderr
     assert res.returncode == 0, out[-4000:]
     assert "BLENDER SMOKE OK" in res.stdout, out[-4000:]
+    assert "bundled scipy, cholespy, threadpoolctl imported from" in res.stdout, out[-4000:]
+    assert "Propagate OK" in res.stdout, out[-4000:]
+    assert "A NumPy version" not in out, out[-4000:]
     installed = user / "extensions" / "user_default" / "deformation_transfer"
     assert (installed / "blender_manifest.toml").is_file()
     assert not (installed / "tests").exists() and not (installed / "dev").exists()

@@ -59,27 +59,47 @@ def test_blender_validator_accepts_source_tree():
     assert "Success" in res.stdout
 
 
-def test_requirements_pinned_exactly():
+def _pins(name):
     pins = {}
-    with open(os.path.join(REPO, "requirements-dev.txt")) as fh:
+    with open(os.path.join(REPO, name)) as fh:
         for line in fh:
             line = line.split("#", 1)[0].strip()
             if line:
-                name, sep, ver = line.partition("==")
+                pkg, sep, ver = line.partition("==")
                 assert sep and re.fullmatch(r"[\w.]+", ver), f"not pinned exactly: {line}"
-                pins[name.lower()] = ver
-    assert pins["bpy"] == "5.0.1"
-    assert pins["numpy"].startswith("1.")
-    assert {"scipy", "pytest", "cholespy"} <= set(pins)
-    sys.path.insert(0, os.path.join(REPO, "scripts"))
-    try:
-        import build_extension
-    finally:
-        sys.path.pop(0)
-    # the zip bundles the scipy the tests run against
-    assert build_extension.SCIPY_VERSION == pins["scipy"]
+                pins[pkg.lower()] = ver
+    return pins
+
+
+@pytest.mark.parametrize("name, python, bpy_line, numpy_major", [
+    ("requirements-dev.txt", "3.13", "5.3.", "2."),       # current: Blender 5.1+ (Python 3.13)
+    ("requirements-dev-4.2.txt", "3.11", "4.2.", "1."),   # oldest: Blender 4.2 LTS (Python 3.11)
+])
+def test_requirements_pinned_exactly(name, python, bpy_line, numpy_major, build_extension):
+    pins = _pins(name)
+    assert pins["bpy"].startswith(bpy_line)
+    assert pins["numpy"].startswith(numpy_major)
+    assert {"scipy", "pytest", "cholespy", "threadpoolctl"} <= set(pins)
+    # the zip bundles, per Python, the scipy the tests run against
+    assert build_extension.SCIPY_VERSIONS[python] == pins["scipy"]
     assert build_extension.CHOLESPY_VERSION == pins["cholespy"]
     assert build_extension.THREADPOOLCTL_VERSION == pins["threadpoolctl"]
+
+
+def test_this_lane_runs_the_pinned_versions():
+    """The running interpreter is the lane's (./dev sets DT_TEST_LANE) with its pinned packages."""
+    import numpy
+    import scipy
+    lane = os.environ.get("DT_TEST_LANE")
+    if not lane:
+        pytest.skip("not run through ./dev (DT_TEST_LANE unset)")
+    name, python = {"current": ("requirements-dev.txt", (3, 13)),
+                    "4.2": ("requirements-dev-4.2.txt", (3, 11))}[lane]
+    pins = _pins(name)
+    import bpy
+    assert sys.version_info[:2] == python
+    assert bpy.app.version_string.split()[0] == pins["bpy"]
+    assert numpy.__version__ == pins["numpy"] and scipy.__version__ == pins["scipy"]
 
 
 def test_package_under_test_is_this_checkout():
