@@ -326,6 +326,12 @@ def _add_correspond_arguments(p: argparse.ArgumentParser) -> None:
                    help="largest normal angle for closest points and pairs (default 90)")
     p.add_argument("--no-align", action="store_true",
                    help="do not pre-align the fitted mesh by the markers' similarity")
+    p.add_argument("--no-orient", action="store_true",
+                   help="no automatic orientation: the two reference poses already face the same "
+                        "way (then fewer than 3 markers, or markers on one line, are accepted)")
+    p.add_argument("--no-settle", action="store_true",
+                   help="stop after the closest-point schedule (the thesis's fixed schedule); by "
+                        "default its last weight repeats until the closest points stop moving")
     p.add_argument("--backend", choices=("auto", "multifrontal", "superlu", "cholespy"), default=None,
                    help="sparse Cholesky for the fitting (default auto = multifrontal)")
 
@@ -353,6 +359,10 @@ def _fit_settings(args):
         kw["max_normal_angle_deg"] = args.max_normal_angle
     if args.no_align:
         kw["align"] = False
+    if getattr(args, "no_orient", False):
+        kw["orient"] = False
+    if getattr(args, "no_settle", False):
+        kw["settle"] = False
     if args.backend is not None:
         kw["backend"] = args.backend
     settings = FitSettings(**kw)
@@ -399,16 +409,21 @@ def _run_correspond(args) -> int:
         "timings": summary_timings,
         "output": args.out,
     }
-    shown = (("target_paired_fraction", "target paired {:.1%}"),
-             ("source_paired_fraction", "source paired {:.1%}"),
-             ("mean_distance_relative", "mean distance {:.3%} of the diagonal"))
-    cov = ", ".join(fmt.format(stats[k]) for k, fmt in shown
-                    if isinstance(stats.get(k), (int, float)))
+    from .correspondence.quality import coverage_sentence
+    cov = coverage_sentence(stats)
     return rep.finish(result, f"wrote {args.out}: {len(corr.pairs)} triangle pairs"
                               + (f" ({cov})" if cov else ""))
 
 
 # ============================================================================ transfer
+
+def _source_map(corr, Vs, Vt):
+    """(3, 3) map of the source into the target's frame (rotation and size from the markers on
+    the meshes as given now); the size ratio alone for identity correspondences."""
+    if corr is not None and hasattr(corr, "source_map"):
+        return corr.source_map(Vs, Vt)
+    return None
+
 
 def _add_transfer_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--source", required=True, metavar="SRC_REF.obj",
@@ -480,6 +495,7 @@ def _run_transfer(args) -> int:
             corr = Correspondence.load(args.correspondence, src.vertices, src.triangles,
                                        tgt.vertices, tgt.triangles)
             pairs = corr.pairs
+    args._source_map = _source_map(corr, src.vertices, tgt.vertices)  # also read by the edit hook
 
     hooks = getattr(args, "_transfer_hooks", None)
     if hooks is not None and hasattr(hooks, "prepare_transfer_frames"):
@@ -497,7 +513,7 @@ def _run_transfer(args) -> int:
         solver = TransferSolver(tgt.vertices, tgt.triangles, pairs,
                                 source_vertices=src.vertices, source_triangles=src.triangles,
                                 target_frames=target_frames, backend=args.backend,
-                                motion_scale=getattr(corr, "motion_scale", 1.0))
+                                source_map=args._source_map)
     with rep.phase("solve"):
         result = solver.transfer(frames, progress=rep.callback("transfer"))
     if not np.isfinite(result).all():  # the solver guarantees this; never write NaN

@@ -110,3 +110,57 @@ def remove_preview(scene=None) -> bool:
         if me is not None and me.users == 0:
             bpy.data.meshes.remove(me)
     return bool(found)
+
+
+# ------------------------------------------------------------------ the gap map (issue 12)
+GAP_ATTRIBUTE = "DT Fit Gaps"
+GAP_TAG = "deformation_transfer_gap_map"  # ID property on the mesh: the add-on made its gap map
+
+
+def write_gap_colors(obj, gap, tri_paired) -> bool:
+    """Write the ``DT Fit Gaps`` corner colour attribute: each corner coloured by its vertex's gap
+    (``correspondence.quality.gap_colors``), every corner of a polygon with an unpaired loop
+    triangle in ``UNPAIRED_COLOR``. gap (n,) fractions of the size; tri_paired (m,) bool per loop
+    triangle. Returns False (and changes nothing) when an attribute of that name exists that the
+    add-on did not make."""
+    from ..correspondence.quality import UNPAIRED_COLOR, gap_colors
+    from .geometry import mesh_triangles
+    mesh = obj.data
+    attr = mesh.color_attributes.get(GAP_ATTRIBUTE)
+    if attr is not None and not mesh.get(GAP_TAG):
+        return False
+    _, tri_to_poly = mesh_triangles(mesh)
+    n_polys = len(mesh.polygons)
+    poly_unpaired = np.zeros(n_polys, dtype=bool)
+    poly_unpaired[tri_to_poly[~np.asarray(tri_paired, dtype=bool)]] = True
+    corner = np.empty(len(mesh.loops), dtype=np.int32)
+    mesh.loops.foreach_get("vertex_index", corner)
+    totals = np.empty(n_polys, dtype=np.int32)
+    mesh.polygons.foreach_get("loop_total", totals)
+    starts = np.empty(n_polys, dtype=np.int32)
+    mesh.polygons.foreach_get("loop_start", starts)
+    order = np.argsort(starts, kind="stable")
+    loop_poly = np.repeat(order, totals[order])
+    rgba = np.ones((len(corner), 4), dtype=np.float32)
+    rgba[:, :3] = gap_colors(gap)[corner]
+    rgba[poly_unpaired[loop_poly], :3] = UNPAIRED_COLOR
+    if attr is not None and (attr.domain != 'CORNER' or attr.data_type != 'FLOAT_COLOR'):
+        mesh.color_attributes.remove(attr)
+        attr = None
+    if attr is None:
+        attr = mesh.color_attributes.new(GAP_ATTRIBUTE, 'FLOAT_COLOR', 'CORNER')
+        mesh[GAP_TAG] = 1
+    attr.data.foreach_set("color", rgba.ravel())
+    mesh.update()
+    return True
+
+
+def remove_gap_colors(obj) -> bool:
+    """Remove the gap map the add-on made (never an attribute of that name it did not make)."""
+    mesh = obj.data
+    attr = mesh.color_attributes.get(GAP_ATTRIBUTE)
+    if attr is None or not mesh.get(GAP_TAG):
+        return False
+    mesh.color_attributes.remove(attr)
+    del mesh[GAP_TAG]
+    return True

@@ -268,7 +268,8 @@ def propagate_job(scene, view_layer=None, blend_filepath=""):
 
 
 # ------------------------------------------------------------------------------------ transfer
-def transfer_target_frames(scene, src, frames, src_frames, Vs, Fs, Vt, Ft, pairs, view_layer=None):
+def transfer_target_frames(scene, src, frames, src_frames, Vs, Fs, Vt, Ft, pairs, view_layer=None,
+                           source_map=None):
     """Target reference frames (m_t, 3, 3) carrying the edit of one source frame, or None when the
     Transfer panel's "Include an edit" is off (or the edit moves nothing). Raises on bad input."""
     if not hasattr(scene, "deformation_editing"):
@@ -287,4 +288,5 @@ def transfer_target_frames(scene, src, frames, src_frames, Vs, Fs, Vt, Ft, pairs
     Xe = edited_world_vertices(s.transfer_edit_object, len(src.data.vertices), "edited source copy", dg)
     from ..editing import transfer_edit_frames
     return transfer_edit_frames(Vs, Fs, Vt, Ft, pairs, src_frames[frames.index(s.transfer_edit_frame)], Xe,
-                                mode=_mode(s.transfer_edit_mode), tolerance=FLOAT32_TOLERANCE)
+                                mode=_mode(s.transfer_edit_mode), tolerance=FLOAT32_TOLERANCE,
+                                source_map=source_map)

@@ -89,8 +89,12 @@ def fit_settings_kwargs(settings, n_src_tris, n_tgt_tris):
     fitted = settings.fitted.lower()
     if fitted == 'auto':
         fitted = "source" if n_src_tris <= n_tgt_tris else "target"
-    return dict(w_smooth=settings.w_smooth, w_identity=settings.w_identity, w_closest=schedule,
-                pair_threshold=settings.pair_threshold, fitted=fitted)
+    kw = dict(w_smooth=settings.w_smooth, w_identity=settings.w_identity, w_closest=schedule,
+              pair_threshold=settings.pair_threshold, fitted=fitted)
+    for prop, key in (("auto_orient", "orient"), ("fit_settle", "settle")):  # issue 12
+        if hasattr(settings, prop):
+            kw[key] = bool(getattr(settings, prop))
+    return kw
 
 
 _STAT_KEYS = ("target_paired_fraction", "source_paired_fraction", "mean_distance_relative",
@@ -98,9 +102,13 @@ _STAT_KEYS = ("target_paired_fraction", "source_paired_fraction", "mean_distance
 
 
 def format_stats(stats) -> str:
-    """The coverage statistics of a fit as one 'name: value; ...' line."""
-    parts = []
+    """The coverage statistics of a fit in words, '; '-separated parts (one panel line each):
+    "target covered 100 %, source covered 97 %; gaps: mean 0.08 %, worst 0.65 % of the size; ..."."""
+    from ..correspondence.quality import coverage_sentence
     stats = stats or {}
+    if "target_paired_fraction" in stats:
+        return coverage_sentence(stats).replace(", gaps:", "; gaps:")
+    parts = []
     shown = {k: stats[k] for k in _STAT_KEYS if k in stats} or stats
     for k, v in shown.items():
         if isinstance(v, (float, np.floating)):
@@ -209,6 +217,9 @@ def stale_reason(meta, src, tgt, settings, Vs=None, Vt=None, check_shapes=True):
             return f"The {role} vertex count changed since the fit ({meta.get(f'{role}_vertices')} -> {nv}): Fit again"
         if int(meta.get(f"{role}_polygons", -1)) != len(obj.data.polygons):
             return f"The {role} faces changed since the fit: Fit again"
+    why = markers_changed(meta, settings)
+    if why:
+        return why
     if meta.get("source_reference") != settings.source_reference or (
             settings.source_reference == 'FRAME'
             and int(meta.get("source_reference_frame", 0)) != settings.source_reference_frame):
@@ -227,6 +238,27 @@ def stale_reason(meta, src, tgt, settings, Vs=None, Vt=None, check_shapes=True):
         if not np.all(np.abs(ref - now) <= 1e-6 * scale):
             return f"The {role} reference shape changed since the fit: Fit again"
     return ""
+
+
+def markers_changed(meta, settings) -> str:
+    """'' when the marker list is the one the stored fit used, else the reason (issue 12)."""
+    if "markers" not in meta:
+        return ""
+    then = np.asarray(meta["markers"], dtype=np.int64).reshape(-1, 2)
+    if then.shape[0] == 0:  # the identity correspondence uses no markers
+        return ""
+    now = marker_array(settings)
+    if now.shape == then.shape and np.array_equal(now, then):
+        return ""
+    if now.shape[0] == 0:
+        return "The markers were cleared since the fit: Fit again"
+    a = {tuple(r) for r in then.tolist()}
+    b = {tuple(r) for r in now.tolist()}
+    if a == b:
+        return ""  # same pairs, other order: the fit would be the same
+    added, removed = len(b - a), len(a - b)
+    parts = [f"{added} added" if added else "", f"{removed} removed" if removed else ""]
+    return f"The markers changed since the fit ({', '.join(p for p in parts if p)}): Fit again"
 
 
 def load_correspondence(scene, src, tgt, settings, Vs, Fs, Vt, Ft):
@@ -278,11 +310,42 @@ def fit_job(scene, view_layer=None):
                                   progress=progress)
     corr = yield Work(work, "Fitting correspondence")
     _recheck(settings, src, tgt, len(Vs), len(Vt))
+    quality = fit_quality_map(corr, Vs, Fs, Vt, Ft, markers)
     # ---- the scene changes only from here on
     store_correspondence(scene, settings, src, tgt, corr, Vs, markers)
     settings.fit_stats = format_stats(getattr(corr, "stats", {}))
+    t_store = time.perf_counter()
+    skipped = write_gap_map(src, tgt, quality)
+    if hasattr(settings, "fit_regions"):
+        from ..correspondence.quality import describe_regions
+        settings.fit_regions = "; ".join(describe_regions(quality.regions)) if quality else ""
     t_all = time.perf_counter() - t0
-    return {"correspondence": corr, "read_s": t_read, "total_s": t_all}
+    return {"correspondence": corr, "read_s": t_read, "total_s": t_all, "quality": quality,
+            "gap_map_s": time.perf_counter() - t_store, "gap_map_skipped": skipped}
+
+
+def fit_quality_map(corr, Vs, Fs, Vt, Ft, markers):
+    """The fit's per-vertex gaps, pairing and worst regions (core ``fit_quality``; markers in the
+    panel's order, so regions name the list's numbers). None when it cannot be measured."""
+    from ..correspondence.quality import fit_quality
+    try:
+        return fit_quality(corr, Vs, Fs, Vt, Ft, markers=markers)
+    except ValueError:
+        return None
+
+
+def write_gap_map(src, tgt, quality):
+    """Write the gap-map colour attribute on both objects; returns the objects skipped because a
+    colour attribute of that name exists that the add-on did not make."""
+    from . import colors
+    if quality is None:
+        return []
+    skipped = []
+    for obj, gap, paired in ((src, quality.source_gap, quality.source_paired),
+                             (tgt, quality.target_gap, quality.target_paired)):
+        if not colors.write_gap_colors(obj, gap, paired):
+            skipped.append(obj.name)
+    return skipped
 
 
 def identity_job(scene, view_layer=None):
@@ -326,14 +389,16 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
     t_read = time.perf_counter() - t0
     # transfer with an edit of one source frame (issue 5; blender/editing.py): None when off
     from . import editing
+    # issue 12: the source's motion turned and scaled into the target's frame, from the markers on
+    # the objects as they stand now (world space)
+    source_map = corr.source_map(Vs, Vt)
     target_frames = editing.transfer_target_frames(scene, src, frames, src_frames, Vs, Fs, Vt, Ft, corr.pairs,
-                                                   view_layer)
+                                                   view_layer, source_map=source_map)
 
     def work(progress):
         t1 = time.perf_counter()
         solver = TransferSolver(Vt, Ft, corr.pairs, source_vertices=Vs, source_triangles=Fs,
-                                target_frames=target_frames, backend="auto",
-                                motion_scale=getattr(corr, "motion_scale", 1.0))
+                                target_frames=target_frames, backend="auto", source_map=source_map)
         t_factor = time.perf_counter() - t1
         progress(0.6, "Solving")
         try:

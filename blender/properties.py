@@ -80,6 +80,25 @@ class DT_Settings(bpy.types.PropertyGroup):
                                 ('SOURCE', "Source", "Deform the source onto the target"),
                                 ('TARGET', "Target", "Deform the target onto the source")])
     fit_stats: StringProperty(name="Last fit", default="")
+    # issue 12: orientation, settling, the gap map and mirrored markers
+    auto_orient: BoolProperty(
+        name="Automatic orientation", default=True,
+        description="Turn and scale the source's motion into the target's frame using the markers "
+                    "(needs at least 3 pairs not on one line); off: the two already face the same way")
+    fit_settle: BoolProperty(
+        name="Settle", default=True,
+        description="After the schedule, repeat its last weight until the closest points stop moving "
+                    "(off: exactly the thesis's schedule)")
+    fit_regions: StringProperty(name="Worst regions", default="",
+                                description="Where the last fit is weakest ('; '-separated)")
+    mirror_axis: EnumProperty(name="Mirror axis", default='X',
+                              items=[('X', "X", "Symmetry plane x = 0 (object space)"),
+                                     ('Y', "Y", "Symmetry plane y = 0 (object space)"),
+                                     ('Z', "Z", "Symmetry plane z = 0 (object space)")])
+    mirror_tolerance: FloatProperty(
+        name="Mirror tolerance", default=0.01, min=1e-6, max=0.5, precision=4,
+        description="Largest distance of a mirror vertex from the mirrored position, relative to "
+                    "the mesh's bounding-box diagonal")
 
     output: EnumProperty(name="Output", default='SHAPE_KEYS',
                          items=[('SHAPE_KEYS', "Shape keys", "One shape key per frame"),

@@ -14,10 +14,11 @@ from .geometry import closest_points, SurfaceIndex, vertex_normals, triangle_nor
 from .pairing import pair_triangles
 from .store import Correspondence, mesh_fingerprint
 from .fitting import FitSettings, fit_correspondence, parse_markers, similarity_from_markers
+from .orientation import marker_similarity, check_orientable, source_map
 
 __all__ = [
     "FitSettings", "fit_correspondence", "Correspondence", "pair_triangles", "closest_points",
     "SurfaceIndex", "mesh_fingerprint", "parse_markers", "similarity_from_markers",
-    "vertex_normals", "triangle_normals",
+    "vertex_normals", "triangle_normals", "marker_similarity", "check_orientable", "source_map",
     "CorrespondenceError", "MarkerError", "CorrespondenceFileError", "StaleCorrespondenceError",
 ]

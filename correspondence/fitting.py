@@ -68,6 +68,14 @@ class FitSettings:
     backend: sparse Cholesky for the fitting system: "auto" (= "multifrontal", numpy/LAPACK
         fronts on a geometric nested dissection, see multifrontal.py), "multifrontal",
         "cholespy" (CHOLMOD, when importable) or "superlu".
+    orient: automatic orientation: the transfer expresses the source's deformation in the
+        target's frame using the marker similarity (orientation.py); the markers must then fix
+        a rotation (>= 3 pairs, not on one line), else MarkerError. False: the two are known to
+        face the same way; only their size ratio is used.
+    settle: after the schedule, repeat its last weight until the closest points stop moving:
+        RMS displacement of the closest points between two passes below ``settle_tolerance``
+        (fraction of the other mesh's bounding-box diagonal), at most ``settle_passes`` extra
+        passes. False: exactly the thesis's schedule.
     """
 
     w_smooth: float = 1.0
@@ -78,6 +86,10 @@ class FitSettings:
     max_normal_angle_deg: float = 90.0
     align: bool = True
     backend: str = "auto"
+    orient: bool = True
+    settle: bool = True
+    settle_tolerance: float = 1e-4
+    settle_passes: int = 4
 
     def validated(self):
         """Return a normalised copy (w_closest as a tuple of floats) or raise CorrespondenceError."""
@@ -109,9 +121,18 @@ class FitSettings:
                 f"got {self.backend!r}")
         if self.backend == "cholespy" and _cholespy is None:
             raise CorrespondenceError("backend 'cholespy' requested but cholespy is not installed")
+        tol = self.settle_tolerance
+        if not (isinstance(tol, (int, float, np.floating, np.integer)) and math.isfinite(float(tol))
+                and float(tol) > 0):
+            raise CorrespondenceError(f"settle_tolerance must be a finite number > 0, got {tol!r}")
+        passes = self.settle_passes
+        if (isinstance(passes, bool) or not isinstance(passes, (int, np.integer))
+                or not 0 <= int(passes) <= 100):
+            raise CorrespondenceError(f"settle_passes must be an integer in 0..100, got {passes!r}")
         return FitSettings(float(self.w_smooth), float(self.w_identity), wc,
                            float(self.pair_threshold), self.fitted,
-                           float(self.max_normal_angle_deg), bool(self.align), self.backend)
+                           float(self.max_normal_angle_deg), bool(self.align), self.backend,
+                           bool(self.orient), bool(self.settle), float(tol), int(passes))
 
     def to_dict(self):
         d = asdict(self)
@@ -270,10 +291,11 @@ class _FitSystem:
         self.free_is_vertex = self.free < n
         self.free_vertex_ids = self.free[self.free_is_vertex]
 
-    def solve(self, x_prev, fixed_pos, w_c, targets, has_target, backend):
+    def solve(self, x_prev, fixed_pos, w_c, targets, has_target, backend, reuse_factor=False):
         """One weight step. x_prev: (N, 3) previous unknowns (for the Tikhonov term);
         fixed_pos: (q, 3); targets: (n, 3) closest points; has_target: (n,) bool.
-        Returns (x (N, 3), factor_seconds, solve_seconds)."""
+        reuse_factor: the matrix equals the previous call's (same w_c and has_target): keep the
+        multifrontal factor and only solve. Returns (x (N, 3), factor_seconds, solve_seconds)."""
         nf = self.free.size
         d_extra = np.full(nf, self.eps)
         rhs = self.rhs_I[self.free] + self.eps * x_prev[self.free]
@@ -293,7 +315,9 @@ class _FitSystem:
             if self._mf is None:
                 pos = np.vstack([self.Vref, self.centroids])[self.free]
                 self._mf = MultifrontalCholesky(A, pos)
-            self._mf.factor(A.data)
+                reuse_factor = False
+            if not reuse_factor:
+                self._mf.factor(A.data)
             t1 = time.perf_counter()
             xf = self._mf.solve(rhs)
         elif backend == "cholespy":
@@ -323,6 +347,53 @@ def _resolve_markers(M, fitted):
     order = np.argsort(fv, kind="stable")
     fv, ov = fv[order], ov[order]
     return fv, ov
+
+
+def _settle(system, surface, x, partner, Ff, n, settings, backend, targets, has_target,
+            last_tri, n_without, timings):
+    """Repeat the schedule's last weight until the closest points stop moving.
+
+    Each pass recomputes the closest points of the current fit (normalised units) and solves
+    again; it stops when the RMS movement of the closest points since the previous pass is below
+    ``settings.settle_tolerance`` (fraction of the other mesh's diagonal) or after
+    ``settings.settle_passes`` passes. When the set of vertices with a closest point is
+    unchanged the matrix is too, and the factor of the previous pass is reused (solve only).
+    Returns (x, last_tri, targets, has_target, n_without, closest-point seconds, info dict).
+    """
+    wc = settings.w_closest[-1]
+    t_closest = 0.0
+    movement = None
+    passes = 0
+    for p in range(settings.settle_passes):
+        t_it = time.perf_counter()
+        t0 = time.perf_counter()
+        Xv = x[:n]
+        nrm = vertex_normals(Xv, Ff)
+        new_targets, tri, _ = surface.query(Xv, nrm, settings.max_normal_angle_deg, hint=last_tri)
+        new_has = tri >= 0
+        tc = time.perf_counter() - t0
+        t_closest += tc
+        both = new_has & has_target
+        moved = np.linalg.norm(new_targets[both] - targets[both], axis=1) if both.any() else np.zeros(1)
+        changed = int((new_has != has_target).sum())
+        movement = float(np.sqrt(np.mean(moved ** 2)))
+        if changed == 0 and movement < settings.settle_tolerance:
+            timings[f"settle_closest_points_{p}"] = tc
+            break
+        reuse = changed == 0 and backend == "multifrontal" and system._mf is not None
+        targets, has_target, last_tri = new_targets, new_has, tri
+        n_without = int(n - has_target.sum())
+        x, tf, ts = system.solve(x, partner, wc, targets, has_target, backend, reuse_factor=reuse)
+        if not np.all(np.isfinite(x)):
+            raise CorrespondenceError(
+                "fitting produced non-finite positions (the fitting system is singular)")
+        passes += 1
+        timings[f"settle_{p}"] = time.perf_counter() - t_it
+        timings[f"settle_closest_points_{p}"] = tc
+        timings[f"settle_factor_{p}"] = tf
+        timings[f"settle_solve_{p}"] = ts
+    return x, last_tri, targets, has_target, n_without, t_closest, {
+        "settle_passes": passes, "settle_movement": movement}
 
 
 def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None):
@@ -376,6 +447,8 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None):
                     f"can follow only one partner per vertex)")
             keep = np.concatenate([[True], ~same])
             fv, ov = fv[keep], ov[keep]
+    from .orientation import check_orientable, marker_similarity
+    similarity = (check_orientable if settings.orient else marker_similarity)(Vs, Vt, M)
     diag_o = bbox_diagonal(Vo)
     if not diag_o > 0:
         raise CorrespondenceError(f"the {'target' if fitted == 'source' else 'source'} "
@@ -441,6 +514,13 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None):
         timings[f"closest_points_{it}"] = tc
         timings[f"factor_{it}"] = tf
         timings[f"solve_{it}"] = ts
+    settle_info = {"settle_passes": 0, "settle_movement": None}
+    if settings.settle and settings.settle_passes > 0 and settings.w_closest[-1] > 0:
+        report(0.85, "fitting: settling")
+        x, last_tri, targets, has_target, n_without, t_c, settle_info = _settle(
+            system, surface, x, partner, Ff, n, settings, backend, targets, has_target,
+            last_tri, n_without, timings)
+        t_closest_total += t_c
     timings["closest_points"] = t_closest_total
 
     report(0.87, "pairing triangles")
@@ -486,7 +566,13 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None):
         "n_unknowns": int(system.free.size),
         "n_measured_vertices": int(on_surface.sum()),
         "motion_scale": motion_scale,
+        "oriented": bool(similarity.oriented),
+        "marker_residual_relative": float(similarity.rms_residual),
+        "marker_residual_max_relative": float(similarity.max_residual),
+        "settle_passes": int(settle_info["settle_passes"]),
     }
+    if settle_info["settle_movement"] is not None:
+        stats["settle_movement_relative"] = float(settle_info["settle_movement"])
     timings["stats"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     report(1.0, "done")

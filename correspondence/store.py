@@ -190,6 +190,28 @@ class Correspondence:
         return float(self.stats.get("motion_scale", 1.0))
 
     @property
+    def orient(self):
+        """True when the transfer turns the source's deformation into the target's frame (the
+        fit's ``orient`` setting); False for identity correspondences and older files."""
+        return bool(self.settings.get("orient", False)) and self.markers.shape[0] > 0
+
+    def source_map(self, Vs, Vt):
+        """(3, 3) linear map ``s R`` taking the source's frame into the target's, from the marker
+        pairs on the reference meshes *as placed now* (Vs (ns, 3), Vt (nt, 3), e.g. world space
+        at transfer time): pass it as ``TransferSolver(source_map=...)`` with ``motion_scale=1``.
+        The rotation is the identity unless ``orient``; the scale is the marker size ratio
+        (``motion_scale`` from the stats for identity correspondences / no markers)."""
+        from .orientation import source_map
+        if self.markers.shape[0] == 0:
+            return self.motion_scale * np.eye(3)
+        Vs = np.asarray(Vs, dtype=np.float64)
+        Vt = np.asarray(Vt, dtype=np.float64)
+        if self.markers[:, 0].max() >= len(Vs) or self.markers[:, 1].max() >= len(Vt):
+            raise StaleCorrespondenceError(
+                "correspondence does not fit these meshes: a marker vertex is out of range")
+        return source_map(Vs, Vt, self.markers, orient=self.orient)
+
+    @property
     def source_counts(self):
         """(n_vertices, n_triangles) of the source reference mesh it was made for."""
         c = self.source_fingerprint["counts"]

@@ -191,7 +191,7 @@ def run_demo(out_dir: str = "demo_out", frames: int | None = None, size: str = "
     say("transferring the walk")
     with step("transfer"):
         solver = TransferSolver(Vt, Ft, corr.pairs, source_vertices=Vs, source_triangles=Fs,
-                                motion_scale=getattr(corr, "motion_scale", 1.0))
+                                source_map=corr.source_map(Vs, Vt))
         transferred = solver.transfer(data.source_frames)
 
     from ..procedural import bump

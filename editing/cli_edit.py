@@ -142,4 +142,5 @@ def transfer_target_frames(args, source, target, pairs, frames, reporter):
     i, edited = args._edit_pose
     reporter.progress(f"carrying the edit of '{args.poses[i]}' onto the target")
     return transfer_edit_frames(source.vertices, source.triangles, target.vertices, target.triangles, pairs,
-                                frames[i], edited, mode=args.edit_mode)
+                                frames[i], edited, mode=args.edit_mode,
+                                source_map=getattr(args, "_source_map", None))

@@ -17,7 +17,7 @@ from .propagate import (MOVED_TOLERANCE, EditError, _as_pose, _check_mode, edit_
 
 
 def transfer_edit_frames(source_reference, source_triangles, target_reference, target_triangles, pairs,
-                         source_pose, edited_pose, mode="posed", tolerance=MOVED_TOLERANCE):
+                         source_pose, edited_pose, mode="posed", tolerance=MOVED_TOLERANCE, source_map=None):
     """Target reference frames (m_t, 3, 3) carrying the edit ``source_pose -> edited_pose``.
 
     source_reference (n_s, 3), source_triangles (m_s, 3), target_reference (n_t, 3),
@@ -26,6 +26,8 @@ def transfer_edit_frames(source_reference, source_triangles, target_reference, t
     tolerance: vertices that moved by at most ``tolerance * diagonal`` count as unmoved.
     Returns None when the edit moves no vertex (use plain transfer). Rows of untouched target
     triangles are exactly ``triangle_frames(target_reference)``.
+    source_map: optional (3, 3) ``s R`` taking the source into the target's frame (see
+    ``TransferSolver``); the edit's gradients are then turned into it, ``R E R^T``.
     """
     _check_mode(mode)
     Ps = as_vertices(source_reference, "source reference")
@@ -47,6 +49,10 @@ def transfer_edit_frames(source_reference, source_triangles, target_reference, t
     if len(pairs) and (pairs[:, 0].max() >= len(Fs) or pairs[:, 1].max() >= len(Ft) or pairs.min() < 0):
         raise EditError("a triangle pair is outside the source or target triangles")
     sub, E = edit_gradients(Ps, Fs, Xs, Xe, mode=mode, subset=edited_triangles(Fs, moved))
+    if source_map is not None:  # a scaled rotation: R = A / det(A)^(1/3)
+        A = np.asarray(source_map, dtype=np.float64)
+        R = A / np.cbrt(np.linalg.det(A))
+        E = R @ E @ R.T
     # E_t = mean over target t's pairs of E_s (identity for unedited source triangles):
     # E_t = I + mean(E_s - I), computed only where a pair touches an edited source triangle.
     is_sub = np.zeros(len(Fs), dtype=bool)
@@ -69,18 +75,20 @@ def transfer_edit_frames(source_reference, source_triangles, target_reference, t
 
 def transfer_with_edit(source_reference, source_triangles, target_reference, target_triangles, pairs,
                        source_frames, edit_frame, edited_pose, mode="posed", backend="auto", progress=None,
-                       tolerance=MOVED_TOLERANCE, motion_scale=1.0):
+                       tolerance=MOVED_TOLERANCE, motion_scale=1.0, source_map=None):
     """Transfer ``source_frames`` (k, n_s, 3) onto the target, carrying the edit of source frame
     ``edit_frame`` (an index into ``source_frames``) to ``edited_pose`` (n_s, 3). Returns (k, n_t, 3).
-    ``motion_scale``: the correspondence's target/source size ratio (see TransferSolver)."""
+    ``motion_scale``: the correspondence's target/source size ratio, or ``source_map`` (3, 3) its
+    scaled rotation (``Correspondence.source_map``; see TransferSolver)."""
     X = np.asarray(source_frames, dtype=np.float64)
     if X.ndim != 3:
         raise EditError(f"source frames must have shape (k, n, 3), got {X.shape}")
     if not 0 <= int(edit_frame) < len(X):
         raise EditError(f"edited frame {edit_frame} is outside the animation (frames 0..{len(X) - 1})")
     tf = transfer_edit_frames(source_reference, source_triangles, target_reference, target_triangles, pairs,
-                              X[int(edit_frame)], edited_pose, mode=mode, tolerance=tolerance)
+                              X[int(edit_frame)], edited_pose, mode=mode, tolerance=tolerance,
+                              source_map=source_map)
     solver = TransferSolver(target_reference, target_triangles, pairs, source_vertices=source_reference,
                             source_triangles=source_triangles, target_frames=tf, backend=backend,
-                            motion_scale=motion_scale)
+                            motion_scale=motion_scale, source_map=source_map)
     return solver.transfer(X, progress=progress)

@@ -158,6 +158,40 @@ class DT_OT_marker_select(bpy.types.Operator):
         return {'FINISHED'}
 
 
+class DT_OT_markers_mirror(bpy.types.Operator):
+    """Add for every marker pair its mirror pair across each object's local symmetry plane
+    (the nearest vertex to the mirrored position, within the tolerance)"""
+    bl_idname = "deformation_transfer.markers_mirror"
+    bl_label = "Mirror Markers"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_markers(cls, context) and polls.source_and_target(cls, context)
+
+    def execute(self, context):
+        from ..blender.geometry import rest_vertices
+        from ..correspondence.mirror import mirror_markers
+        s = context.scene.deformation_transfer
+        try:
+            src, tgt = pipeline.check_objects(s)
+            markers = pipeline.marker_array(s)
+            pipeline.check_markers(markers, src, tgt)
+            res = mirror_markers(rest_vertices(src), rest_vertices(tgt), markers, axis=s.mirror_axis,
+                                 tolerance=s.mirror_tolerance)
+        except ValueError as exc:
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        # everything is decided above; the list changes only here, all pairs at once
+        for a, b in res.added:
+            m = s.markers.add()
+            m.source_vertex, m.target_vertex = int(a), int(b)
+        if len(res.added):
+            s.active_marker = len(s.markers) - 1
+        self.report({'WARNING'} if res.missing else {'INFO'}, f"{res.summary()} (plane {s.mirror_axis} = 0)")
+        return {'FINISHED'}
+
+
 class DT_OT_markers_import(bpy.types.Operator, ImportHelper):
     """Read marker pairs from a text file (one 'source_vertex target_vertex' pair per line)"""
     bl_idname = "deformation_transfer.markers_import"
@@ -219,4 +253,4 @@ class DT_OT_markers_export(bpy.types.Operator, ExportHelper):
 
 
 classes = (DT_OT_marker_add_pair, DT_OT_marker_remove, DT_OT_marker_clear, DT_OT_marker_select,
-           DT_OT_markers_import, DT_OT_markers_export)
+           DT_OT_markers_mirror, DT_OT_markers_import, DT_OT_markers_export)

@@ -68,6 +68,10 @@ class DT_PT_markers(_Panel, bpy.types.Panel):
         row = layout.row(align=True)
         row.operator("deformation_transfer.markers_import", icon='IMPORT', text="Import")
         row.operator("deformation_transfer.markers_export", icon='EXPORT', text="Export")
+        row = layout.row(align=True)  # issue 12: mirrored pairs
+        row.operator("deformation_transfer.markers_mirror", icon='MOD_MIRROR', text="Mirror")
+        row.prop(s, "mirror_axis", text="")
+        row.prop(s, "mirror_tolerance", text="Tol.")
         layout.prop(s, "show_overlay")
         hint = layout.column(align=True)
         hint.label(text="Add pair: Edit Mode on both objects,", icon='INFO')
@@ -87,6 +91,8 @@ class DT_PT_correspondence(_Panel, bpy.types.Panel):
         col.prop(s, "w_closest")
         col.prop(s, "pair_threshold")
         col.prop(s, "fitted")
+        col.prop(s, "auto_orient")
+        col.prop(s, "fit_settle")
         row = col.row(align=True)
         row.scale_y = 1.3
         row.operator("deformation_transfer.fit", icon='MOD_MESHDEFORM')
@@ -103,6 +109,7 @@ class DT_PT_correspondence(_Panel, bpy.types.Panel):
             box = col.box()
             for part in s.fit_stats.split("; "):
                 box.label(text=part)
+            _draw_gap_legend(col, s)
         row = col.row(align=True)
         row.enabled = state != 'NONE'
         if colors.find_preview(context.scene) is None:
@@ -115,6 +122,20 @@ class DT_PT_correspondence(_Panel, bpy.types.Panel):
         row.operator("deformation_transfer.color_correspondence", text="", icon='X').remove = True
         if storage.has_correspondence(context.scene):
             col.operator("deformation_transfer.clear_correspondence", icon='TRASH')
+
+
+def _draw_gap_legend(col, s):
+    """Legend of the 'DT Fit Gaps' colour attribute and the worst regions (issue 12)."""
+    from ..correspondence.quality import GAP_FULL_SCALE
+    box = col.box()
+    box.label(text=f"Colour attribute '{colors.GAP_ATTRIBUTE}':", icon='COLOR')
+    box.label(text=f"green on the surface, yellow {50 * GAP_FULL_SCALE:g} %, "
+                   f"red {100 * GAP_FULL_SCALE:g} % of the size or more", icon='BLANK1')
+    box.label(text="magenta: triangles without a partner", icon='BLANK1')
+    if s.fit_regions:
+        box.label(text="Worst regions (add markers there):")
+        for line in s.fit_regions.split("; "):
+            box.label(text=line, icon='DOT')
 
 
 class DT_PT_transfer(_Panel, bpy.types.Panel):

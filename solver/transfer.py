@@ -112,17 +112,29 @@ def _fourth_vertex_offsets_columns(X, F, work=None):
     return out.reshape(m, 3 * k)
 
 
+def _as_source_map(source_map):
+    """None or a (3, 3) float64 linear map with positive determinant (a scaled rotation)."""
+    if source_map is None:
+        return None
+    A = np.asarray(source_map, dtype=np.float64)
+    if A.shape != (3, 3) or not np.isfinite(A).all() or not np.linalg.det(A) > 0:
+        raise MeshError("source_map must be a finite (3, 3) matrix with a positive determinant "
+                        "(scale times rotation)")
+    return A
+
+
 class _TransferSystem:
     """Shared machinery; subclasses define the per-triangle operator (``_operators``) and unknowns."""
 
     def __init__(self, target_vertices, target_triangles, pairs=None, *, source_vertices=None,
                  source_triangles=None, target_frames=None, pinned=None, backend="auto",
-                 min_quality=1e-8, motion_scale=1.0):
+                 min_quality=1e-8, motion_scale=1.0, source_map=None):
         t0 = time.perf_counter()
         self.timings = {}
         if not (np.isfinite(motion_scale) and motion_scale > 0):
             raise MeshError(f"motion_scale must be a positive number, got {motion_scale!r}")
         self.motion_scale = float(motion_scale)
+        self.source_map = _as_source_map(source_map)
         V = as_vertices(target_vertices, "target")
         F = as_triangles(target_triangles, len(V), "target")
         self.target_vertices, self.target_triangles = V, F
@@ -135,6 +147,8 @@ class _TransferSystem:
                 raise MeshError("source: give both vertices and triangles")
             Vs = as_vertices(source_vertices, "source")
             Fs = as_triangles(source_triangles, len(Vs), "source")
+            if self.source_map is not None:  # the source expressed in the target's frame
+                Vs = Vs @ self.source_map.T
             self.source_vertices, self.source_triangles = Vs, Fs
             ok_source = triangle_quality(Vs, Fs) > min_quality
         self.m_source = None if self.source_triangles is None else len(self.source_triangles)
@@ -491,6 +505,8 @@ class _TransferSystem:
         """(k, n_components, 3): centroid motion of the source triangles paired with each component."""
         self._prepare_source_rhs()
         Xs = np.asarray(source_frames, dtype=np.float64).reshape(-1, len(self.source_vertices), 3)
+        if self.source_map is not None:
+            Xs = Xs @ self.source_map.T
         k = len(Xs)
         d = self._D @ (Xs - self.source_vertices).transpose(1, 0, 2).reshape(len(self.source_vertices), 3 * k)
         return self.motion_scale * d.reshape(self.n_components, k, 3).transpose(1, 0, 2)
@@ -521,6 +537,8 @@ class _TransferSystem:
         def right_hand_side(start):
             t0 = time.perf_counter()
             batch = Xs[start:start + FRAME_BATCH]
+            if self.source_map is not None:  # per batch: memory stays bounded
+                batch = batch @ self.source_map.T
             kb = len(batch)
             cols_x = np.ascontiguousarray(batch.transpose(1, 0, 2)).reshape(ns, 3 * kb)
             N = _fourth_vertex_offsets_columns(batch, Fs, self._work)  # (m_s, 3 kb), same column layout
@@ -553,6 +571,11 @@ class TransferSolver(_TransferSystem):
     motion before it is given to the target's components: the target/source size ratio
     (``Correspondence.motion_scale``), so a target twice the source's size walks twice as far per
     step and its feet do not slide; the deformation gradients themselves are scale-free.
+    ``source_map`` (3, 3), optional: the linear part ``s R`` of the similarity taking the source
+    into the target's frame (``Correspondence.source_map``). The source reference and every posed
+    frame are mapped by it before use, so the source's gradients reach the target conjugated by
+    the rotation (``R S R^T``) and its centroid motion rotated and scaled (``s R d``); with it,
+    pass ``motion_scale=1``. ``solve(gradients)`` takes gradients already in the target's frame.
     """
 
     def _n_unknowns(self):
