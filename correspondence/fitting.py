@@ -447,6 +447,8 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None):
                     f"can follow only one partner per vertex)")
             keep = np.concatenate([[True], ~same])
             fv, ov = fv[keep], ov[keep]
+    if degenerate_triangles(Vf, Ff).all():  # before the marker checks: the plainer reason
+        raise CorrespondenceError("the fitted mesh has no usable triangle (all are degenerate)")
     from .orientation import check_orientable, marker_similarity
     similarity = (check_orientable if settings.orient else marker_similarity)(Vs, Vt, M)
     diag_o = bbox_diagonal(Vo)

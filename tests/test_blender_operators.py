@@ -67,8 +67,10 @@ def _expected(scene, src, tgt, frames):
     Fs = np.array([t.vertices[:] for t in src.data.loop_triangles])
     Ft = np.array([t.vertices[:] for t in tgt.data.loop_triangles])
     posed = np.stack([S.evaluated_world(src, f) for f in frames])
+    # issue 12: the source's motion turned and scaled into the target's frame by the markers
+    # (on the objects as they stand now)
     solver = TransferSolver(Vt, Ft, corr.pairs, source_vertices=Vs, source_triangles=Fs,
-                            motion_scale=corr.motion_scale)
+                            source_map=corr.source_map(Vs, Vt))
     return solver.transfer(posed), np.linalg.norm(Vt.max(0) - Vt.min(0))
 
 
@@ -83,7 +85,7 @@ def test_fit_then_transfer_shape_keys(rig_scene):
     scene, src, tgt = rig_scene
     assert bpy.ops.deformation_transfer.fit() == {'FINISHED'}
     assert storage.has_correspondence(scene)
-    assert "target_paired_fraction" in scene.deformation_transfer.fit_stats
+    assert "target covered" in scene.deformation_transfer.fit_stats
     assert bpy.ops.deformation_transfer.transfer() == {'FINISHED'}
     frames = list(range(scene.frame_start, scene.frame_end + 1))
     keys = shapekeys.transfer_keys(tgt)

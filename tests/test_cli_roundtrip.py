@@ -106,7 +106,8 @@ def test_correspond_then_transfer_matches_library_bit_for_bit(files, capsys):
     frames = np.stack([read_obj(p).vertices for p in poses])
     expected = TransferSolver(tgt.vertices, tgt.triangles, lib.pairs,
                               source_vertices=src.vertices, source_triangles=src.triangles,
-                              backend="auto", motion_scale=lib.motion_scale).transfer(frames)
+                              backend="auto",
+                              source_map=lib.source_map(src.vertices, tgt.vertices)).transfer(frames)
     assert sorted(os.listdir(out_dir)) == [os.path.basename(p) for p in poses]
     for k, p in enumerate(poses):
         got = read_obj(out_dir / os.path.basename(p))

@@ -78,7 +78,7 @@ def test_motion_scale_is_the_marker_size_ratio(horses):
                               FitSettings(w_closest=(0.0,)))
     assert abs(back.motion_scale - 0.4) < 1e-9
     one = fit_correspondence(a.vertices, a.triangles, b.vertices, b.triangles, M[:1],
-                             FitSettings(w_closest=(0.0,)))
+                             FitSettings(w_closest=(0.0,), orient=False))
     assert one.motion_scale == 1.0                       # fewer than 2 markers
     assert Correspondence.identity(a.vertices, a.triangles).motion_scale == 1.0
 
