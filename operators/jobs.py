@@ -138,7 +138,12 @@ class DT_OT_fit(_JobOperator, bpy.types.Operator):
 
     def done_message(self, result):
         corr = result["correspondence"]
-        return f"Correspondence: {len(corr.pairs)} triangle pairs ({pipeline.format_stats(corr.stats)})"
+        msg = f"Correspondence: {len(corr.pairs)} triangle pairs ({pipeline.format_stats(corr.stats)})"
+        skipped = result.get("gap_map_skipped") or []
+        if skipped:  # issue 12: never overwrite an attribute the add-on did not make
+            msg += (f"; gap map not written on {', '.join(skipped)}: it has its own "
+                    "'DT Fit Gaps' attribute")
+        return msg
 
 
 class DT_OT_identity(_JobOperator, bpy.types.Operator):
