@@ -383,10 +383,16 @@ def _run_correspond(args) -> int:
                                n_target=tgt.n_vertices)
     settings = _fit_settings(args)
     from .correspondence import fit_correspondence
+    from .correspondence import MarkerError
     with rep.phase("fit"):
-        corr = fit_correspondence(src.vertices, src.triangles, tgt.vertices, tgt.triangles,
-                                  markers, settings=settings,
-                                  progress=rep.callback("correspond"))
+        try:
+            corr = fit_correspondence(src.vertices, src.triangles, tgt.vertices, tgt.triangles,
+                                      markers, settings=settings,
+                                      progress=rep.callback("correspond"))
+        except MarkerError as exc:
+            if "automatic orientation off" in str(exc):  # name the flag that does it
+                raise MarkerError(f"{exc} (--no-orient)") from None
+            raise
     with rep.phase("write"):
         write_outputs([(args.out, corr.save, ".npz")])
     stats = dict(getattr(corr, "stats", {}) or {})
