@@ -229,9 +229,11 @@ def run_operator_checks(mod):
     Vt = rest(tgt)
     if not np.array_equal(triangles(tgt), ct.triangles):
         raise RuntimeError("the camel's loop triangles are not its own triangulation")
+    # issue 12: the source is turned and scaled into the target's frame by the markers
+    orient = ({"source_map": corr.source_map(rest(src), Vt)} if hasattr(corr, "source_map")
+              else {"motion_scale": getattr(corr, "motion_scale", 1.0)})
     expected = solver_mod.TransferSolver(Vt, triangles(tgt), corr.pairs, source_vertices=rest(src),
-                                         source_triangles=triangles(src),
-                                         motion_scale=getattr(corr, "motion_scale", 1.0)).transfer(
+                                         source_triangles=triangles(src), **orient).transfer(
         np.stack([world(src, f) for f in frames]))
     diag = float(np.linalg.norm(Vt.max(0) - Vt.min(0)))
 
