@@ -79,7 +79,8 @@ def main():
               f"{len(Ft)} t, {len(M)} markers, settle passes {corr.stats.get('settle_passes', 0)}")
         print(f"  command line {t_cli:.3f} s (target <= {target_s} s: "
               f"{'OK' if t_cli <= target_s else 'MISSED'}); Blender Fit {t_bl:.3f} s "
-              f"(read {res['read_s']:.3f}, core fit {core:.3f}, gap map {res['gap_map_s']:.3f}); "
+              f"(read {res['read_s']:.3f}, core fit {core:.3f}, gap measure {res['quality_s']:.3f}, "
+              f"store + gap map {res['gap_map_s']:.3f}); "
               f"Blender - command line {t_bl - t_cli:+.3f} s (target <= +0.3 s: "
               f"{'OK' if t_bl - t_cli <= 0.3 else 'MISSED'})")
         if res.get("quality") is not None:

@@ -306,22 +306,23 @@ def fit_job(scene, view_layer=None):
     t_read = time.perf_counter() - t0
 
     def work(progress):
-        return fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=FitSettings(**kwargs),
+        corr = fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=FitSettings(**kwargs),
                                   progress=progress)
-    corr = yield Work(work, "Fitting correspondence")
+        t_q = time.perf_counter()  # the gap map's measurements, still off the main thread
+        return corr, fit_quality_map(corr, Vs, Fs, Vt, Ft, markers), time.perf_counter() - t_q
+    corr, quality, t_quality = yield Work(work, "Fitting correspondence")
     _recheck(settings, src, tgt, len(Vs), len(Vt))
-    quality = fit_quality_map(corr, Vs, Fs, Vt, Ft, markers)
     # ---- the scene changes only from here on
+    t_store = time.perf_counter()
     store_correspondence(scene, settings, src, tgt, corr, Vs, markers)
     settings.fit_stats = format_stats(getattr(corr, "stats", {}))
-    t_store = time.perf_counter()
     skipped = write_gap_map(src, tgt, quality)
     if hasattr(settings, "fit_regions"):
         from ..correspondence.quality import describe_regions
         settings.fit_regions = "; ".join(describe_regions(quality.regions)) if quality else ""
     t_all = time.perf_counter() - t0
     return {"correspondence": corr, "read_s": t_read, "total_s": t_all, "quality": quality,
-            "gap_map_s": time.perf_counter() - t_store, "gap_map_skipped": skipped}
+            "quality_s": t_quality, "gap_map_s": time.perf_counter() - t_store, "gap_map_skipped": skipped}
 
 
 def fit_quality_map(corr, Vs, Fs, Vt, Ft, markers):

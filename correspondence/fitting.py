@@ -89,7 +89,7 @@ class FitSettings:
     orient: bool = True
     settle: bool = True
     settle_tolerance: float = 1e-4
-    settle_passes: int = 4
+    settle_passes: int = 3  # the issue: three more passes lower the error by ~5 %
 
     def validated(self):
         """Return a normalised copy (w_closest as a tuple of floats) or raise CorrespondenceError."""
@@ -573,6 +573,10 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None):
         "marker_residual_max_relative": float(similarity.max_residual),
         "settle_passes": int(settle_info["settle_passes"]),
     }
+    if settings.orient and similarity.oriented:
+        from .orientation import orientation_correction
+        stats["orientation_correction"] = [float(v) for v in orientation_correction(similarity).ravel()]
+        stats["orientation_source_markers"] = [float(v) for v in Vs[M[:, 0]].ravel()]
     if settle_info["settle_movement"] is not None:
         stats["settle_movement_relative"] = float(settle_info["settle_movement"])
     timings["stats"] = time.perf_counter() - t0

@@ -180,16 +180,61 @@ def check_orientable(Vs, Vt, markers):
     return sim
 
 
-def source_map(Vs, Vt, markers, orient=True):
+def orientation_correction(sim):
+    """(3, 3) ``D = raw_rotation^T rotation`` of a fit-time MarkerSimilarity: what the snap
+    changed. Stored with the correspondence (with the source's marker positions at fit time), it
+    lets the transfer rebuild the same rotation from the markers on the objects as they stand
+    later: with ``Q`` the source's turn since the fit, ``R = raw_rotation_now @ Q D Q^T``, so
+    that turning either object after the fit by *any* angle turns the result by exactly that
+    angle (the least-squares rotation follows the objects exactly; a snap made now would not)."""
+    if sim.raw_rotation is None or not sim.oriented:
+        return np.eye(3)
+    return sim.raw_rotation.T @ sim.rotation
+
+
+def _scale_for(X, Y, R, fallback):
+    """Least-squares scale of ``Y ≈ s R X + t`` for a given rotation."""
+    Xc, Yc = X - X.mean(0), Y - Y.mean(0)
+    vx = float((Xc ** 2).sum())
+    s = float(np.einsum("ij,ij->", Yc, Xc @ R.T)) / vx if vx > 0 else 0.0
+    return s if math.isfinite(s) and s > 0 else fallback
+
+
+def source_map(Vs, Vt, markers, orient=True, correction=None, source_markers_at_fit=None):
     """(3, 3) linear map ``s R`` taking source-frame vectors into the target's frame.
 
     Vs, Vt: the reference meshes as placed now (n, 3); markers (K, 2). ``orient=False``: the
     rotation is taken as the identity (the objects are known to face the same way) and only the
     size ratio is applied. Markers that cannot fix a rotation give the scale alone as well.
+    correction: the fit's ``orientation_correction`` (3, 3) and source_markers_at_fit (q, 3) the
+    source's marker positions then (rows as in ``np.unique(markers, axis=0)``): the rotation is
+    rebuilt as at fit time (see ``orientation_correction``); None: the rotation snapped now.
     """
     sim = marker_similarity(Vs, Vt, markers)
-    R = sim.rotation if orient else np.eye(3)
-    return sim.scale * R
+    if not orient or not sim.oriented:
+        return sim.scale * np.eye(3) if not sim.oriented else _unrotated_scale(Vs, Vt, markers, sim)
+    if correction is None:
+        return sim.scale * sim.rotation
+    D = np.asarray(correction, dtype=np.float64).reshape(3, 3)
+    X, Y, _ = _marker_points(Vs, Vt, markers)
+    if source_markers_at_fit is not None:
+        from .fitting import similarity_from_markers
+        X0 = np.asarray(source_markers_at_fit, dtype=np.float64).reshape(-1, 3)
+        if X0.shape == X.shape:
+            Q = similarity_from_markers(X0, X)[1]         # the source's turn since the fit
+            D = Q @ D @ Q.T
+    U, _, Wt = np.linalg.svd(sim.raw_rotation @ D)        # re-orthonormalise (stored floats)
+    R = U @ Wt
+    if np.linalg.det(R) < 0:
+        U[:, -1] = -U[:, -1]
+        R = U @ Wt
+    return _scale_for(X, Y, R, sim.scale) * R
+
+
+def _unrotated_scale(Vs, Vt, markers, sim):
+    """orient off with markers that do fix a rotation: the scale of the similarity (the size
+    ratio as the markers see it), no rotation."""
+    return sim.scale * np.eye(3)
 
 
 def describe_similarity(sim):

@@ -199,8 +199,11 @@ class Correspondence:
         """(3, 3) linear map ``s R`` taking the source's frame into the target's, from the marker
         pairs on the reference meshes *as placed now* (Vs (ns, 3), Vt (nt, 3), e.g. world space
         at transfer time): pass it as ``TransferSolver(source_map=...)`` with ``motion_scale=1``.
-        The rotation is the identity unless ``orient``; the scale is the marker size ratio
-        (``motion_scale`` from the stats for identity correspondences / no markers)."""
+        The rotation is the identity unless ``orient``; with ``orient`` it is the markers'
+        least-squares rotation now, corrected as at fit time (``stats["orientation_correction"]``,
+        the snap to a quarter turn), so turning an object after the fit by any angle turns the
+        result by exactly that angle. The scale is the marker size ratio (``motion_scale`` from
+        the stats for identity correspondences / no markers)."""
         from .orientation import source_map
         if self.markers.shape[0] == 0:
             return self.motion_scale * np.eye(3)
@@ -209,7 +212,9 @@ class Correspondence:
         if self.markers[:, 0].max() >= len(Vs) or self.markers[:, 1].max() >= len(Vt):
             raise StaleCorrespondenceError(
                 "correspondence does not fit these meshes: a marker vertex is out of range")
-        return source_map(Vs, Vt, self.markers, orient=self.orient)
+        return source_map(Vs, Vt, self.markers, orient=self.orient,
+                          correction=self.stats.get("orientation_correction"),
+                          source_markers_at_fit=self.stats.get("orientation_source_markers"))
 
     @property
     def source_counts(self):

@@ -138,12 +138,21 @@ class DT_OT_fit(_JobOperator, bpy.types.Operator):
 
     def done_message(self, result):
         corr = result["correspondence"]
-        msg = f"Correspondence: {len(corr.pairs)} triangle pairs ({pipeline.format_stats(corr.stats)})"
+        return f"Correspondence: {len(corr.pairs)} triangle pairs ({pipeline.format_stats(corr.stats)})"
+
+    def warnings(self, context, result):
+        """Issue 12: markers that disagree with any rotation and scale; a gap map not written."""
+        from ..correspondence.orientation import RESIDUAL_WARNING
+        out = []
+        res = result["correspondence"].stats.get("marker_residual_relative")
+        if isinstance(res, float) and res > RESIDUAL_WARNING:
+            out.append(f"The markers disagree with any rotation and scale by {100 * res:.1f} % of the "
+                       "size: the reference poses may differ in stance, or markers are misplaced")
         skipped = result.get("gap_map_skipped") or []
-        if skipped:  # issue 12: never overwrite an attribute the add-on did not make
-            msg += (f"; gap map not written on {', '.join(skipped)}: it has its own "
-                    "'DT Fit Gaps' attribute")
-        return msg
+        if skipped:  # never overwrite an attribute the add-on did not make
+            out.append(f"Gap map not written on {', '.join(skipped)}: it has its own "
+                       "'DT Fit Gaps' attribute")
+        return out
 
 
 class DT_OT_identity(_JobOperator, bpy.types.Operator):

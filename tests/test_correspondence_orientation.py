@@ -88,6 +88,25 @@ def test_turning_and_scaling_after_the_fit(pair, aligned):
     assert np.abs(out_s - out0).max() <= 1e-6 * b.diagonal
 
 
+def test_any_turn_after_the_fit(pair, aligned):
+    """After the fit, turning either object by any angle (here 35° about a skew axis, 1.7x)
+    turns the result by exactly that: the fit-time snap is carried along, not redone."""
+    a, b, M, frames = pair
+    c0, out0 = aligned
+    T = 1.7 * _rot(np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0), 35.0)
+    Vt = b.vertices @ T.T + SHIFT
+    out = _transfer(c0, a.vertices, a.triangles, Vt, b.triangles, frames)
+    diag = np.linalg.norm(Vt.max(0) - Vt.min(0))
+    assert np.abs(out - (out0 @ T.T + SHIFT)).max() <= 1e-6 * diag
+    Vs = a.vertices @ T.T + SHIFT
+    out_s = _transfer(c0, Vs, a.triangles, b.vertices, b.triangles, frames @ T.T + SHIFT)
+    assert np.abs(out_s - out0).max() <= 1e-6 * b.diagonal
+    # both turned, differently
+    T2 = _rot((0.0, 0.0, 1.0), -70.0)
+    out_b = _transfer(c0, a.vertices @ T2.T, a.triangles, Vt, b.triangles, frames @ T2.T)
+    assert np.abs(out_b - (out0 @ T.T + SHIFT)).max() <= 1e-6 * diag
+
+
 def test_scaling_the_target_after_the_fit_scales_the_travel(pair, aligned):
     a, b, M, frames = pair
     c0, out0 = aligned

@@ -22,7 +22,7 @@ def _fit(pair, **kw):
 
 def test_defaults_state_tolerance_and_cap():
     fs = FitSettings()
-    assert fs.settle is True and fs.settle_tolerance == 1e-4 and fs.settle_passes == 4
+    assert fs.settle is True and fs.settle_tolerance == 1e-4 and fs.settle_passes == 3
     assert fs.w_closest == (0.0, 1.0, 50.0, 500.0, 5000.0)
 
 
@@ -48,8 +48,8 @@ def test_it_stops_when_the_closest_points_stop_moving(pair):
     assert loose.stats["settle_passes"] == 0
     assert loose.stats["settle_movement_relative"] < 1.0
     c = _fit(pair)
-    assert 0 <= c.stats["settle_passes"] <= 4
-    if c.stats["settle_passes"] < 4:
+    assert 0 <= c.stats["settle_passes"] <= 3
+    if c.stats["settle_passes"] < 3:
         assert c.stats["settle_movement_relative"] < 1e-4
 
 
