@@ -582,8 +582,13 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None):
     timings["stats"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     report(1.0, "done")
-    return Correspondence(
+    corr = Correspondence(
         pairs=pairs, fitted_vertices=fitted_vertices, fitted=fitted, stats=stats,
         timings=timings, source_fingerprint=mesh_fingerprint(Vs, Fs),
         target_fingerprint=mesh_fingerprint(Vt, Ft), settings=settings.to_dict(),
         markers=M)
+    # transient (not saved): each fitted vertex's distance to the other surface, fraction of the
+    # other diagonal (NaN off the fitted surface); quality.fit_quality reuses it (issue 12)
+    corr.fitted_gaps = np.full(n, np.nan)
+    corr.fitted_gaps[on_surface] = dist
+    return corr

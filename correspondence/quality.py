@@ -14,7 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .geometry import SurfaceIndex, as_mesh, bbox_diagonal
+from scipy.spatial import cKDTree
+
+from .geometry import as_mesh, bbox_diagonal, closest_points_on_triangles
 
 __all__ = ["FitQuality", "fit_quality", "gap_colors", "coverage_sentence", "describe_regions",
            "UNPAIRED_COLOR", "GAP_FULL_SCALE", "GAP_COLORS"]
@@ -56,12 +58,44 @@ def _paired(pairs, col, m):
     return out
 
 
+def near_surface_distance(P, V, F, k=2):
+    """Distance of each point P (p, 3) to the surface (V, F), searched on the triangles around
+    its ``k`` nearest vertices (their 1-rings): exact unless the closest triangle touches none
+    of them (then an upper bound). One k-d tree query and ~6 k point-triangle tests per point:
+    the gap map's cost stays a small part of the fit's. Returns (p,)."""
+    P = np.asarray(P, dtype=np.float64)
+    k = int(min(k, len(V)))
+    _, nv = cKDTree(V).query(P, k=k)
+    nv = nv.reshape(len(P), k)
+    # vertex -> incident triangles (CSR)
+    order = np.argsort(F.ravel(), kind="stable")
+    tri_of = order // 3
+    start = np.searchsorted(F.ravel()[order], np.arange(len(V) + 1))
+    deg = np.diff(start)
+    cand_v = nv.ravel()
+    cnt = deg[cand_v]
+    owner = np.repeat(np.repeat(np.arange(len(P)), k), cnt)
+    offs = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    tris = tri_of[np.repeat(start[cand_v], cnt) + offs]
+    Q = closest_points_on_triangles(P[owner], V[F[tris, 0]], V[F[tris, 1]], V[F[tris, 2]])
+    d = np.linalg.norm(P[owner] - Q, axis=1)
+    out = np.full(len(P), np.inf)
+    np.minimum.at(out, owner, d)
+    lonely = ~np.isfinite(out)  # points whose nearest vertices are loose: their distance
+    if lonely.any():
+        out[lonely] = np.linalg.norm(P[lonely] - V[nv[lonely, 0]], axis=1)
+    return out
+
+
 def fit_quality(corr, Vs, Fs, Vt, Ft, markers=None, n_regions=5):
     """Gaps and pairing of ``corr`` (a fitted Correspondence) on its two reference meshes.
 
     Vs (ns, 3), Fs (ms, 3), Vt (nt, 3), Ft (mt, 3): the meshes as given to the fit (same
     frames). markers: (K, 2) (source_vertex, target_vertex) in the order the artist sees them
-    (default ``corr.markers``); regions name indices into it. Costs two closest-point queries.
+    (default ``corr.markers``); regions name indices into it. The fitted mesh's gaps are the
+    fit's own exact distances when it carries them (``corr.fitted_gaps``, right after
+    ``fit_correspondence``), else ``near_surface_distance``; the other mesh's gaps (to the
+    fitted surface) are ``near_surface_distance``.
     """
     Vs, Fs = as_mesh(Vs, Fs, "source")
     Vt, Ft = as_mesh(Vt, Ft, "target")
@@ -75,12 +109,16 @@ def fit_quality(corr, Vs, Fs, Vt, Ft, markers=None, n_regions=5):
     diag = max(bbox_diagonal(Vo), 1e-300)
     used = np.zeros(X.shape[0], dtype=bool)
     used[Ff.ravel()] = True
-    gap_f = np.full(X.shape[0], np.nan)
-    gap_f[used] = SurfaceIndex(Vo, Fo).query(X[used])[2] / diag
+    own = getattr(corr, "fitted_gaps", None)
+    if own is not None and np.shape(own) == (X.shape[0],):
+        gap_f = np.asarray(own, dtype=np.float64).copy()
+    else:
+        gap_f = np.full(X.shape[0], np.nan)
+        gap_f[used] = near_surface_distance(X[used], Vo, Fo) / diag
     used_o = np.zeros(Vo.shape[0], dtype=bool)
     used_o[Fo.ravel()] = True
     gap_o = np.full(Vo.shape[0], np.nan)
-    gap_o[used_o] = SurfaceIndex(X, Ff).query(Vo[used_o])[2] / diag
+    gap_o[used_o] = near_surface_distance(Vo[used_o], X, Ff) / diag
     pairs = np.asarray(corr.pairs, dtype=np.int64).reshape(-1, 2)
     sp_, tp_ = _paired(pairs, 0, Fs.shape[0]), _paired(pairs, 1, Ft.shape[0])
     if corr.fitted == "source":

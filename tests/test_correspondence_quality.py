@@ -67,3 +67,33 @@ def test_coverage_in_words():
     more = dict(stats, marker_residual_relative=0.021, settle_passes=2)
     assert coverage_sentence(more).endswith(
         "; markers agree with a rotation and scale to 2.1 %; settled in 2 extra pass(es)")
+
+
+def test_near_surface_distance_is_the_exact_distance_near_the_surface():
+    from deformation_transfer.correspondence import closest_points
+    from deformation_transfer.correspondence.quality import near_surface_distance
+    from deformation_transfer.procedural.scanlike import scanlike_creature
+    c, V, F = scanlike_creature("horse", 1500, seed=4)
+    rng = np.random.default_rng(1)
+    d = np.linalg.norm(V.max(0) - V.min(0))
+    P = V[rng.choice(len(V), 800)] + rng.normal(size=(800, 3)) * 0.003 * d
+    exact = closest_points(P, V, F)[2]                # exact search (all triangles)
+    near = near_surface_distance(P, V, F)
+    assert np.all(near >= exact - 1e-12)              # an upper bound...
+    assert np.mean(np.abs(near - exact) <= 1e-12) > 0.9    # ...equal nearly everywhere
+    assert np.abs(near - exact).max() < 0.005 * d and np.mean(near - exact) < 1e-4 * d
+    near4 = near_surface_distance(P, V, F, k=4)            # more rings: closer still
+    assert np.all(near4 <= near + 1e-15) and np.mean(np.abs(near4 - exact) <= 1e-12) > 0.96
+
+
+def test_fit_quality_reuses_the_fits_own_distances():
+    from deformation_transfer.correspondence import FitSettings, closest_points, fit_correspondence
+    from deformation_transfer.procedural import make_creature, marker_pairs
+    a = make_creature("horse", target_triangles=1400, seed=1)
+    b = make_creature("horse", target_triangles=2400, seed=2, triangulation="random")
+    corr = fit_correspondence(a.vertices, a.triangles, b.vertices, b.triangles, marker_pairs(a, b),
+                              FitSettings(w_closest=(0.0, 1.0, 50.0)))
+    q = fit_quality(corr, a.vertices, a.triangles, b.vertices, b.triangles)
+    exact = closest_points(corr.fitted_vertices, b.vertices, b.triangles)[2] / b.diagonal
+    np.testing.assert_allclose(q.source_gap, exact, atol=1e-12)
+    assert q.target_gap.shape == (len(b.vertices),) and np.all(np.isfinite(q.target_gap))
