@@ -208,7 +208,14 @@ class DT_OT_clear_correspondence(bpy.types.Operator):
     def execute(self, context):
         from ..blender import storage
         storage.clear(context.scene)
-        context.scene.deformation_transfer.fit_stats = ""
+        s = context.scene.deformation_transfer
+        s.fit_stats = ""
+        if hasattr(s, "fit_regions"):  # issue 12: the worst regions and gap maps of that fit
+            s.fit_regions = ""
+            from ..blender import colors
+            for obj in (s.source, s.target):
+                if obj is not None and obj.type == 'MESH':
+                    colors.remove_gap_colors(obj)
         return {'FINISHED'}
 
 

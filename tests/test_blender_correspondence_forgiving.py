@@ -143,6 +143,8 @@ def test_fit_writes_the_gap_map_on_both_objects(scene):
     # same shape, other resolution: nearly every corner is close to green
     from deformation_transfer.correspondence.quality import GAP_COLORS
     assert np.mean(np.linalg.norm(rgba[:, :3] - GAP_COLORS[0], axis=1) < 0.3) > 0.9
-    # removing the gap map removes only the add-on's own
-    assert colors.remove_gap_colors(tgt) and not colors.remove_gap_colors(src)
-    assert colors.GAP_ATTRIBUTE in src.data.color_attributes
+    # clearing the correspondence removes the add-on's gap map only
+    assert bpy.ops.deformation_transfer.clear_correspondence() == {'FINISHED'}
+    assert colors.GAP_ATTRIBUTE not in tgt.data.color_attributes and s.fit_regions == ""
+    assert colors.GAP_ATTRIBUTE in src.data.color_attributes                # the artist's own
+    assert not colors.remove_gap_colors(src)
