@@ -396,7 +396,6 @@ def _run_correspond(args) -> int:
     with rep.phase("write"):
         write_outputs([(args.out, corr.save, ".npz")])
     stats = dict(getattr(corr, "stats", {}) or {})
-    stats.pop("orientation_source_markers", None)  # kept in the file, not shown
     ft = dict(getattr(corr, "timings", {}) or {})
     iters = sorted((int(k.rsplit("_", 1)[1]), v) for k, v in ft.items()
                    if k.startswith("iteration_") and k.rsplit("_", 1)[1].isdigit())

@@ -573,10 +573,11 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None):
         "marker_residual_max_relative": float(similarity.max_residual),
         "settle_passes": int(settle_info["settle_passes"]),
     }
+    orientation = {}
     if settings.orient and similarity.oriented:
         from .orientation import orientation_correction
-        stats["orientation_correction"] = [float(v) for v in orientation_correction(similarity).ravel()]
-        stats["orientation_source_markers"] = [float(v) for v in Vs[M[:, 0]].ravel()]
+        orientation = {"correction": [float(v) for v in orientation_correction(similarity).ravel()],
+                       "source_markers": [float(v) for v in Vs[M[:, 0]].ravel()]}
     if settle_info["settle_movement"] is not None:
         stats["settle_movement_relative"] = float(settle_info["settle_movement"])
     timings["stats"] = time.perf_counter() - t0
@@ -586,7 +587,7 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None):
         pairs=pairs, fitted_vertices=fitted_vertices, fitted=fitted, stats=stats,
         timings=timings, source_fingerprint=mesh_fingerprint(Vs, Fs),
         target_fingerprint=mesh_fingerprint(Vt, Ft), settings=settings.to_dict(),
-        markers=M)
+        markers=M, orientation=orientation)
     # transient (not saved): each fitted vertex's distance to the other surface, fraction of the
     # other diagonal (NaN off the fitted surface); quality.fit_quality reuses it (issue 12)
     corr.fitted_gaps = np.full(n, np.nan)

@@ -13,6 +13,8 @@ File format (``.npz``, read with ``allow_pickle=False``; also the ``to_dict`` la
     source_signature       (S, 3) float64 shape signature (see mesh_fingerprint)
     target_counts / target_triangles_hash / target_signature   same for the target
     stats_json, timings_json, settings_json   str (JSON objects)
+    orientation_json       str (JSON object, optional; issue 12): "correction" (9 floats, row-major
+                           3x3) and "source_markers" (3q floats) of the fit-time orientation
 
 Strings are plain str, arrays numpy arrays: everything maps onto Blender ID properties
 (after converting int64 arrays to int32 / lists).
@@ -129,6 +131,21 @@ def _as_array(v, key, dtype, cols):
     return np.ascontiguousarray(a)
 
 
+def _checked_orientation(o):
+    """The orientation blob of a file: {} or {"correction": 9 floats, "source_markers": 3q floats}."""
+    if not o:
+        return {}
+    try:
+        corr = np.asarray(o.get("correction"), dtype=np.float64)
+        src = np.asarray(o.get("source_markers"), dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CorrespondenceFileError("not a valid correspondence: bad orientation field") from None
+    if corr.shape != (9,) or src.ndim != 1 or src.size % 3 or not (
+            np.all(np.isfinite(corr)) and np.all(np.isfinite(src))):
+        raise CorrespondenceFileError("not a valid correspondence: bad orientation field")
+    return {"correction": corr.tolist(), "source_markers": src.tolist()}
+
+
 class Correspondence:
     """Triangle correspondence between a source and a target reference mesh.
 
@@ -150,7 +167,8 @@ class Correspondence:
     """
 
     def __init__(self, pairs, fitted_vertices, fitted, stats, timings,
-                 source_fingerprint, target_fingerprint, settings=None, markers=None):
+                 source_fingerprint, target_fingerprint, settings=None, markers=None,
+                 orientation=None):
         self.pairs = np.ascontiguousarray(np.asarray(pairs, dtype=np.int64).reshape(-1, 2))
         self.fitted_vertices = np.ascontiguousarray(
             np.asarray(fitted_vertices, dtype=np.float64).reshape(-1, 3))
@@ -164,6 +182,8 @@ class Correspondence:
                         else np.asarray(markers, dtype=np.int64).reshape(-1, 2))
         self.source_fingerprint = source_fingerprint
         self.target_fingerprint = target_fingerprint
+        # issue 12: how the fit-time marker rotation was corrected (see orientation.py)
+        self.orientation = dict(orientation or {})
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -200,7 +220,7 @@ class Correspondence:
         pairs on the reference meshes *as placed now* (Vs (ns, 3), Vt (nt, 3), e.g. world space
         at transfer time): pass it as ``TransferSolver(source_map=...)`` with ``motion_scale=1``.
         The rotation is the identity unless ``orient``; with ``orient`` it is the markers'
-        least-squares rotation now, corrected as at fit time (``stats["orientation_correction"]``,
+        least-squares rotation now, corrected as at fit time (``orientation["correction"]``,
         the snap to a quarter turn), so turning an object after the fit by any angle turns the
         result by exactly that angle. The scale is the marker size ratio (``motion_scale`` from
         the stats for identity correspondences / no markers)."""
@@ -213,8 +233,8 @@ class Correspondence:
             raise StaleCorrespondenceError(
                 "correspondence does not fit these meshes: a marker vertex is out of range")
         return source_map(Vs, Vt, self.markers, orient=self.orient,
-                          correction=self.stats.get("orientation_correction"),
-                          source_markers_at_fit=self.stats.get("orientation_source_markers"))
+                          correction=self.orientation.get("correction"),
+                          source_markers_at_fit=self.orientation.get("source_markers"))
 
     @property
     def source_counts(self):
@@ -265,6 +285,8 @@ class Correspondence:
         d["stats_json"] = json.dumps(self.stats, sort_keys=True)
         d["timings_json"] = json.dumps(self.timings, sort_keys=True)
         d["settings_json"] = json.dumps(self.settings, sort_keys=True)
+        if self.orientation:
+            d["orientation_json"] = json.dumps(self.orientation, sort_keys=True)
         return d
 
     @classmethod
@@ -306,7 +328,7 @@ class Correspondence:
             raise CorrespondenceFileError(
                 "not a valid correspondence: fitted_vertices does not match the fitted mesh's size")
         blobs = {}
-        for key in ("stats_json", "timings_json", "settings_json"):
+        for key in ("stats_json", "timings_json", "settings_json", "orientation_json"):
             if key in d:
                 try:
                     blobs[key] = json.loads(_as_str(d[key], key))
@@ -317,7 +339,8 @@ class Correspondence:
             else:
                 blobs[key] = {}
         return cls(pairs, fv, fitted, blobs["stats_json"], blobs["timings_json"],
-                   fps["source"], fps["target"], settings=blobs["settings_json"], markers=markers)
+                   fps["source"], fps["target"], settings=blobs["settings_json"], markers=markers,
+                   orientation=_checked_orientation(blobs["orientation_json"]))
 
     def save(self, path):
         """Write the correspondence to ``path`` (.npz, compressed; no pickled objects)."""

@@ -107,6 +107,22 @@ def test_any_turn_after_the_fit(pair, aligned):
     assert np.abs(out_b - (out0 @ T.T + SHIFT)).max() <= 1e-6 * diag
 
 
+def test_the_orientation_survives_files_and_dicts(pair, aligned, tmp_path):
+    from deformation_transfer.correspondence import Correspondence
+    a, b, M, frames = pair
+    c0, _ = aligned
+    T = 1.7 * _rot(np.array([1.0, 2.0, 3.0]) / np.sqrt(14.0), 35.0)
+    want = c0.source_map(a.vertices @ T.T, b.vertices)
+    c0.save(tmp_path / "c.npz")
+    back = Correspondence.load(tmp_path / "c.npz")
+    assert back.orientation == c0.orientation and len(back.orientation["correction"]) == 9
+    np.testing.assert_array_equal(back.source_map(a.vertices @ T.T, b.vertices), want)
+    np.testing.assert_array_equal(
+        Correspondence.from_dict(c0.to_dict()).source_map(a.vertices @ T.T, b.vertices), want)
+    # the statistics stay plain numbers
+    assert all(isinstance(v, (int, float, bool)) for v in c0.stats.values())
+
+
 def test_scaling_the_target_after_the_fit_scales_the_travel(pair, aligned):
     a, b, M, frames = pair
     c0, out0 = aligned
