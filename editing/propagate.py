@@ -25,7 +25,6 @@ import numpy as np
 from ..solver.errors import DeformationTransferError
 from ..solver.framed import FramedTransferSolver
 from ..solver.gradients import deformation_gradients, invert_frames, triangle_frames
-from ..solver.memory import small_pages
 from ..solver.mesh import as_triangles, as_vertices, bounding_box_diagonal
 from .blend import PolarPair, keyframe_weights, polar_parts, regularised_inverse
 
@@ -256,10 +255,9 @@ class EditPropagator:
                 return K
         st = self.solver.timings
         before = {key: st.get(key, 0.0) for key in ("rhs", "solve", "place")}
-        with small_pages():
-            Y = self.solver.solve_framed(X, ops, progress=progress, check=False)
-            t1 = time.perf_counter()
-            Y = self._place(Y, X)
+        Y = self.solver.solve_framed(X, ops, progress=progress, check=False)
+        t1 = time.perf_counter()
+        Y = self._place(Y, X)
         self.timings["place"] = time.perf_counter() - t1 + st.get("place", 0.0) - before["place"]
         self.timings["rhs"] = st.get("rhs", 0.0) - before["rhs"]
         self.timings["solve"] = st.get("solve", 0.0) - before["solve"]

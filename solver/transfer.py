@@ -24,7 +24,6 @@ import scipy.sparse as sp
 from .backends import factorize
 from .errors import CorrespondenceError, MeshError
 from .gradients import invert_frames, triangle_frames
-from .memory import small_pages
 from .mesh import as_triangles, as_vertices, triangle_areas, triangle_quality, vertex_components
 
 # Frames per right-hand-side batch: bounds memory on long shots (k x K x 3 x 3 doubles per batch).
@@ -452,8 +451,7 @@ class _TransferSystem:
         pinned_positions: (P, 3) or (k, P, 3) for the user-pinned vertices (in the order given).
         Returns (k, n, 3) (or (n, 3) for a single frame).
         """
-        with small_pages():
-            return self._solve_gradients(gradients, displacements, pinned_positions, loose_displacement)
+        return self._solve_gradients(gradients, displacements, pinned_positions, loose_displacement)
 
     def _solve_gradients(self, gradients, displacements=None, pinned_positions=None, loose_displacement=None):
         S = np.asarray(gradients, dtype=np.float64)
@@ -502,8 +500,7 @@ class _TransferSystem:
         the centroid motion of the source triangles it is paired with. ``progress(fraction, message)``
         is called per batch and may raise to cancel.
         """
-        with small_pages():
-            return self._transfer(source_frames, pinned_positions, progress)
+        return self._transfer(source_frames, pinned_positions, progress)
 
     def _transfer(self, source_frames, pinned_positions=None, progress=None):
         self._prepare_source_rhs()

@@ -124,3 +124,30 @@ def test_dev_script_is_executable_bash():
     res = subprocess.run(["bash", "-n", os.path.join(REPO, ".ci", "run")],
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
+
+
+def test_core_uses_no_private_numpy_and_warns_nothing():
+    """A fresh import of the core and a small transfer and edit, with every warning an error
+    (numpy 2 deprecates numpy.core and private helpers such as _set_madvise_hugepage)."""
+    code = (
+        "import warnings; warnings.simplefilter('error')\n"
+        "import numpy as np\n"
+        "from deformation_transfer.solver import TransferSolver\n"
+        "from deformation_transfer.editing import propagate_edits\n"
+        "V = np.array([[0,0,0],[1,0,0],[0,1,0],[0,0,1]], float)\n"
+        "F = np.array([[0,1,2],[0,1,3],[0,2,3],[1,2,3]])\n"
+        "X = np.stack([V * (1 + 0.1 * i) for i in range(20)])\n"
+        "Y = TransferSolver(V, F, None, source_vertices=V, source_triangles=F).transfer(X)\n"
+        "assert np.isfinite(Y).all()\n"
+        "E = propagate_edits(V, F, X, {3: X[3] + [0, 0, 0.1]})\n"
+        "assert np.isfinite(E).all()\n")
+    res = subprocess.run([sys.executable, "-P", "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert res.stderr == "", res.stderr
+    for root, dirs, files in os.walk(REPO):
+        dirs[:] = [d for d in dirs if not d.startswith(".") and d not in ("build", "dist", "wheels")]
+        for f in files:
+            if f.endswith(".py") and f != "test_packaging_manifest.py":
+                text = open(os.path.join(root, f), encoding="utf-8").read()
+                for private in ("numpy.core", "numpy._core", "_set_madvise_hugepage"):
+                    assert private not in text, (f, private)
