@@ -40,3 +40,32 @@ def test_zip_installs_enables_and_disables_in_bpy(tmp_path, default_zip):
     installed = user / "extensions" / "user_default" / "deformation_transfer"
     assert (installed / "blender_manifest.toml").is_file()
     assert not (installed / "tests").exists() and not (installed / "dev").exists()
+
+
+def test_blender_refuses_a_zip_without_wheels_for_its_python(tmp_path, build_extension, wheel_cache):
+    """The wheel set decides which Blenders run the zip: a zip holding only the *other* Python's
+    wheels gets Blender's own refusal at install ("This Python version (X) isn't compatible") and
+    the add-on is not enabled, never half-working (this is what a Blender with a Python the
+    default build does not cover, e.g. 3.14, gets)."""
+    this = "%d.%d" % sys.version_info[:2]
+    other = {"3.11": "3.13", "3.13": "3.11"}[this]
+    zip_path = build_extension.build(["linux-x64"], [other], str(tmp_path / "dist"), validate=False,
+                                     wheels_dir=wheel_cache,
+                                     stage_root=str(tmp_path / "stage"))
+    user = tmp_path / "user"
+    user.mkdir()
+    code = (
+        "import bpy, os, sys\n"
+        "repo = {r.module: r for r in bpy.context.preferences.extensions.repos}['user_default']\n"
+        "try:\n"
+        "    res = bpy.ops.extensions.package_install_files(filepath=sys.argv[1], repo='user_default',"
+        " enable_on_install=True)\n"
+        "except RuntimeError as exc:\n"
+        "    res = 'error: ' + str(exc).splitlines()[-1]\n"
+        "mod = 'bl_ext.user_default.deformation_transfer'\n"
+        "print('ENABLED', mod in bpy.context.preferences.addons or mod in sys.modules)\n")
+    res = subprocess.run([sys.executable, "-P", "-c", code, zip_path], capture_output=True, text=True,
+                         env=dict(os.environ, BLENDER_USER_RESOURCES=str(user)), timeout=300)
+    out = res.stdout + res.stderr
+    assert "ENABLED False" in res.stdout, out[-3000:]
+    assert f"This Python version ({this}) isn't compatible with ({other})" in out, out[-3000:]
