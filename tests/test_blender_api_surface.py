@@ -21,8 +21,9 @@ def test_shape_key_api():
     assert {"name", "from_mix"} <= set(params)
     assert "shape_key_remove" in _rna("Object").functions
     props = _rna("ShapeKey").properties
-    # the default value of a new key (what a new "DT" key starts at) and the slider range
-    assert props["value"].default == 0.0
+    # the RNA default of ShapeKey.value is 0.0 in 4.2 and 5.3 but was 1.0 in 5.0: the add-on never
+    # relies on it and sets every new key's value explicitly (blender/shapekeys.py)
+    assert props["value"].default in (0.0, 1.0)
     for name in ("slider_min", "slider_max", "relative_key", "interpolation", "mute", "vertex_group",
                  "data", "name"):
         assert name in props, name
