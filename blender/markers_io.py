@@ -10,7 +10,8 @@ except ImportError:  # pragma: no cover
 
 
 def read_markers(path, n_source=None, n_target=None) -> np.ndarray:
-    """``(K, 2)`` int64 ``(source_vertex, target_vertex)`` from a marker file."""
+    """``(K, 2)`` int64 ``(source_vertex, target_vertex)`` from the marker file at ``path``
+    (always a path, never marker text)."""
     if _read is not None:
         return np.asarray(_read(path, n_source=n_source, n_target=n_target), dtype=np.int64).reshape(-1, 2)
     rows = []

@@ -26,17 +26,6 @@ __all__ = ["read_markers", "parse_markers", "write_markers", "check_markers",
 _INT = re.compile(r"[+]?\d+\Z")
 
 
-def _is_text(path_or_text) -> bool:
-    if not isinstance(path_or_text, str):
-        return False
-    if "\n" in path_or_text:
-        return True
-    if os.path.exists(path_or_text):
-        return False
-    # a single line of digits/commas/whitespace/comment is text, anything else a path
-    return bool(re.fullmatch(r"[\d\s,+]*(#.*)?", path_or_text))
-
-
 def parse_markers(text: str, where: str = "markers", n_source: int | None = None,
                   n_target: int | None = None, allow_empty: bool = False) -> np.ndarray:
     """Parse marker text (see module docstring) into a ``(K, 2)`` int64 array.
@@ -86,16 +75,17 @@ def parse_markers(text: str, where: str = "markers", n_source: int | None = None
     return out
 
 
-def read_markers(path_or_text, n_source: int | None = None, n_target: int | None = None,
+def read_markers(path, n_source: int | None = None, n_target: int | None = None,
                  allow_empty: bool = False) -> np.ndarray:
-    """Read a marker file (a path, or the text itself) into a ``(K, 2)`` int64 array.
+    """Read the marker file at ``path`` (a ``str`` or ``os.PathLike``) into a ``(K, 2)``
+    int64 array.
 
-    A ``str`` containing a newline, or a single line of digits that is not an existing
-    file, is parsed as text; anything else is a path.  See ``parse_markers``.
+    ``path`` is always a path, never marker text (a missing file named ``"12 40"`` is a
+    ``MissingFileError``, not one marker pair); to parse text use ``parse_markers``.
     """
-    if _is_text(path_or_text):
-        return parse_markers(path_or_text, "markers", n_source, n_target, allow_empty)
-    path = os.fspath(path_or_text)
+    if not isinstance(path, (str, bytes, os.PathLike)):
+        raise TypeError(f"read_markers expects a file path, got {type(path).__name__}")
+    path = os.fsdecode(os.fspath(path))
     text = read_text(path, "markers file")
     return parse_markers(text, f"markers file '{path}'", n_source, n_target, allow_empty)
 

@@ -176,7 +176,9 @@ class DT_OT_markers_import(bpy.types.Operator, ImportHelper):
         s = context.scene.deformation_transfer
         try:
             src, tgt = pipeline.check_objects(s, allow_edit_mode=True)
-            pairs = markers_io.read_markers(self.filepath, len(src.data.vertices), len(tgt.data.vertices))
+            # always a path (never marker text); '//' is relative to the .blend
+            path = bpy.path.abspath(self.filepath)
+            pairs = markers_io.read_markers(path, len(src.data.vertices), len(tgt.data.vertices))
         except (ValueError, OSError) as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
