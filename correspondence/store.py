@@ -111,22 +111,65 @@ def _as_str(v, key):
     raise CorrespondenceFileError(f"not a valid correspondence: field '{key}' is not text")
 
 
+def _bad(key, why):
+    return CorrespondenceFileError(f"not a valid correspondence: field '{key}' {why}")
+
+
 def _as_array(v, key, dtype, cols):
+    """``v`` as a C-contiguous array of ``dtype``, ``(-1, cols)`` (``cols`` 0: flat).
+
+    Integer fields must hold integers (bool, float, complex or text arrays are refused, and so
+    are values beyond int64); float fields real numbers, all finite.  Arrays of more than two
+    dimensions, or two-dimensional ones with another row width, are refused.
+    """
     try:
-        a = np.asarray(v, dtype=dtype)
+        a = np.asarray(v)
     except (TypeError, ValueError):
-        raise CorrespondenceFileError(
-            f"not a valid correspondence: field '{key}' is not numeric") from None
+        raise _bad(key, "is not numeric") from None
     if a.size == 0:
-        return a.reshape(0, cols) if cols else a.reshape(0)
+        return np.zeros((0, cols) if cols else 0, dtype=dtype)
+    kinds = "iu" if dtype is np.int64 else "iuf"
+    if a.dtype.kind not in kinds:
+        what = {"b": "booleans", "c": "complex numbers", "f": "floats"}.get(a.dtype.kind, a.dtype.str)
+        raise _bad(key, f"holds {what}, expected {'integers' if dtype is np.int64 else 'real numbers'}")
+    if a.ndim > 2 or (a.ndim == 2 and cols and a.shape[1] != cols):
+        raise _bad(key, f"has a bad shape {a.shape}")
+    if a.dtype.kind == "u" and a.dtype.itemsize >= 8 and int(a.max()) > np.iinfo(np.int64).max:
+        raise _bad(key, "holds an integer that is too large")
+    a = a.astype(dtype, copy=False)
     if cols:
         if a.size % cols:
-            raise CorrespondenceFileError(
-                f"not a valid correspondence: field '{key}' has a bad size {a.shape}")
+            raise _bad(key, f"has a bad size {a.shape}")
         a = a.reshape(-1, cols)
     if dtype is np.float64 and not np.all(np.isfinite(a)):
-        raise CorrespondenceFileError(f"not a valid correspondence: field '{key}' is not finite")
+        raise _bad(key, "is not finite")
     return np.ascontiguousarray(a)
+
+
+def _signature_rows(n):
+    """Rows of ``mesh_fingerprint``'s signature for a mesh of ``n`` vertices."""
+    if n <= 0:
+        return 2 + _N_PROJECTIONS
+    samples = np.unique(np.linspace(0, n - 1, min(n, _N_SAMPLES)).round().astype(np.int64))
+    return 2 + len(samples) + _N_PROJECTIONS
+
+
+# motion_scale (target size / source size) beyond this ratio either way is not a real scene
+_MAX_MOTION_SCALE = 1e6
+
+
+def _check_numbers(blob, key):
+    """Every number in a stats/timings/settings object is finite; motion_scale sane."""
+    for name, value in blob.items():
+        if isinstance(value, float) and not np.isfinite(value):
+            raise _bad(key, f"has a non-finite '{name}'")
+    if key == "stats_json" and "motion_scale" in blob:
+        ms = blob["motion_scale"]
+        if isinstance(ms, bool) or not isinstance(ms, (int, float)) or \
+                not (1.0 / _MAX_MOTION_SCALE <= ms <= _MAX_MOTION_SCALE):
+            raise CorrespondenceFileError(
+                f"not a valid correspondence: motion_scale {ms!r} is not a size ratio between "
+                f"{1 / _MAX_MOTION_SCALE:g} and {_MAX_MOTION_SCALE:g}")
 
 
 class Correspondence:
@@ -249,7 +292,10 @@ class Correspondence:
         if _as_str(_get(d, "format"), "format") != FORMAT_NAME:
             raise CorrespondenceFileError("not a deformation-transfer correspondence")
         try:
-            version = int(np.asarray(_get(d, "version")).reshape(()))
+            va = np.asarray(_get(d, "version"))
+            if va.dtype.kind not in "iu" or va.size != 1:
+                raise TypeError
+            version = int(va.reshape(()))
         except (TypeError, ValueError):
             raise CorrespondenceFileError("not a valid correspondence: bad version field") from None
         if version != FORMAT_VERSION:
@@ -264,29 +310,38 @@ class Correspondence:
         fps = {}
         for which in ("source", "target"):
             counts = _as_array(_get(d, f"{which}_counts"), f"{which}_counts", np.int64, 0)
-            if counts.shape != (2,) or counts.min() < 0:
+            if counts.shape != (2,) or counts.min() < 1 or counts.max() >= 2 ** 40:
                 raise CorrespondenceFileError(f"not a valid correspondence: bad {which}_counts")
-            fps[which] = {
-                "counts": counts,
-                "triangles_hash": _as_str(_get(d, f"{which}_triangles_hash"), f"{which}_triangles_hash"),
-                "signature": _as_array(_get(d, f"{which}_signature"), f"{which}_signature", np.float64, 3),
-            }
+            th = _as_str(_get(d, f"{which}_triangles_hash"), f"{which}_triangles_hash")
+            if len(th) != 64 or any(ch not in "0123456789abcdef" for ch in th):
+                raise _bad(f"{which}_triangles_hash", "is not a sha256 digest")
+            sig = _as_array(_get(d, f"{which}_signature"), f"{which}_signature", np.float64, 3)
+            if sig.shape[0] != _signature_rows(int(counts[0])):
+                raise _bad(f"{which}_signature", f"has {sig.shape[0]} rows, expected "
+                                                 f"{_signature_rows(int(counts[0]))}")
+            fps[which] = {"counts": counts, "triangles_hash": th, "signature": sig}
         ns, ms = fps["source"]["counts"]
         nt, mt = fps["target"]["counts"]
-        if pairs.size and (pairs.min() < 0 or pairs[:, 0].max() >= ms or pairs[:, 1].max() >= mt):
+        if pairs.shape[0] == 0:
+            raise CorrespondenceFileError("not a valid correspondence: it holds no triangle pairs")
+        if pairs.min() < 0 or pairs[:, 0].max() >= ms or pairs[:, 1].max() >= mt:
             raise CorrespondenceFileError("not a valid correspondence: a triangle pair is out of range")
         if fv.shape[0] != (ns if fitted == "source" else nt):
             raise CorrespondenceFileError(
                 "not a valid correspondence: fitted_vertices does not match the fitted mesh's size")
+        if markers is not None and markers.size and (
+                markers.min() < 0 or markers[:, 0].max() >= ns or markers[:, 1].max() >= nt):
+            raise CorrespondenceFileError("not a valid correspondence: a marker is out of range")
         blobs = {}
         for key in ("stats_json", "timings_json", "settings_json"):
             if key in d:
                 try:
                     blobs[key] = json.loads(_as_str(d[key], key))
-                except ValueError:
+                except (ValueError, RecursionError):
                     raise CorrespondenceFileError(f"not a valid correspondence: field '{key}' is not JSON") from None
                 if not isinstance(blobs[key], dict):
                     raise CorrespondenceFileError(f"not a valid correspondence: field '{key}' is not an object")
+                _check_numbers(blobs[key], key)
             else:
                 blobs[key] = {}
         return cls(pairs, fv, fitted, blobs["stats_json"], blobs["timings_json"],
@@ -304,17 +359,8 @@ class Correspondence:
     def load(cls, path, Vs=None, Fs=None, Vt=None, Ft=None):
         """Read a file written by ``save``; never unpickles. When meshes are given, also
         ``check`` them (StaleCorrespondenceError on mismatch)."""
-        path = os.fspath(path)
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                d = {k: z[k] for k in z.files}
-        except FileNotFoundError:
-            raise CorrespondenceFileError(f"correspondence file not found: {path}") from None
-        except (OSError, ValueError, EOFError) as exc:
-            raise CorrespondenceFileError(
-                f"cannot read correspondence file {path}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
-        except Exception as exc:  # zipfile.BadZipFile and friends
-            raise CorrespondenceFileError(f"cannot read correspondence file {path}: {type(exc).__name__}") from None
+        from .safe_npz import read_npz
+        d = read_npz(path)   # sizes checked from the zip directory before decompressing
         corr = cls.from_dict(d)
         if any(x is not None for x in (Vs, Fs, Vt, Ft)):
             corr.check(Vs, Fs, Vt, Ft)

@@ -1,0 +1,250 @@
+"""Issue 10 ("never lose the artist's work"), command-line / file / core cases 4, 5, 7, 8, 9.
+
+Every bad input goes through ``cli.main``: exit 2, exactly one stderr line
+``deformation-transfer: error: ...``, nothing written, old files intact, and -- where the check
+can be made before the work -- no fitting or solving started.
+"""
+import errno
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+import tracemalloc
+import zipfile
+
+import numpy as np
+import pytest
+
+from deformation_transfer import cli
+from deformation_transfer.correspondence import Correspondence, CorrespondenceFileError
+from deformation_transfer.fileio import read_pc2, write_markers, write_obj
+
+
+def _grid(nx, ny, z=0.0):
+    """A wavy open grid (quads): (V (n,3), quads (q,4))."""
+    x, y = np.meshgrid(np.linspace(0, 1, nx), np.linspace(0, 1, ny), indexing="ij")
+    V = np.stack([x.ravel(), y.ravel(), z + 0.1 * np.sin(3 * x.ravel()) * y.ravel()], 1)
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1)
+    return V, quads.reshape(-1, 4)
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    """Valid inputs in base/: src.obj, tgt.obj, markers.txt, p0/p1.obj, corr.npz."""
+    d = tmp_path_factory.mktemp("robust") / "in"
+    d.mkdir()
+    Vs, Qs = _grid(6, 5)
+    Vt, Qt = _grid(8, 7)
+    write_obj(d / "src.obj", Vs, Qs)
+    write_obj(d / "tgt.obj", 1.5 * Vt + 0.2, Qt)
+    write_markers(d / "markers.txt", np.stack([[0, 4, 25, 29, 12], [0, 6, 49, 55, 24]], 1))
+    for k in range(2):
+        X = Vs.copy()
+        X[:, 2] += 0.2 * k * X[:, 0]
+        write_obj(d / f"p{k}.obj", X, Qs)
+    assert cli.main(["correspond", "--source", str(d / "src.obj"), "--target", str(d / "tgt.obj"),
+                     "--markers", str(d / "markers.txt"), "--out", str(d / "corr.npz"), "-q"]) == 0
+    return d
+
+
+@pytest.fixture
+def case(base, tmp_path):
+    """A fresh copy of the inputs: (root, root/in)."""
+    shutil.copytree(base, tmp_path / "in")
+    return tmp_path, tmp_path / "in"
+
+
+def _tree(root):
+    """{relative path: bytes} of every file under root, plus the directories."""
+    out = {}
+    for r, ds, fs in os.walk(root):
+        for name in ds:
+            out[os.path.relpath(os.path.join(r, name), root) + "/"] = None
+        for name in fs:
+            p = os.path.join(r, name)
+            with open(p, "rb") as fh:
+                out[os.path.relpath(p, root)] = fh.read()
+    return out
+
+
+def _expect_error(root, argv, capsys, match, quiet=True):
+    """Run the CLI; exit 2, one error line containing ``match``, nothing under root changed.
+    Returns the stderr text."""
+    before = _tree(root)
+    code = cli.main([str(a) for a in argv] + (["--quiet"] if quiet else []))
+    out, err = capsys.readouterr()
+    assert code == 2, (out, err)
+    assert out == ""
+    lines = err.splitlines()
+    errors = [ln for ln in lines if ln.startswith("deformation-transfer: error: ")]
+    assert len(errors) == 1 and lines[-1] == errors[0], err
+    if quiet:
+        assert len(lines) == 1, err
+    assert match in errors[0], err
+    assert _tree(root) == before, "a failed run must write nothing and keep old files"
+    return err
+
+
+def _transfer(d, *poses, corr=None, out=None, extra=()):
+    argv = ["transfer", "--source", d / "src.obj", "--target", d / "tgt.obj",
+            "--correspondence", corr or (d / "corr.npz")]
+    if out is not False:
+        argv += ["--out", out or (d.parent / "out")]
+    return argv + list(extra) + list(poses or [d / "p0.obj", d / "p1.obj"])
+
+
+@pytest.fixture
+def no_solve(monkeypatch):
+    """Any fit, factorization or transfer solve fails the test (checks come before the work)."""
+    from deformation_transfer import correspondence, solver
+
+    def forbidden(*a, **k):
+        raise AssertionError("the work started before the inputs/outputs were checked")
+    monkeypatch.setattr(solver, "TransferSolver", forbidden)
+    monkeypatch.setattr(correspondence, "fit_correspondence", forbidden)
+
+
+# ============================================================================ case 4: a path is a path
+
+def test_markers_option_is_a_path_even_when_it_looks_like_marker_text(case, capsys, monkeypatch):
+    root, d = case
+    monkeypatch.chdir(root)
+    for text in ("12 40", "0 0\n4 6\n25 49"):
+        _expect_error(root, ["correspond", "--source", d / "src.obj", "--target", d / "tgt.obj",
+                             "--markers", text, "--out", root / "c.npz"], capsys,
+                      "does not exist")
+
+
+# ============================================================================ case 7: crafted .npz
+
+def _crafted(d, name, **changes):
+    """Save the valid corr.npz's fields with ``changes`` (None deletes) as d/name."""
+    with np.load(d / "corr.npz", allow_pickle=False) as z:
+        fields = {k: z[k] for k in z.files}
+    for k, v in changes.items():
+        if v is None:
+            del fields[k]
+        else:
+            fields[k] = v
+    np.savez(d / name, **fields)
+    return d / name
+
+
+def _stats_with(d, **kv):
+    with np.load(d / "corr.npz", allow_pickle=False) as z:
+        st = json.loads(str(z["stats_json"]))
+    st.update(kv)
+    return np.array(json.dumps(st))
+
+
+def _pairs(d):
+    with np.load(d / "corr.npz", allow_pickle=False) as z:
+        return z["pairs"]
+
+
+@pytest.mark.parametrize("what, make, match", [
+    ("bool pairs", lambda d: {"pairs": _pairs(d) % 2 == 0}, "booleans"),
+    ("float pairs", lambda d: {"pairs": _pairs(d).astype(np.float64)}, "floats"),
+    ("complex pairs", lambda d: {"pairs": _pairs(d).astype(np.complex128)}, "complex"),
+    ("empty pairs", lambda d: {"pairs": np.zeros((0, 2), np.int64)}, "no triangle pairs"),
+    ("negative pair", lambda d: {"pairs": _pairs(d) - 1}, "out of range"),
+    ("3-d pairs", lambda d: {"pairs": _pairs(d)[:4].reshape(2, 2, 2)}, "bad shape"),
+    ("huge uint", lambda d: {"pairs": _pairs(d).astype(np.uint64) + np.uint64(2 ** 63)},
+     "too large"),
+    ("motion_scale 1e300", lambda d: {"stats_json": _stats_with(d, motion_scale=1e300)},
+     "motion_scale"),
+    ("motion_scale NaN", lambda d: {"stats_json": _stats_with(d, motion_scale=float("nan"))},
+     "non-finite"),
+    ("NaN fitted vertex", lambda d: {"fitted_vertices": np.full((30, 3), np.nan)}, "not finite"),
+    ("float version", lambda d: {"version": np.array(1.5)}, "version"),
+    ("negative marker", lambda d: {"markers": -np.ones((2, 2), np.int64)}, "marker"),
+    ("short signature", lambda d: {"target_signature": np.zeros((3, 3))}, "rows"),
+    ("bad hash", lambda d: {"source_triangles_hash": np.array("x" * 64)}, "sha256"),
+    ("zero counts", lambda d: {"source_counts": np.zeros(2, np.int64)}, "source_counts"),
+])
+def test_crafted_correspondence_fields_are_refused(case, capsys, what, make, match):
+    root, d = case
+    bad = _crafted(d, "bad.npz", **make(d))
+    err = _expect_error(root, _transfer(d, corr=bad), capsys, match)
+    assert "not a valid correspondence" in err
+
+
+def _bomb(path, declared_mib):
+    """A .npz whose pairs.npy is a valid header followed by ``declared_mib`` MiB of zeros
+    (deflated to a tiny file: a zip bomb)."""
+    from numpy.lib import format as npy
+    count = (declared_mib << 20) // 8
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        with zf.open("pairs.npy", "w", force_zip64=True) as fh:
+            npy.write_array_header_1_0(fh, {"descr": "<i8", "fortran_order": False,
+                                            "shape": (count // 2, 2)})
+            block = bytes(1 << 22)
+            for _ in range(declared_mib // 4):
+                fh.write(block)
+        zf.writestr("format.npy", b"")
+
+
+def test_zip_bomb_is_refused_from_the_directory_in_bounded_memory(tmp_path):
+    path = tmp_path / "bomb.npz"
+    _bomb(path, 256)
+    assert os.path.getsize(path) < 2 << 20       # < 2 MiB on disk, 256 MiB inside
+    tracemalloc.start()
+    try:
+        with pytest.raises(CorrespondenceFileError, match="zip bomb"):
+            Correspondence.load(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 8 << 20, f"refusing a bomb allocated {peak / 2**20:.1f} MiB"
+
+
+def test_npy_header_claiming_more_than_the_member_holds_is_refused(tmp_path):
+    """A .npy header whose shape needs 80 GB, in a member of a few bytes: refused before any
+    allocation (numpy.load would allocate the whole claimed shape first)."""
+    from numpy.lib import format as npy
+    import io
+    buf = io.BytesIO()
+    npy.write_array_header_1_0(buf, {"descr": "<i8", "fortran_order": False,
+                                     "shape": (5 * 10 ** 9, 2)})
+    buf.write(bytes(64))
+    path = tmp_path / "liar.npz"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("pairs.npy", buf.getvalue())
+    tracemalloc.start()
+    try:
+        with pytest.raises(CorrespondenceFileError, match="declares"):
+            Correspondence.load(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 4 << 20
+
+
+def test_crafted_zip_members_are_refused(tmp_path, base):
+    (tmp_path / "many.npz").write_bytes(b"")
+    with zipfile.ZipFile(tmp_path / "many.npz", "w") as zf:
+        for i in range(100):
+            zf.writestr(f"f{i}.npy", b"")
+    with pytest.raises(CorrespondenceFileError, match="members"):
+        Correspondence.load(tmp_path / "many.npz")
+    with zipfile.ZipFile(tmp_path / "odd.npz", "w") as zf:
+        zf.writestr("../evil.txt", b"x")
+    with pytest.raises(CorrespondenceFileError, match="unexpected member"):
+        Correspondence.load(tmp_path / "odd.npz")
+    np.savez(tmp_path / "obj.npz", format=np.array([{"evil": 1}], dtype=object))
+    with pytest.raises(CorrespondenceFileError, match="unsupported type"):
+        Correspondence.load(tmp_path / "obj.npz")
+    # the real file still loads, bit for bit what numpy reads
+    c = Correspondence.load(base / "corr.npz")
+    with np.load(base / "corr.npz") as z:
+        np.testing.assert_array_equal(c.pairs, z["pairs"])
+        np.testing.assert_array_equal(c.fitted_vertices, z["fitted_vertices"])
+
+
+def test_bomb_through_the_command_line(case, capsys):
+    root, d = case
+    _bomb(d / "bomb.npz", 256)
+    _expect_error(root, _transfer(d, corr=d / "bomb.npz"), capsys, "zip bomb")
