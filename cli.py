@@ -167,13 +167,48 @@ def _jsonable(obj):
 
 # ============================================================================ shared helpers
 
+# Coordinates beyond this are refused on reading (issue 10 case 9): the geometry squares and
+# multiplies them (normals, areas, the normal equations), which overflows float64 long before
+# 1e308 and would end in RuntimeWarnings and a misleading "singular"/"zero area" error.  Blender
+# itself stores float32 (at most 3.4e38); no real scene comes near 1e30.
+MAX_COORDINATE = 1e30
+
+
+def check_coordinates(V, what: str) -> None:
+    """FileFormatError when a coordinate of ``V`` ((..., 3) floats) exceeds MAX_COORDINATE."""
+    import numpy as np
+
+    from .fileio import FileFormatError
+    if V.size:
+        big = float(np.abs(V).max())
+        if not big <= MAX_COORDINATE:
+            raise FileFormatError(f"{what}: coordinates too large (up to {big:.3g}; at most "
+                                  f"{MAX_COORDINATE:.0e} is supported)")
+
+
 def read_mesh(path: str, what: str, need_faces: bool = True):
-    """Read an OBJ (``fileio.read_obj``); ``need_faces``: error if it has no faces."""
+    """Read an OBJ (``fileio.read_obj``); ``need_faces``: error if it has no faces.
+    Coordinates must not exceed ``MAX_COORDINATE`` in magnitude."""
     from .fileio import FileFormatError, read_obj
     mesh = read_obj(path, what)
+    check_coordinates(mesh.vertices, f"{what} '{path}'")
     if need_faces and mesh.triangles.shape[0] == 0:
         raise FileFormatError(f"{what} '{path}' has no faces ('f' lines)")
     return mesh
+
+
+def _read_pose(p, reference, what: str):
+    """One pose OBJ checked against ``reference`` -> (n, 3) float64."""
+    from .fileio import FileFormatError
+    m = read_mesh(p, f"{what} file", need_faces=False)
+    if m.n_vertices != reference.n_vertices:
+        raise FileFormatError(
+            f"{what} file '{p}' has {m.n_vertices} vertices but its reference "
+            f"'{reference.path}' has {reference.n_vertices}")
+    if m.n_polygons and not m.same_faces(reference):
+        raise FileFormatError(f"{what} file '{p}' has different faces from its reference "
+                              f"'{reference.path}' (vertex order or topology changed)")
+    return m.vertices
 
 
 def read_poses(paths, reference, what: str = "pose", reporter: Reporter | None = None):
@@ -190,18 +225,57 @@ def read_poses(paths, reference, what: str = "pose", reporter: Reporter | None =
         raise FileFormatError(f"no {what} files given")
     frames = np.empty((len(paths), reference.n_vertices, 3), dtype=np.float64)
     for i, p in enumerate(paths):
-        m = read_mesh(p, f"{what} file", need_faces=False)
-        if m.n_vertices != reference.n_vertices:
-            raise FileFormatError(
-                f"{what} file '{p}' has {m.n_vertices} vertices but its reference "
-                f"'{reference.path}' has {reference.n_vertices}")
-        if m.n_polygons and not m.same_faces(reference):
-            raise FileFormatError(f"{what} file '{p}' has different faces from its reference "
-                                  f"'{reference.path}' (vertex order or topology changed)")
-        frames[i] = m.vertices
+        frames[i] = _read_pose(p, reference, what)
         if reporter is not None and (i + 1) % 50 == 0:
             reporter.progress(f"read {i + 1} of {len(paths)} {what} files")
     return frames
+
+
+class PoseSequence:
+    """Pose OBJ files as a lazy ``(k, n, 3)`` sequence, for jobs that stream (bounded memory).
+
+    Construction makes the cheap pass over every file (exists, is a file, has the reference's
+    vertex count: ``fileio.scan.count_obj_vertices``, confirmed by a full read on a mismatch),
+    so a wrong pose is refused before any work.  ``seq[i]`` reads pose ``i`` ((n, 3));
+    ``seq[a:b]`` reads poses ``a..b-1`` ((b-a, n, 3)), each fully validated as ``read_poses``
+    does (numbers, faces, coordinate bound).  Memory: one pose at a time for the pass.
+    """
+
+    def __init__(self, paths, reference, what: str = "pose", reporter: Reporter | None = None):
+        from .fileio import FileFormatError
+        from .fileio.scan import count_obj_vertices
+        self.paths = list(paths)
+        self.reference = reference
+        self.what = what
+        if not self.paths:
+            raise FileFormatError(f"no {what} files given")
+        counted: dict[str, int] = {}
+        for i, p in enumerate(self.paths):
+            key = os.path.realpath(os.fspath(p))
+            if key not in counted:
+                counted[key] = count_obj_vertices(p, f"{what} file")
+                if counted[key] != reference.n_vertices:
+                    _read_pose(p, reference, what)          # the real reader's message
+                    counted[key] = reference.n_vertices
+            if reporter is not None and (i + 1) % 500 == 0:
+                reporter.progress(f"checked {i + 1} of {len(self.paths)} {what} files")
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    @property
+    def shape(self):
+        return (len(self.paths), self.reference.n_vertices, 3)
+
+    def __getitem__(self, index):
+        import numpy as np
+        if isinstance(index, slice):
+            chosen = self.paths[index]
+            out = np.empty((len(chosen), self.reference.n_vertices, 3), dtype=np.float64)
+            for j, p in enumerate(chosen):
+                out[j] = _read_pose(p, self.reference, self.what)
+            return out
+        return _read_pose(self.paths[index], self.reference, self.what)
 
 
 def output_names(pose_paths, out_dir: str, inputs=()):
@@ -225,10 +299,24 @@ def output_names(pose_paths, out_dir: str, inputs=()):
     return outs
 
 
-def check_output_path(path: str, inputs=(), directory: bool = False) -> None:
-    """Fail early if ``path`` cannot be an output (is a directory / a file / an input)."""
+def _name_max(directory: str) -> int:
+    try:
+        return int(os.pathconf(directory, "PC_NAME_MAX"))
+    except (OSError, ValueError, AttributeError):
+        return 255
+
+
+def check_output_path(path: str, inputs=(), directory: bool = False, names=()) -> None:
+    """Fail early (before any work) if ``path`` cannot be an output: it is a directory / a
+    file / an input, a component is too long, it goes through a missing directory with
+    ``..``, or the nearest existing folder is not a writable directory.  ``names``: file
+    names that will be written inside ``path`` (``directory=True``), checked for length."""
     from .fileio import FileFormatError
     path = os.fspath(path)
+    if not path:
+        raise FileFormatError("empty output path")
+    if "\0" in path:
+        raise FileFormatError("output path contains a NUL character")
     if directory:
         if os.path.exists(path) and not os.path.isdir(path):
             raise FileFormatError(f"--out '{path}' exists and is not a directory")
@@ -239,12 +327,32 @@ def check_output_path(path: str, inputs=(), directory: bool = False) -> None:
     for p in inputs:
         if os.path.realpath(os.fspath(p)) == real:
             raise FileFormatError(f"output '{path}' is also an input file")
+    # walk the path as the OS will: '..' after a directory that does not exist fails there
+    parts = path.replace(os.sep, "/").split("/")
+    prefix = "/" if path.startswith("/") else ""
+    for i, part in enumerate(parts):
+        if part in ("", "."):
+            continue
+        if part == ".." and prefix and not os.path.isdir(prefix):
+            raise FileFormatError(f"cannot create '{path}': '{prefix}' does not exist, so "
+                                  "'..' after it cannot be resolved")
+        prefix = os.path.join(prefix, part) if prefix else part
     parent = path if directory else os.path.dirname(os.path.abspath(path))
     probe = parent
     while probe and not os.path.exists(probe):
         probe = os.path.dirname(probe)
     if probe and os.path.exists(probe) and not os.path.isdir(probe):
         raise FileFormatError(f"cannot create '{path}': '{probe}' is not a directory")
+    if probe:
+        limit = _name_max(probe)
+        missing = os.path.relpath(os.path.abspath(path), os.path.abspath(probe))
+        check = [c for c in missing.split(os.sep) if c not in ("", ".", "..")] + list(names)
+        for c in check:
+            if len(os.fsencode(c)) > limit:
+                raise FileFormatError(f"cannot create '{path}': the name '{c[:40]}...' is "
+                                      f"{len(os.fsencode(c))} bytes long (at most {limit})")
+        if not os.access(probe, os.W_OK | os.X_OK):
+            raise FileFormatError(f"cannot write into '{probe}': permission denied")
 
 
 def _default_file_mode():
@@ -252,6 +360,89 @@ def _default_file_mode():
     mask = os.umask(0)
     os.umask(mask)
     return 0o666 & ~mask
+
+
+def _write_error(final, exc):
+    from .fileio import FileFormatError
+    why = exc.strerror or str(exc) if isinstance(exc, OSError) else str(exc)
+    return FileFormatError(f"cannot write '{final}': {why}; nothing was written")
+
+
+class StagedOutputs:
+    """Output files written all-or-nothing, staged *before* the work starts.
+
+    ``add(final_path, suffix=None) -> tmp_path`` creates the missing directories and an empty
+    temporary file next to ``final_path`` (so an unwritable folder, a full inode table or a
+    too-long name fails now, not after an hour of solving); the caller writes ``tmp_path``
+    (possibly in many pieces, e.g. a streamed PC2); ``commit()`` renames every temporary onto
+    its final name.  Leaving the ``with`` block without ``commit()`` -- on any error -- removes
+    the temporaries and the directories created here, so a failed run leaves nothing behind
+    and old files keep their contents.  Temporary names are short (``.<name prefix>.<random>
+    .tmp<suffix>``) so that a final name near the file-system limit still works.
+    ``suffix``: what the temporary name must end with (e.g. ".npz" for ``np.savez``); default
+    the final extension.  OSErrors become one-line FileFormatErrors naming the final path.
+    """
+
+    def __init__(self):
+        self._created: list[str] = []
+        self._temps: list[tuple[str, str]] = []
+        self._done = False
+
+    def add(self, final, suffix: str | None = None) -> str:
+        final = os.fspath(final)
+        try:
+            d = os.path.dirname(os.path.abspath(final))
+            missing = []
+            while not os.path.isdir(d):
+                missing.append(d)
+                d = os.path.dirname(d)
+            for m in reversed(missing):
+                os.mkdir(m)
+                self._created.append(m)
+            d, base = os.path.split(os.path.abspath(final))
+            ext = os.path.splitext(base)[1] if suffix is None else suffix
+            fd, tmp = tempfile.mkstemp(prefix="." + base[:32] + ".", suffix=".tmp" + ext[:16],
+                                       dir=d)
+            os.close(fd)
+            self._temps.append((tmp, final))
+            os.chmod(tmp, _default_file_mode())  # mkstemp makes 0600; outputs are shared (farms)
+        except OSError as exc:
+            raise _write_error(final, exc) from None
+        return tmp
+
+    def write(self, tmp: str, write) -> None:
+        """Call ``write(tmp)``; an OSError (disk full...) becomes one line naming the output."""
+        try:
+            write(tmp)
+        except OSError as exc:
+            final = dict(self._temps).get(tmp, tmp)
+            raise _write_error(final, exc) from None
+
+    def commit(self) -> list[str]:
+        for tmp, final in self._temps:
+            try:
+                os.replace(tmp, final)
+            except OSError as exc:
+                raise _write_error(final, exc) from None
+        self._done = True
+        return [final for _, final in self._temps]
+
+    def abort(self) -> None:
+        for tmp, _ in self._temps:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+        for d in reversed(self._created):
+            with contextlib.suppress(OSError):
+                os.rmdir(d)
+        self._temps, self._created = [], []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if not self._done:
+            self.abort()
+        return False
 
 
 def write_outputs(items) -> list[str]:
@@ -263,39 +454,14 @@ def write_outputs(items) -> list[str]:
     each file is first written to a temporary name in the final directory and
     all are renamed at the end.  On any error the temporaries -- and directories created
     here -- are removed and the error re-raised.  Returns the final paths.
+    (``StagedOutputs`` does the same in steps, to stage outputs before the work.)
     """
-    created: list[str] = []
-    temps: list[tuple[str, str]] = []
-    try:
-        for item in items:
-            d = os.path.dirname(os.path.abspath(item[0]))
-            missing = []
-            while not os.path.isdir(d):
-                missing.append(d)
-                d = os.path.dirname(d)
-            for m in reversed(missing):
-                os.mkdir(m)
-                created.append(m)
-        for item in items:
-            final, write = item[0], item[1]
-            d, base = os.path.split(os.path.abspath(final))
-            ext = item[2] if len(item) > 2 else os.path.splitext(base)[1]
-            fd, tmp = tempfile.mkstemp(prefix="." + base + ".", suffix=".tmp" + ext, dir=d)
-            os.close(fd)
-            os.chmod(tmp, _default_file_mode())  # mkstemp makes 0600; outputs are shared (farms)
-            temps.append((tmp, final))
-            write(tmp)
-        for tmp, final in temps:
-            os.replace(tmp, final)
-        return [item[0] for item in items]
-    except BaseException:
-        for tmp, _ in temps:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-        for d in reversed(created):
-            with contextlib.suppress(OSError):
-                os.rmdir(d)
-        raise
+    with StagedOutputs() as staged:
+        temps = [staged.add(item[0], item[2] if len(item) > 2 else None) for item in items]
+        for tmp, item in zip(temps, items):
+            staged.write(tmp, item[1])
+        staged.commit()
+    return [item[0] for item in items]
 
 
 # ============================================================================ correspond
@@ -373,12 +539,15 @@ def _run_correspond(args) -> int:
                                n_target=tgt.n_vertices)
     settings = _fit_settings(args)
     from .correspondence import fit_correspondence
-    with rep.phase("fit"):
-        corr = fit_correspondence(src.vertices, src.triangles, tgt.vertices, tgt.triangles,
-                                  markers, settings=settings,
-                                  progress=rep.callback("correspond"))
-    with rep.phase("write"):
-        write_outputs([(args.out, corr.save, ".npz")])
+    with StagedOutputs() as staged:
+        tmp = staged.add(args.out, ".npz")      # the output can be written: before the fit
+        with rep.phase("fit"):
+            corr = fit_correspondence(src.vertices, src.triangles, tgt.vertices, tgt.triangles,
+                                      markers, settings=settings,
+                                      progress=rep.callback("correspond"))
+        with rep.phase("write"):
+            staged.write(tmp, corr.save)
+            staged.commit()
     stats = dict(getattr(corr, "stats", {}) or {})
     ft = dict(getattr(corr, "timings", {}) or {})
     iters = sorted((int(k.rsplit("_", 1)[1]), v) for k, v in ft.items()
@@ -428,6 +597,10 @@ def _add_transfer_arguments(p: argparse.ArgumentParser) -> None:
                    help="frames between PC2 samples (default 1)")
     p.add_argument("--backend", choices=("auto", "superlu", "cholespy"), default="auto",
                    help="sparse factorization backend (default auto)")
+    p.add_argument("--batch-frames", type=int, default=None, metavar="N",
+                   help="poses read, solved and written per batch (default: as many as fit in "
+                        f"about {STREAM_BUDGET_BYTES >> 20} MiB); memory does not grow with "
+                        "the number of poses")
     p.add_argument("poses", nargs="+", metavar="SRC_POSE.obj",
                    help="posed source meshes (same vertex count and order as --source)")
     hooks = _optional_module(TRANSFER_HOOK_MODULE)
@@ -436,33 +609,59 @@ def _add_transfer_arguments(p: argparse.ArgumentParser) -> None:
         p.set_defaults(_transfer_hooks=hooks)
 
 
+# Memory the streamed transfer may hold for frames (source poses, results, solver work per
+# frame); the batch is chosen from it unless --batch-frames is given.
+STREAM_BUDGET_BYTES = 256 << 20
+
+
+def stream_batch_frames(n_source: int, m_source: int, n_target: int,
+                        budget: int = STREAM_BUDGET_BYTES) -> int:
+    """Frames per streamed batch: what fits ``budget`` bytes (float64 source pose, fourth-vertex
+    offsets, right-hand sides and result per frame), a multiple of the solver's batch."""
+    from .solver.transfer import FRAME_BATCH
+    per_frame = 8 * 3 * (2 * n_source + 2 * m_source + 3 * n_target)
+    k = max(1, budget // max(per_frame, 1))
+    return int(min(4096, max(FRAME_BATCH, k - k % FRAME_BATCH)))
+
+
 def _run_transfer(args) -> int:
     rep: Reporter = args.reporter
     import numpy as np
 
-    from .fileio import FileFormatError, obj_faces_text, write_obj, write_pc2
+    from .fileio import FileFormatError, obj_faces_text, write_obj
+    from .fileio.pc2 import Pc2Writer, pc2_header
     if not args.out and not args.pc2:
         raise UsageError("give --out OUT_DIR and/or --pc2 FILE")
+    if args.batch_frames is not None and args.batch_frames < 1:
+        raise UsageError("--batch-frames must be at least 1")
+    if args.pc2:   # the header values first: they need no file
+        pc2_header(0, args.pc2_start, args.pc2_rate, len(args.poses))
     identity = args.correspondence == "identity"
     inputs = [args.source, args.target, *args.poses] + ([] if identity else
                                                         [args.correspondence])
     outs = []
     if args.out:
-        check_output_path(args.out, inputs, directory=True)
+        names = {os.path.basename(os.fspath(p)) for p in args.poses}
+        check_output_path(args.out, inputs, directory=True, names=sorted(names))
         outs = output_names(args.poses, args.out, inputs)
     if args.pc2:
         check_output_path(args.pc2, inputs)
         if os.path.abspath(args.pc2) in {os.path.abspath(o) for o in outs}:
             raise FileFormatError(f"--pc2 '{args.pc2}' collides with an OBJ output")
-    if not (np.isfinite(args.pc2_start) and np.isfinite(args.pc2_rate)) or args.pc2_rate <= 0:
-        raise FileFormatError("--pc2-start must be finite and --pc2-rate positive")
 
+    k = len(args.poses)
     with rep.phase("read"):
-        rep.progress(f"reading '{args.source}', '{args.target}' and {len(args.poses)} "
-                     "pose file(s)")
+        rep.progress(f"reading '{args.source}', '{args.target}' and {k} pose file(s)")
         src = read_mesh(args.source, "source reference")
         tgt = read_mesh(args.target, "target reference")
-        frames = read_poses(args.poses, src, "source pose", rep)
+        batch = args.batch_frames or stream_batch_frames(src.n_vertices, len(src.triangles),
+                                                         tgt.n_vertices)
+        if k <= batch:      # one batch: read (and fully validate) everything now
+            frames = read_poses(args.poses, src, "source pose", rep)
+        else:               # stream: cheap pass over every pose now, full reads batch by batch
+            frames = PoseSequence(args.poses, src, "source pose", rep)
+    if args.pc2:
+        pc2_header(tgt.n_vertices, args.pc2_start, args.pc2_rate, k)
 
     corr = None
     with rep.phase("correspondence"):
@@ -491,29 +690,56 @@ def _run_transfer(args) -> int:
         with rep.phase("edit"):
             target_frames = hooks.transfer_target_frames(args, src, tgt, pairs, frames, rep)
 
-    from .solver import TransferSolver
-    with rep.phase("setup"):
-        rep.progress("building and factoring the transfer system")
-        solver = TransferSolver(tgt.vertices, tgt.triangles, pairs,
-                                source_vertices=src.vertices, source_triangles=src.triangles,
-                                target_frames=target_frames, backend=args.backend,
-                                motion_scale=getattr(corr, "motion_scale", 1.0))
-    with rep.phase("solve"):
-        result = solver.transfer(frames, progress=rep.callback("transfer"))
-    if not np.isfinite(result).all():  # the solver guarantees this; never write NaN
-        raise FileFormatError("the transfer produced non-finite coordinates")
-
     faces = obj_faces_text(tgt.polygons, tgt.n_vertices) if outs else ""
-    items = [(out, (lambda tmp, X=X: write_obj(tmp, X, faces_text=faces)))
-             for out, X in zip(outs, result)]
-    if args.pc2:
-        items.append((args.pc2, lambda tmp: write_pc2(tmp, result, start=args.pc2_start,
-                                                      sample_rate=args.pc2_rate)))
-    with rep.phase("write"):
-        rep.progress(f"writing {len(items)} file(s)")
-        written = write_outputs(items)
+    from .solver import TransferSolver
+    with StagedOutputs() as staged:
+        # every output exists (empty, under a temporary name) before the solve starts
+        obj_tmps = [staged.add(o) for o in outs]
+        pc2_tmp = staged.add(args.pc2) if args.pc2 else None
+        with rep.phase("setup"):
+            rep.progress("building and factoring the transfer system")
+            solver = TransferSolver(tgt.vertices, tgt.triangles, pairs,
+                                    source_vertices=src.vertices, source_triangles=src.triangles,
+                                    target_frames=target_frames, backend=args.backend,
+                                    motion_scale=getattr(corr, "motion_scale", 1.0))
+        report = rep.callback("transfer")
+        with contextlib.ExitStack() as stack:
+            pc2 = None
+            if pc2_tmp is not None:
+                try:
+                    pc2 = stack.enter_context(Pc2Writer(pc2_tmp, tgt.n_vertices, k,
+                                                        args.pc2_start, args.pc2_rate))
+                except OSError as exc:
+                    raise _write_error(args.pc2, exc) from None
+            for start in range(0, k, batch):
+                stop = min(k, start + batch)
+                with rep.phase("read"):
+                    X = frames[start:stop]
+                with rep.phase("solve"):
+                    def progress(fraction, message="", start=start, kb=stop - start):
+                        done = start + int(round(float(fraction) * kb))
+                        report(done / k, f"solved frame {done} of {k}")
+                    result = solver.transfer(X, progress=progress)
+                if not np.isfinite(result).all():  # the solver guarantees this; never write NaN
+                    raise FileFormatError("the transfer produced non-finite coordinates")
+                with rep.phase("write"):
+                    for j, tmp in enumerate(obj_tmps[start:stop]):
+                        staged.write(tmp, lambda t, Y=result[j]: write_obj(t, Y, faces_text=faces))
+                    if pc2 is not None:
+                        try:
+                            pc2.write(result)
+                        except OSError as exc:
+                            raise _write_error(args.pc2, exc) from None
+                del X, result
+            if pc2 is not None:
+                try:
+                    pc2.close()
+                except OSError as exc:
+                    raise _write_error(args.pc2, exc) from None
+        with rep.phase("write"):
+            rep.progress(f"writing {len(outs) + bool(args.pc2)} file(s)")
+            written = staged.commit()
 
-    k = len(frames)
     st = dict(getattr(solver, "timings", {}))
     timings = {"factor": st.get("factor"), "build": st.get("build"),
                "solve_per_frame": rep.timings["solve"] / k}

@@ -352,8 +352,21 @@ class Correspondence:
         d = self.to_dict()
         arrays = {k: (np.array(v) if not isinstance(v, np.ndarray) else v) for k, v in d.items()}
         path = os.fspath(path)
+        import zipfile
+        from numpy.lib import format as npy_format
+        # np.savez_compressed's layout, written here so that a failed write (disk full) does not
+        # leave a ZipFile whose finaliser later writes to the closed file ("Exception ignored ...
+        # seek of closed file" on stderr after the error line)
         with open(path, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
+            zf = zipfile.ZipFile(fh, "w", zipfile.ZIP_DEFLATED, allowZip64=True)
+            try:
+                for key, value in arrays.items():
+                    with zf.open(key + ".npy", "w", force_zip64=True) as member:
+                        npy_format.write_array(member, np.asanyarray(value), allow_pickle=False)
+                zf.close()
+            except BaseException:
+                zf.fp = None      # abandon the archive: nothing more is written to fh
+                raise
 
     @classmethod
     def load(cls, path, Vs=None, Fs=None, Vt=None, Ft=None):

@@ -89,7 +89,8 @@ def atomic_write(path, mode: str = "w"):
     directory = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(directory):
         raise FileFormatError(f"cannot write '{path}': directory '{directory}' does not exist")
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp",
+    # a short temporary name: a final name near the file-system limit (255 bytes) must work
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path)[:32] + ".", suffix=".tmp",
                                dir=directory)
     try:
         if "b" in mode:

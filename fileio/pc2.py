@@ -24,8 +24,8 @@ import numpy as np
 
 from ._common import FileFormatError, MissingFileError, atomic_write
 
-__all__ = ["Pc2Header", "read_pc2_header", "read_pc2", "write_pc2", "join_pc2",
-           "FileFormatError"]
+__all__ = ["Pc2Header", "read_pc2_header", "read_pc2", "write_pc2", "join_pc2", "pc2_header",
+           "Pc2Writer", "FileFormatError"]
 
 SIGNATURE = b"POINTCACHE2\0"
 _HEADER = struct.Struct("<12siiffi")
@@ -91,6 +91,40 @@ def read_pc2(path):
     return frames, h.start, h.sample_rate
 
 
+_INT32_MAX = 2 ** 31 - 1
+
+
+def pc2_header(num_points: int, start: float, sample_rate: float, num_samples: int) -> bytes:
+    """The 32-byte PC2 header for these values, or FileFormatError when the file would not be
+    one ``read_pc2_header`` accepts: start / sample_rate must be finite as float32 (the header
+    stores them so; ``1e39`` overflows, ``1e-50`` rounds to 0), sample_rate > 0 after that
+    rounding, the frame of the last sample finite, and both counts in int32 range."""
+    try:
+        n, k = int(num_points), int(num_samples)
+        start64, rate64 = float(start), float(sample_rate)
+    except (TypeError, ValueError, OverflowError):
+        raise FileFormatError(f"bad PC2 header values ({num_points!r}, {start!r}, "
+                              f"{sample_rate!r}, {num_samples!r})") from None
+    with np.errstate(over="ignore", under="ignore", invalid="ignore"):
+        start32, rate32 = np.float32(start64), np.float32(rate64)
+        end32 = np.float32(start32 + np.float32(max(k - 1, 0)) * rate32)
+    if not np.isfinite(start64) or not np.isfinite(start32):
+        raise FileFormatError(f"PC2 start frame {start!r} is not a finite 32-bit float "
+                              f"(the PC2 header stores it in float32: |start| < 3.4e38)")
+    if not np.isfinite(rate64) or not np.isfinite(rate32) or not rate32 > 0:
+        raise FileFormatError(f"PC2 sample rate {sample_rate!r} must be a positive 32-bit float "
+                              "(between 1.2e-38 and 3.4e38 frames per sample)")
+    if not np.isfinite(end32):
+        raise FileFormatError(f"PC2 frame of the last sample (start {start!r} + {k - 1} x rate "
+                              f"{sample_rate!r}) overflows a 32-bit float")
+    if not (0 <= n <= _INT32_MAX and 0 <= k <= _INT32_MAX):
+        raise FileFormatError(f"PC2 point count {n} / sample count {k} do not fit the header "
+                              "(int32)")
+    if 12 * n * k > 2 ** 62:
+        raise FileFormatError(f"a PC2 file of {k} samples x {n} points is too large")
+    return _HEADER.pack(SIGNATURE, 1, n, float(start32), float(rate32), k)
+
+
 def _as_frames(frames) -> np.ndarray:
     F = np.asarray(frames)
     if F.ndim == 2:
@@ -110,10 +144,8 @@ def write_pc2(path, frames, start: float = 0.0, sample_rate: float = 1.0) -> Non
     file atomically.  ``start``: frame of the first sample; ``sample_rate``: frames
     between samples (> 0)."""
     F = _as_frames(frames)
-    if not (np.isfinite(start) and np.isfinite(sample_rate)) or sample_rate <= 0:
-        raise FileFormatError(f"bad PC2 start frame / sample rate ({start}, {sample_rate})")
     k, n, _ = F.shape
-    header = _HEADER.pack(SIGNATURE, 1, n, float(start), float(sample_rate), k)
+    header = pc2_header(n, start, sample_rate, k)
     with atomic_write(path, "wb") as fh:
         fh.write(header)
         fh.write(np.ascontiguousarray(F).tobytes())
@@ -155,8 +187,7 @@ def join_pc2(out, inputs, tolerance: float = 1e-4) -> Pc2Header:
                 f"point caches '{paths[a]}' (frames {ha.start:g}..{end - ha.sample_rate:g}) "
                 f"and '{paths[b]}' (from frame {hb.start:g}) leave {kind}")
     total = sum(h.num_samples for h in headers)
-    header = _HEADER.pack(SIGNATURE, 1, first.num_points, first.start, first.sample_rate,
-                          total)
+    header = pc2_header(first.num_points, first.start, first.sample_rate, total)
     with atomic_write(out, "wb") as fh:
         fh.write(header)
         for i in order:
@@ -168,3 +199,71 @@ def join_pc2(out, inputs, tolerance: float = 1e-4) -> Pc2Header:
                         break
                     fh.write(block)
     return Pc2Header(first.num_points, first.start, first.sample_rate, total)
+
+
+class Pc2Writer:
+    """Write a PC2 file sample batch by sample batch (bounded memory for long shots).
+
+    ``Pc2Writer(path, num_points, num_samples, start, sample_rate)`` validates the header (see
+    ``pc2_header``) before opening ``path``; ``write(frames)`` appends ``(kb, n, 3)`` (or
+    ``(n, 3)``) samples as float32; ``close()`` checks that exactly ``num_samples`` were written.
+    It writes ``path`` itself (no temporary: callers stage it, e.g. ``cli.StagedOutputs``); use
+    it as a context manager, which closes the file on error without further writes.
+    """
+
+    def __init__(self, path, num_points: int, num_samples: int, start: float = 0.0,
+                 sample_rate: float = 1.0):
+        self.header = pc2_header(num_points, start, sample_rate, num_samples)
+        self.path = os.fspath(path)
+        self.num_points, self.num_samples = int(num_points), int(num_samples)
+        self.written = 0
+        self._fh = open(self.path, "wb")
+        try:
+            self._fh.write(self.header)
+        except BaseException:
+            self._abort()
+            raise
+
+    def write(self, frames) -> None:
+        F = _as_frames(frames)
+        if F.shape[1] != self.num_points:
+            raise FileFormatError(f"point cache '{self.path}': a sample has {F.shape[1]} points, "
+                                  f"the header says {self.num_points}")
+        if self.written + F.shape[0] > self.num_samples:
+            raise FileFormatError(f"point cache '{self.path}': more samples than the "
+                                  f"{self.num_samples} declared")
+        try:
+            self._fh.write(np.ascontiguousarray(F).tobytes())
+        except BaseException:
+            self._abort()
+            raise
+        self.written += F.shape[0]
+
+    def close(self) -> None:
+        if self._fh is None:
+            return
+        if self.written != self.num_samples:
+            self._abort()
+            raise FileFormatError(f"point cache '{self.path}': {self.written} samples written, "
+                                  f"the header says {self.num_samples}")
+        fh, self._fh = self._fh, None
+        fh.close()
+
+    def _abort(self) -> None:
+        """Close without flushing what is buffered (the file is incomplete and will be removed)."""
+        fh, self._fh = self._fh, None
+        if fh is not None:
+            try:
+                fh.close()        # closes the descriptor even when the final flush fails
+            except (OSError, ValueError):
+                pass              # the buffered rest could not be written either (disk full)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.close()
+        else:
+            self._abort()
+        return False

@@ -248,3 +248,203 @@ def test_bomb_through_the_command_line(case, capsys):
     root, d = case
     _bomb(d / "bomb.npz", 256)
     _expect_error(root, _transfer(d, corr=d / "bomb.npz"), capsys, "zip bomb")
+
+
+# ============================================================================ case 8: output checks first
+
+@pytest.mark.parametrize("extra, match", [
+    (["--pc2-start", "1e39"], "start frame"),
+    (["--pc2-start=-1e39"], "start frame"),
+    (["--pc2-start", "nan"], "start frame"),
+    (["--pc2-rate", "1e-50"], "sample rate"),
+    (["--pc2-rate", "inf"], "sample rate"),
+    (["--pc2-rate", "0"], "sample rate"),
+    (["--pc2-rate=-2"], "sample rate"),
+    (["--pc2-start", "3e38", "--pc2-rate", "3e38"], "last sample"),
+])
+def test_bad_pc2_header_values_exit_2_before_any_work(case, capsys, no_solve, extra, match):
+    root, d = case
+    # not quiet: the error must come before even the first progress line (reading)
+    _expect_error(root, _transfer(d, out=False, extra=["--pc2", root / "x.pc2", *extra]),
+                  capsys, match, quiet=False)
+
+
+@pytest.mark.parametrize("start, rate, k", [
+    (1.0, 1.0, 3), (-3.0e38, 1.0, 2), (3.0e38, 1e-3, 4), (0.0, 1e-45, 3), (0.0, 1.5e-38, 2),
+    (1e39, 1.0, 1), (0.0, 1e-50, 2), (0.0, 3.4e38, 3), (2.0e38, 1.0e38, 3), (float("nan"), 1, 1),
+])
+def test_every_pc2_header_written_is_one_the_reader_accepts(tmp_path, start, rate, k):
+    from deformation_transfer.fileio import FileFormatError, read_pc2_header, write_pc2
+    F = np.arange(k * 4 * 3, dtype=np.float64).reshape(k, 4, 3)
+    try:
+        write_pc2(tmp_path / "a.pc2", F, start=start, sample_rate=rate)
+    except FileFormatError:
+        assert not (tmp_path / "a.pc2").exists() and os.listdir(tmp_path) == []
+        return
+    h = read_pc2_header(tmp_path / "a.pc2")          # must not raise
+    assert h.num_samples == k and h.num_points == 4
+    assert h.start == float(np.float32(start)) and h.sample_rate == float(np.float32(rate))
+
+
+def test_out_through_a_missing_directory_and_dotdot_is_refused_first(case, capsys, no_solve,
+                                                                      monkeypatch):
+    root, d = case
+    work = root / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    # 'out' does not exist, so the OS cannot resolve out/../..: refused, root/x never made
+    _expect_error(root, _transfer(d, out="out/../../x"), capsys, "does not exist")
+    _expect_error(root, _transfer(d, out=False, extra=["--pc2", "out/../../x.pc2"]), capsys,
+                  "does not exist")
+    assert not (root / "x").exists() and not (root / "x.pc2").exists()
+
+
+def test_output_under_a_file_and_too_long_names_are_refused_first(case, capsys, no_solve):
+    root, d = case
+    (root / "afile").write_text("mine")
+    _expect_error(root, _transfer(d, out=False, extra=["--pc2", root / "afile" / "x.pc2"]),
+                  capsys, "not a directory")
+    _expect_error(root, _transfer(d, out=root / "afile" / "sub"), capsys, "not a directory")
+    long_pc2 = root / ("c" * 300 + ".pc2")
+    _expect_error(root, _transfer(d, out=False, extra=["--pc2", long_pc2]), capsys,
+                  "bytes long")
+    _expect_error(root, _transfer(d, out=root / ("o" * 300) / "x"), capsys, "bytes long")
+
+
+def test_a_250_character_pose_name_works(case, capsys):
+    """The final name is within the 255-byte limit; the temporaries next to it must be too."""
+    root, d = case
+    name = "p" * 246 + ".obj"
+    shutil.copy(d / "p1.obj", d / name)
+    assert cli.main([str(a) for a in _transfer(d, d / name, out=root / "out",
+                                               extra=["--pc2", root / ("q" * 246 + ".pc2")])]
+                    + ["-q"]) == 0, capsys.readouterr()
+    assert sorted(os.listdir(root / "out")) == [name]
+    assert (root / ("q" * 246 + ".pc2")).exists()
+    assert [f for f in os.listdir(root) if f.startswith(".")] == []
+
+
+def test_unwritable_output_folder_fails_before_the_solve(case, capsys, no_solve, monkeypatch):
+    """Staging the outputs (an empty temporary per output) happens before the solve, so a folder
+    that refuses new files fails first.  Simulated (the suite may run as root, for whom chmod
+    does not stop writes): creating a temporary raises EACCES."""
+    root, d = case
+    import tempfile
+
+    def refuse(*a, **k):
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES))
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
+    monkeypatch.setattr(cli, "check_output_path", lambda *a, **k: None)  # reach the staging
+    _expect_error(root, _transfer(d, out=False, extra=["--pc2", root / "x.pc2"]), capsys,
+                  "Permission denied")
+    _expect_error(root, ["correspond", "--source", d / "src.obj", "--target", d / "tgt.obj",
+                         "--markers", d / "markers.txt", "--out", root / "c.npz"], capsys,
+                  "Permission denied")
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0,
+                    reason="root writes into read-only folders")
+def test_read_only_output_folder_fails_before_the_solve(case, capsys, no_solve):
+    root, d = case
+    ro = root / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        _expect_error(root, _transfer(d, out=ro / "out"), capsys, "ermission denied")
+        _expect_error(root, _transfer(d, out=False, extra=["--pc2", ro / "x.pc2"]), capsys,
+                      "ermission denied")
+    finally:
+        ro.chmod(0o755)
+
+
+_DISK_FULL_DRIVER = textwrap.dedent("""
+    import builtins, errno, io, os, sys
+    budget = [int(sys.argv[1])]
+
+    class Full:
+        def __init__(self, fh):
+            self._fh = fh
+        def write(self, data):
+            budget[0] -= len(data)
+            if budget[0] < 0:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            return self._fh.write(data)
+        def __getattr__(self, name):
+            return getattr(self._fh, name)
+        def __enter__(self):
+            return self
+        def __exit__(self, *exc):
+            self._fh.close()
+            return False
+        def __iter__(self):
+            return iter(self._fh)
+
+    real_open, real_fdopen = builtins.open, os.fdopen
+    def wrap(fh, mode):
+        return Full(fh) if any(c in str(mode) for c in "wax") else fh
+    builtins.open = lambda file, mode="r", *a, **k: wrap(real_open(file, mode, *a, **k), mode)
+    os.fdopen = lambda fd, mode="r", *a, **k: wrap(real_fdopen(fd, mode, *a, **k), mode)
+    from deformation_transfer import cli
+    sys.exit(cli.main(sys.argv[2:]))
+""")
+
+
+@pytest.mark.parametrize("job", ["correspond", "transfer-obj", "transfer-pc2", "join-pc2"])
+def test_disk_full_gives_one_line_and_leaves_nothing(case, job):
+    root, d = case
+    (root / "out").mkdir()
+    (root / "out" / "p0.obj").write_text("an old result\n")      # must survive untouched
+    if job == "correspond":
+        argv = ["correspond", "--source", d / "src.obj", "--target", d / "tgt.obj",
+                "--markers", d / "markers.txt", "--out", root / "out" / "c.npz"]
+    elif job == "transfer-obj":
+        argv = _transfer(d, out=root / "out")
+    elif job == "transfer-pc2":
+        argv = _transfer(d, out=False, extra=["--pc2", root / "out" / "x.pc2",
+                                              "--batch-frames", "1"])
+    else:
+        from deformation_transfer.fileio import write_pc2
+        write_pc2(d / "a.pc2", np.zeros((2, 400, 3)), start=1.0)
+        write_pc2(d / "b.pc2", np.zeros((2, 400, 3)), start=3.0)
+        argv = ["join-pc2", "--out", root / "out" / "all.pc2", d / "a.pc2", d / "b.pc2"]
+    before = _tree(root)
+    r = subprocess.run([sys.executable, "-c", _DISK_FULL_DRIVER, "500", *map(str, argv)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.count("\n") == sum(1 for ln in r.stderr.splitlines()
+                                       if ln.startswith("deformation-transfer: ")), r.stderr
+    errors = [ln for ln in r.stderr.splitlines() if "error" in ln.lower()]
+    assert len(errors) == 1 and errors[0].startswith("deformation-transfer: error: "), r.stderr
+    assert "No space left on device" in errors[0], r.stderr
+    assert "Exception ignored" not in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert _tree(root) == before, "disk full must leave no partial output"
+
+
+# ============================================================================ case 9: one error line
+
+@pytest.mark.parametrize("which", ["target", "pose"])
+def test_huge_finite_coordinates_give_one_line_with_the_right_reason(case, capsys, which):
+    import warnings
+    root, d = case
+    from deformation_transfer.fileio import read_obj
+    m = read_obj(d / ("tgt.obj" if which == "target" else "p1.obj"))
+    write_obj(d / "huge.obj", m.vertices * 1e307 + 1e308 * (m.vertices > 0.5), m.polygons)
+    runs = []
+    if which == "target":
+        runs.append(["correspond", "--source", d / "src.obj", "--target", d / "huge.obj",
+                     "--markers", d / "markers.txt", "--out", root / "c.npz"])
+        argv = _transfer(d, corr="identity")
+        argv[4] = d / "huge.obj"
+        runs.append(argv)
+    else:
+        runs.append(_transfer(d, d / "p0.obj", d / "huge.obj"))
+        runs.append(_transfer(d, corr="identity", out=False,
+                              extra=["--pc2", root / "x.pc2"])[:-2] + [d / "huge.obj"])
+        runs[-1][4] = d / "src.obj"
+    for argv in runs:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            err = _expect_error(root, argv, capsys, "coordinates too large", quiet=False)
+        assert not [w for w in caught if issubclass(w.category, RuntimeWarning)], \
+            [str(w.message) for w in caught]
+        assert "singular" not in err.lower() and "zero area" not in err
