@@ -448,3 +448,138 @@ def test_huge_finite_coordinates_give_one_line_with_the_right_reason(case, capsy
         assert not [w for w in caught if issubclass(w.category, RuntimeWarning)], \
             [str(w.message) for w in caught]
         assert "singular" not in err.lower() and "zero area" not in err
+
+
+# ============================================================================ case 5: transfer streams
+
+_PEAK_DRIVER = textwrap.dedent("""
+    import json, sys, tracemalloc
+    argv = json.load(open(sys.argv[1]))
+    from deformation_transfer import cli
+    import deformation_transfer.solver, deformation_transfer.fileio  # imports are not the job
+    tracemalloc.start()
+    code = cli.main(argv)
+    print(json.dumps({"code": code, "peak": tracemalloc.get_traced_memory()[1]}))
+""")
+
+
+@pytest.fixture(scope="module")
+def stream_inputs(tmp_path_factory):
+    """A 12 x 12 grid (144 vertices) and 5 bent versions (vertices only, which poses may be:
+    quick to read 2,000 times): source = target (identity)."""
+    d = tmp_path_factory.mktemp("stream")
+    V, Q = _grid(12, 12)
+    write_obj(d / "ref.obj", V, Q)
+    poses = []
+    for k in range(5):
+        X = V.copy()
+        X[:, 2] += 0.1 * (k + 1) * np.sin(2 * X[:, 0] + k)
+        write_obj(d / f"pose{k}.obj", X, None)
+        poses.append(X)
+    return d, V, Q, np.stack(poses)
+
+
+def _peak(d, tmp_path, n_frames, batch):
+    argv = ["transfer", "--source", str(d / "ref.obj"), "--target", str(d / "ref.obj"),
+            "--correspondence", "identity", "--pc2", str(tmp_path / f"{n_frames}.pc2"),
+            "--batch-frames", str(batch), "--json", "-q"]
+    argv += [str(d / f"pose{i % 5}.obj") for i in range(n_frames)]
+    (tmp_path / "argv.json").write_text(json.dumps(argv))
+    r = subprocess.run([sys.executable, "-c", _PEAK_DRIVER, str(tmp_path / "argv.json")],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.strip().splitlines()
+    result = json.loads(lines[-1])
+    assert result["code"] == 0, r.stderr
+    return result["peak"], tmp_path / f"{n_frames}.pc2"
+
+
+def test_pc2_transfer_peak_memory_does_not_grow_with_the_number_of_frames(stream_inputs, tmp_path):
+    d, V, Q, poses = stream_inputs
+    batch = 32
+    batch_bytes = batch * len(V) * 3 * 8 * 2          # one batch of float64 poses + results
+    peak_200, f200 = _peak(d, tmp_path, 200, batch)
+    peak_2000, f2000 = _peak(d, tmp_path, 2000, batch)
+    all_frames = 2000 * len(V) * 3 * 8                 # what holding the poses alone would cost
+    print(f"\npeak traced memory: 200 frames {peak_200 / 2**20:.2f} MiB, 2000 frames "
+          f"{peak_2000 / 2**20:.2f} MiB (one batch {batch_bytes / 2**20:.2f} MiB, all poses "
+          f"{all_frames / 2**20:.1f} MiB)")
+    assert peak_2000 - peak_200 < batch_bytes, (peak_200, peak_2000, batch_bytes)
+    # and the streamed file holds the right poses: frame i is the transfer of pose i % 5,
+    # which for an identity transfer onto the source itself is the pose (up to translation
+    # of its centroid, which identity keeps) -- compare with the solver run in one go
+    from deformation_transfer.solver import TransferSolver
+    expected = TransferSolver(V, cli.read_mesh(str(d / "ref.obj"), "r").triangles, None,
+                              source_vertices=V,
+                              source_triangles=cli.read_mesh(str(d / "ref.obj"), "r").triangles
+                              ).transfer(poses)
+    F, start, rate = read_pc2(f2000)
+    assert F.shape == (2000, len(V), 3) and (start, rate) == (1.0, 1.0)
+    np.testing.assert_allclose(F, expected[np.arange(2000) % 5].astype(np.float32),
+                               rtol=0, atol=1e-5)
+    np.testing.assert_allclose(expected, poses, atol=1e-6)   # identity onto itself: the poses
+
+
+def test_obj_outputs_stream_and_match_the_one_batch_result(stream_inputs, tmp_path, capsys):
+    d, V, Q, poses = stream_inputs
+    names = [d / f"pose{k}.obj" for k in range(5)]
+    base = ["transfer", "--source", d / "ref.obj", "--target", d / "ref.obj",
+            "--correspondence", "identity", "-q"]
+    assert cli.main([str(a) for a in base + ["--out", tmp_path / "one", "--pc2",
+                                             tmp_path / "one.pc2", *names]]) == 0
+    assert cli.main([str(a) for a in base + ["--out", tmp_path / "two", "--pc2",
+                                             tmp_path / "two.pc2", "--batch-frames", "2",
+                                             *names]]) == 0
+    capsys.readouterr()
+    from deformation_transfer.fileio import read_obj
+    for k in range(5):
+        a = read_obj(tmp_path / "one" / f"pose{k}.obj")
+        b = read_obj(tmp_path / "two" / f"pose{k}.obj")
+        np.testing.assert_allclose(b.vertices, a.vertices, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(b.vertices, poses[k], atol=1e-6)
+        assert b.same_faces(read_obj(d / "ref.obj"))  # the target's faces are written
+    np.testing.assert_allclose(read_pc2(tmp_path / "two.pc2")[0], read_pc2(tmp_path / "one.pc2")[0],
+                               atol=1e-6)
+
+
+def test_streamed_job_checks_every_pose_before_solving(stream_inputs, tmp_path, capsys, no_solve):
+    d, V, Q, poses = stream_inputs
+    write_obj(tmp_path / "short.obj", poses[0][:-1], None)
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "pose1.obj").write_text("an old result\n")
+    unique = [d / f"pose{k}.obj" for k in range(5)] + [tmp_path / "short.obj"]
+    repeated = [d / f"pose{k % 5}.obj" for k in range(9)] + [tmp_path / "short.obj"]
+    for extra, names in ((["--out", tmp_path / "out"], unique),
+                         (["--pc2", tmp_path / "out" / "x.pc2"], repeated)):
+        argv = ["transfer", "--source", d / "ref.obj", "--target", d / "ref.obj",
+                "--correspondence", "identity", "--batch-frames", "2", *extra, *names]
+        _expect_error(tmp_path, argv, capsys, "has 143 vertices but its reference")
+
+
+def test_streamed_job_failing_late_leaves_nothing(stream_inputs, tmp_path, capsys, monkeypatch):
+    """A pose whose faces differ is found only by its full read, in the last batch; an interrupt
+    in the middle of the stream: both leave no output, old files intact."""
+    d, V, Q, poses = stream_inputs
+    write_obj(tmp_path / "faces.obj", poses[1], Q[:, ::-1].copy())
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "pose1.obj").write_text("an old result\n")
+    names = [d / f"pose{k}.obj" for k in range(5)] + [tmp_path / "faces.obj"]
+    argv = ["transfer", "--source", d / "ref.obj", "--target", d / "ref.obj",
+            "--correspondence", "identity", "--batch-frames", "2", "--out", tmp_path / "out",
+            "--pc2", tmp_path / "x.pc2", *names]
+    _expect_error(tmp_path, argv, capsys, "different faces")
+
+    from deformation_transfer.solver import TransferSolver
+    calls = []
+    real = TransferSolver.transfer
+
+    def interrupted(self, *a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+    monkeypatch.setattr(TransferSolver, "transfer", interrupted)
+    before = _tree(tmp_path)
+    assert cli.main([str(a) for a in argv[:-1]] + ["-q"]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert _tree(tmp_path) == before and len(calls) == 2
