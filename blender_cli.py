@@ -21,7 +21,9 @@ edits (each ``EDITED_OBJ`` a mesh with the source's vertex order, sculpted from 
 ``FRAME``) onto the object ``--target`` (created as a plain mesh when missing).
 
 Exit status 0 on success, 2 with one line ``... error: ...`` on stderr for bad input,
-130 when interrupted; progress on stderr. ``main(argv)`` runs the same thing from Python (the
+130 when interrupted; progress on stderr.  ``--json-out FILE`` (every command) writes the result
+as one JSON object to FILE, atomically: the reliable way to read it, since Blender may print its
+own lines on stdout after ``--json``'s. ``main(argv)`` runs the same thing from Python (the
 ``bpy`` module) and never calls ``sys.exit``.
 """
 from __future__ import annotations
@@ -76,7 +78,34 @@ def main(argv=None, stdout=None, stderr=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--blend" in argv or any(a.startswith("--blend=") for a in argv):
         return _main_blend(argv, stdout, stderr)
+    hint = _needs_blend_hint(argv)
+    if hint:
+        err = stderr if stderr is not None else sys.stderr
+        print(f"{PROG}: error: {hint}", file=err, flush=True)
+        return cli.EXIT_BAD_INPUT
     return cli.main(argv, prog=PROG, stdout=stdout, stderr=stderr)
+
+
+# options the OBJ-file form of a command needs and its --blend form does not
+_FILE_MODE_REQUIRED = {"correspond": ("--markers", "--out"),
+                       "transfer": ("--correspondence",),
+                       "edit": ("--reference", "--out")}
+
+
+def _needs_blend_hint(argv):
+    """The message for a .blend command given neither ``--blend`` nor its OBJ-file options
+    (argparse would only name the missing file-mode option), else None."""
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    if chosen not in _FILE_MODE_REQUIRED or any(a in ("-h", "--help") for a in argv):
+        return None
+    missing = [o for o in _FILE_MODE_REQUIRED[chosen]
+               if o not in argv and not any(a.startswith(o + "=") for a in argv)]
+    if not missing:
+        return None
+    file_form = {"transfer": "a correspondence file (--correspondence CORR.npz|identity)"}.get(
+        chosen, " and ".join(missing))
+    return (f"{chosen} inside Blender needs --blend FILE (objects of a .blend file), or, to work "
+            f"on OBJ files, {file_form}")
 
 
 def _main_blend(argv, stdout, stderr) -> int:
@@ -98,7 +127,9 @@ def _main_blend(argv, stdout, stderr) -> int:
             args = parser.parse_args(argv)
         except SystemExit as exc:
             return int(exc.code or 0)
-        args.reporter = cli.Reporter(chosen, args.json, args.quiet, stdout=stdout, stderr=stderr)
+        cli.check_json_out(args)
+        args.reporter = cli.Reporter(chosen, args.json, args.quiet, stdout=stdout, stderr=stderr,
+                                     json_out=args.json_out)
         code = runs[chosen](args)
         return cli.EXIT_OK if code is None else int(code)
     except cli.UsageError as exc:
@@ -124,6 +155,9 @@ def _add_blend_common(p):
     p.add_argument("--target", required=True, metavar="OBJ", help="target object name")
     p.add_argument("--save", action="store_true", help="save the .blend with the results")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--json-out", metavar="FILE", default=None,
+                   help="write that JSON object to FILE (atomically): parse this, not stdout, "
+                        "where Blender prints its own lines")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
 
 

@@ -109,9 +109,10 @@ class Reporter:
     """
 
     def __init__(self, command: str, json_mode: bool = False, quiet: bool = False,
-                 stdout=None, stderr=None):
+                 stdout=None, stderr=None, json_out: str | None = None):
         self.command = command
         self.json_mode = bool(json_mode)
+        self.json_out = json_out    # path: the JSON object is also written there (atomically)
         self.quiet = bool(quiet)
         self.stdout = stdout if stdout is not None else sys.stdout
         self.stderr = stderr if stderr is not None else sys.stderr
@@ -142,11 +143,19 @@ class Reporter:
 
     def finish(self, result: dict, summary: str = "") -> int:
         self.timings["total"] = time.perf_counter() - self._t0
-        if self.json_mode:
+        text = None
+        if self.json_mode or self.json_out:
             out = {"command": self.command}
             out.update(result)
             out["timings"] = {**self.timings, **out.get("timings", {})}
-            print(json.dumps(_jsonable(out), sort_keys=False), file=self.stdout, flush=True)
+            text = json.dumps(_jsonable(out), sort_keys=False)
+        if self.json_out:
+            # a file of its own: nothing else (Blender's banner, a plug-in's print) ends up in it
+            from .fileio import atomic_write
+            with atomic_write(self.json_out, "w") as fh:
+                fh.write(text + "\n")
+        if self.json_mode:
+            print(text, file=self.stdout, flush=True)
         elif summary:
             print(summary, file=self.stdout, flush=True)
         return EXIT_OK
@@ -799,7 +808,17 @@ _BUILTIN = {
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true",
                    help="print one JSON object (timings, statistics, outputs) on stdout")
+    p.add_argument("--json-out", metavar="FILE", default=None,
+                   help="also write that JSON object to FILE (atomically; the reliable way to "
+                        "read it where other programs print on stdout, e.g. inside Blender)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+
+
+def check_json_out(args) -> None:
+    """Refuse a ``--json-out`` path that cannot be written, before any work."""
+    path = getattr(args, "json_out", None)
+    if path is not None:
+        check_output_path(path)
 
 
 def build_parser(argv, prog: str = PROG, subcommands=None):
@@ -850,9 +869,10 @@ def main(argv=None, prog: str = PROG, subcommands=None, stdout=None, stderr=None
             parser.print_help(err)
             return EXIT_BAD_INPUT
         json_mode = bool(getattr(args, "json", False))
+        check_json_out(args)
         args.reporter = Reporter(name, json_mode, getattr(args, "quiet", False),
                                  stdout=stdout if stdout is not None else sys.stdout,
-                                 stderr=err)
+                                 stderr=err, json_out=getattr(args, "json_out", None))
         args.prog = prog
         # under --json nothing but the one JSON object may reach stdout: stray prints of
         # the core or of a plug-in go to stderr

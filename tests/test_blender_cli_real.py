@@ -96,3 +96,52 @@ def test_real_blender_bad_input(installed, args):
     lines = [l for l in r.stderr.splitlines() if l.strip()]
     assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
     assert len(lines) == 1 and lines[0].startswith("blender --command deformation_transfer: error:"), lines
+
+
+def _json_file(path):
+    import json
+    with open(path) as fh:
+        text = fh.read()
+    assert text.count("\n") == 1, text      # one object, nothing else
+    return json.loads(text)
+
+
+def test_real_blender_json_out_is_parseable(installed, demo_out):
+    """Issue 10 case 10: inside Blender 4.3 stdout can end with Blender's own lines after the
+    --json object; --json-out FILE holds just that object (written atomically)."""
+    out, _ = demo_out
+    base = installed[2]
+    corr = base / "corr_json.npz"
+    r = _cmd(installed, "correspond", "--blend", str(out / "demo.blend"), "--source", "Horse",
+             "--target", "Camel", "--out", str(corr), "--json", "--json-out",
+             str(base / "correspond.json"), "-q")
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    j = _json_file(base / "correspond.json")
+    assert j["command"] == "correspond" and j["pairs"] > 0 and str(corr) in j["outputs"]
+    assert corr.stat().st_size > 1000
+    assert any(line.startswith('{"command": "correspond"') for line in r.stdout.splitlines())
+    chunks = []
+    for s, e in ((1, 4), (5, 8)):
+        p = base / f"json_{s}.pc2"
+        r = _cmd(installed, "transfer", "--blend", str(out / "demo.blend"), "--source", "Horse",
+                 "--target", "Camel", "--frame-start", str(s), "--frame-end", str(e), "--pc2",
+                 str(p), "--json-out", str(base / f"transfer_{s}.json"), "-q")
+        assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+        j = _json_file(base / f"transfer_{s}.json")
+        assert j["command"] == "transfer" and (j["frame_start"], j["frame_end"]) == (s, e)
+        chunks.append(str(p))
+    r = _cmd(installed, "join-pc2", "--out", str(base / "json_all.pc2"), *chunks[::-1], "--json",
+             "--json-out", str(base / "join.json"), "-q")
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    j = _json_file(base / "join.json")
+    assert j["command"] == "join-pc2" and j["samples"] == 8 and j["start"] == 1.0
+    assert read_pc2(str(base / "json_all.pc2"))[0].shape[0] == 8
+    assert [f for f in os.listdir(base) if f.startswith(".")] == []      # no temporaries
+
+
+def test_real_blender_transfer_without_blend_names_blend(installed):
+    r = _cmd(installed, "transfer", "--source", "Horse", "--target", "Camel", "-q")
+    lines = [l for l in r.stderr.splitlines() if l.strip()]
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    assert len(lines) == 1 and "needs --blend FILE" in lines[0], lines
+    assert "--correspondence CORR.npz|identity" in lines[0] and "required" not in lines[0]
