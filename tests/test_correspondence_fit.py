@@ -1,5 +1,4 @@
 """Marker-driven fitting (thesis ch. 3): accuracy, identity, markers, robustness, errors."""
-import time
 
 import numpy as np
 import pytest
@@ -99,14 +98,27 @@ def test_loose_vertices_cost_no_search_and_change_nothing_else(horses, monkeypat
     lo, hi = a.vertices.min(0), a.vertices.max(0)
     Va = np.vstack([a.vertices, lo + rng.random((50, 3)) * (hi - lo)])
     st = FitSettings(fitted="source")
-    t0 = time.perf_counter()
+    queried = []                                         # points handed to each query
+
+    def counting_query(self, P, *args, **kwargs):
+        queried.append((self, len(P)))
+        return original_query(self, P, *args, **kwargs)
+    original_query = Counting.query
+    monkeypatch.setattr(Counting, "query", counting_query)
     base = fit_correspondence(a.vertices, a.triangles, b.vertices, b.triangles, M, st)
-    t1 = time.perf_counter()
     c = fit_correspondence(Va, a.triangles, b.vertices, b.triangles, M, st)
-    t2 = time.perf_counter()
+    # work is counted, not timed (issue 10 case 16: wall time is not a correctness check):
+    # the loose vertices are handed to the closest-point queries of the fit (its normal test
+    # turns them away before the tree) but never to the tree, and not to the final measurement
     n0, n1 = made[0].n_neighbours, made[1].n_neighbours
     assert n1 <= 1.05 * n0                               # loose vertices are never searched
-    assert t2 - t1 < 3 * (t1 - t0) + 0.5
+    assert made[1].n_tree_queries <= made[0].n_tree_queries + 2
+    sizes0 = [k for s, k in queried if s is made[0]]
+    sizes1 = [k for s, k in queried if s is made[1]]
+    assert len(sizes1) == len(sizes0)                    # the same schedule of queries
+    assert sizes1[-1] == sizes0[-1]                      # the measurement leaves them out
+    print(f"\nclosest-point work: tree queries {made[0].n_tree_queries} -> "
+          f"{made[1].n_tree_queries}, neighbours {n0} -> {n1}, points {sizes0} -> {sizes1}")
     n = len(a.vertices)
     np.testing.assert_allclose(c.fitted_vertices[:n], base.fitted_vertices, atol=1e-7 * _diag(b.vertices))
     np.testing.assert_allclose(c.fitted_vertices[n:], Va[n:] * 2.5 @ _rz(35.0).T + [3.0, -2.0, 1.0],
