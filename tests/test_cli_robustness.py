@@ -583,3 +583,45 @@ def test_streamed_job_failing_late_leaves_nothing(stream_inputs, tmp_path, capsy
     assert cli.main([str(a) for a in argv[:-1]] + ["-q"]) == 130
     assert "interrupted" in capsys.readouterr().err
     assert _tree(tmp_path) == before and len(calls) == 2
+
+
+def test_transfer_with_edit_streams_too(tmp_path):
+    """``transfer --edit`` in batches (the hooks get the lazy pose sequence) = the library."""
+    from deformation_transfer.editing import transfer_with_edit
+    from deformation_transfer.fileio import read_obj
+    from deformation_transfer.procedural import bump, make_creature
+    from deformation_transfer.procedural.animation import skin, walk_cycle
+    c = make_creature("horse", 1500)
+    X = skin(c, walk_cycle(c, 5))
+    write_obj(tmp_path / "ref.obj", c.vertices, c.quads)
+    poses = []
+    for i, x in enumerate(X):
+        write_obj(tmp_path / f"pose_{i}.obj", x, c.quads)
+        poses.append(str(tmp_path / f"pose_{i}.obj"))
+    Xe = bump(X[2], c.triangles, c.landmarks["back"], 0.03 * c.diagonal, 0.08 * c.diagonal)
+    write_obj(tmp_path / "edited.obj", Xe, c.quads)
+    assert cli.main(["transfer", "--source", str(tmp_path / "ref.obj"), "--target",
+                     str(tmp_path / "ref.obj"), "--correspondence", "identity", "--out",
+                     str(tmp_path / "out"), "--batch-frames", "2", "--edit",
+                     f"{poses[2]}={tmp_path / 'edited.obj'}", "-q", *poses]) == 0
+    F = read_obj(tmp_path / "ref.obj").triangles
+    want = transfer_with_edit(c.vertices, F, c.vertices, F, None, X, 2, Xe)
+    for i in range(5):
+        got = read_obj(tmp_path / "out" / f"pose_{i}.obj").vertices
+        np.testing.assert_allclose(got, want[i], rtol=0, atol=1e-9 * c.diagonal)
+
+
+@pytest.mark.parametrize("text", [
+    "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
+    "\ufeffv 0 0 0\r\nv 1 0 0\r\nv\t0 1 0\r\nvt 0 0\r\nvn 0 0 1\r\n",
+    "# c\n  v 0 0 0\n\tv 1 0 0\nv 0 1 0 \\\n  \nv 2 2 2\n",
+    "v 0 0 \\\n 5\nv 1 1 1\rv 2 2 2\r",
+    "o x\nvp 1\nv 1 2 3\nf 1 1 1\n",
+])
+def test_cheap_vertex_count_agrees_with_the_reader(tmp_path, text):
+    from deformation_transfer.fileio import read_obj
+    from deformation_transfer.fileio.scan import count_obj_vertices
+    p = tmp_path / "m.obj"
+    p.write_bytes(text.encode("utf-8"))
+    n = read_obj(p).n_vertices
+    assert n >= 1 and count_obj_vertices(p) == n
