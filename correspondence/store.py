@@ -159,10 +159,8 @@ _MAX_MOTION_SCALE = 1e6
 
 
 def _check_numbers(blob, key):
-    """Every number in a stats/timings/settings object is finite; motion_scale sane."""
-    for name, value in blob.items():
-        if isinstance(value, float) and not np.isfinite(value):
-            raise _bad(key, f"has a non-finite '{name}'")
+    """The one number of the JSON objects that drives the output, stats' motion_scale, is a sane
+    size ratio (the other statistics, timings and settings are informational)."""
     if key == "stats_json" and "motion_scale" in blob:
         ms = blob["motion_scale"]
         if isinstance(ms, bool) or not isinstance(ms, (int, float)) or \
