@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 
-from ..cli import check_output_path, output_names, read_mesh, read_poses, write_outputs
+from ..cli import StagedOutputs, check_output_path, output_names, read_mesh, read_poses
 from ..fileio import FileFormatError
 
 
@@ -84,19 +84,23 @@ def run(args) -> int:
         ref = read_mesh(args.reference, "reference")
         frames = read_poses(args.poses, ref, "pose", rep)
         edits = {i: _read_edited(path, ref, "edited file") for i, path in keys.items()}
-    with rep.phase("setup"):
-        rep.progress("building and factoring the editing system")
-        ep = EditPropagator(ref.vertices, ref.triangles, frames, edits, mode=args.mode, backend=args.backend)
-    with rep.phase("solve"):
-        result = ep.propagate(progress=rep.callback("edit"))
-    if not np.isfinite(result).all():
-        raise FileFormatError("the edit produced non-finite coordinates")
     from ..fileio.obj import obj_faces_text
     faces = obj_faces_text(ref.polygons, ref.n_vertices)
-    items = [(out, (lambda tmp, X=X: write_obj(tmp, X, faces_text=faces))) for out, X in zip(outs, result)]
-    with rep.phase("write"):
-        rep.progress(f"writing {len(items)} file(s)")
-        written = write_outputs(items)
+    with StagedOutputs() as staged:
+        temps = [staged.add(out) for out in outs]       # outputs can be written: before the solve
+        with rep.phase("setup"):
+            rep.progress("building and factoring the editing system")
+            ep = EditPropagator(ref.vertices, ref.triangles, frames, edits, mode=args.mode,
+                                backend=args.backend)
+        with rep.phase("solve"):
+            result = ep.propagate(progress=rep.callback("edit"))
+        if not np.isfinite(result).all():
+            raise FileFormatError("the edit produced non-finite coordinates")
+        with rep.phase("write"):
+            rep.progress(f"writing {len(temps)} file(s)")
+            for tmp, X in zip(temps, result):
+                staged.write(tmp, lambda t, X=X: write_obj(t, X, faces_text=faces))
+            written = staged.commit()
     k = len(frames)
     t = ep.timings
     out = {

@@ -627,3 +627,28 @@ def test_cheap_vertex_count_agrees_with_the_reader(tmp_path, text):
     p.write_bytes(text.encode("utf-8"))
     n = read_obj(p).n_vertices
     assert n >= 1 and count_obj_vertices(p) == n
+
+
+def test_edit_command_stages_its_outputs_before_solving(case, capsys, monkeypatch):
+    root, d = case
+    import tempfile
+
+    from deformation_transfer.editing import propagate
+
+    def forbidden(*a, **k):
+        raise AssertionError("solved before the outputs were staged")
+    from deformation_transfer.fileio import read_obj
+    m = read_obj(d / "p1.obj")
+    edited = m.vertices + 0.05 * np.array([0, 0, 1.0]) * (m.vertices[:, :1] > 0.5)  # a local edit
+    write_obj(d / "p1_edit.obj", edited, m.polygons)
+    argv = ["edit", "--reference", d / "src.obj", "--edit", f"{d / 'p1.obj'}={d / 'p1_edit.obj'}",
+            "--out", root / "edited", d / "p0.obj", d / "p1.obj"]
+    monkeypatch.setattr(propagate, "EditPropagator", forbidden)
+    monkeypatch.setattr(tempfile, "mkstemp", lambda *a, **k: (_ for _ in ()).throw(
+        OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))))
+    _expect_error(root, argv, capsys, "No space left on device")
+    monkeypatch.undo()
+    assert cli.main([str(a) for a in argv] + ["-q"]) == 0, capsys.readouterr()
+    assert sorted(os.listdir(root / "edited")) == ["p0.obj", "p1.obj"]
+    np.testing.assert_allclose(read_obj(root / "edited" / "p1.obj").vertices, edited,
+                               atol=1e-9)                   # posed mode: the edited frame, exact
