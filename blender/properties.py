@@ -5,7 +5,7 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
                        PointerProperty, StringProperty)
 
-from . import pointcache
+from . import pointcache, shapekey_props
 
 
 def _fit_defaults():
@@ -89,13 +89,17 @@ class DT_Settings(bpy.types.PropertyGroup):
                                **pointcache.path_property_options())
     transfer_timings: StringProperty(name="Last transfer", default="")
 
+    # named shape-key transfer (issue 13; blender/shapekey_transfer.py)
+    source_kind: EnumProperty(name="Source kind", default='ANIMATION', items=shapekey_props.SOURCE_KINDS)
+    shape_keys: PointerProperty(type=shapekey_props.DT_ShapeKeyOptions)
+
     def frame_range(self, scene):
         if self.use_scene_range:
             return scene.frame_start, scene.frame_end
         return self.frame_start, self.frame_end
 
 
-classes = (DT_Marker, DT_Settings)
+classes = shapekey_props.classes + (DT_Marker, DT_Settings)
 
 
 @bpy.app.handlers.persistent
@@ -130,9 +134,13 @@ def register():
     for name, fn in _handlers():
         if fn not in getattr(bpy.app.handlers, name):
             getattr(bpy.app.handlers, name).append(fn)
+    from . import setups
+    setups.register()  # scene.deformation_transfer_setups (several setups per .blend)
 
 
 def unregister():
+    from . import setups
+    setups.unregister()
     for name, fn in _handlers():
         if fn in getattr(bpy.app.handlers, name):
             getattr(bpy.app.handlers, name).remove(fn)

@@ -161,14 +161,21 @@ class DT_OT_transfer(_JobOperator, bpy.types.Operator):
     bl_options = {'REGISTER', 'UNDO'}
 
     def make_job(self, context):
-        return pipeline.transfer_job(context.scene, context.view_layer, bpy.data.filepath)
+        from ..blender import setups  # source kind: animation (pipeline) or named shape keys
+        return setups.transfer_job_for_active(context.scene, context.view_layer, bpy.data.filepath)
 
     def warnings(self, context, result):
+        if result.get("shape_keys"):
+            from ..blender import shapekey_transfer
+            return shapekey_transfer.warnings(result)
         tgt = context.scene.deformation_transfer.target
         why = pointcache.deformer_warning(tgt) if tgt is not None else ""
         return [why] if why else []
 
     def done_message(self, result):
+        if result.get("shape_keys"):
+            from ..blender import shapekey_transfer
+            return shapekey_transfer.done_message(result)
         t = result["timings"]
         where = f" to {result['path']}" if result.get("path") else ""
         return (f"Transferred {t['frames']} frames{where} (read {t['read_s']:.2f} s, "

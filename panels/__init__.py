@@ -38,6 +38,10 @@ class DT_PT_objects(_Panel, bpy.types.Panel):
             ref = "Basis shape key" if s.target.data.shape_keys else "undeformed mesh"
             col.label(text=f"Target reference: {ref}", icon='INFO')
         col.separator()
+        col.prop(s, "source_kind", expand=True)
+        if s.source_kind == 'SHAPE_KEYS':
+            _setups.draw_shape_keys(col, s)
+            return
         col.prop(s, "use_scene_range")
         row = col.row(align=True)
         row.enabled = not s.use_scene_range
@@ -142,5 +146,6 @@ class DT_PT_transfer(_Panel, bpy.types.Panel):
 
 
 from . import editing as _editing  # noqa: E402  (Animation Editing; its sub-panel needs DT_PT_transfer first)
+from . import setups as _setups  # noqa: E402  (setup list, shape-key list)
 
-classes = (DT_UL_markers, DT_PT_objects, DT_PT_markers, DT_PT_correspondence, DT_PT_transfer) + _editing.classes
+classes = _setups.classes + (DT_UL_markers, DT_PT_objects, DT_PT_markers, DT_PT_correspondence, DT_PT_transfer) + _editing.classes

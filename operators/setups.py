@@ -1,0 +1,153 @@
+"""Operators of the shape-key list and of the setup list (thin: blender/setups.py and
+blender/shapekey_transfer.py do the work)."""
+from __future__ import annotations
+
+import bpy
+from bpy.props import BoolProperty
+
+from ..blender import setups, shapekey_transfer
+from .jobs import _JobOperator, tick_outcome
+
+
+def _settings(context):
+    return getattr(context.scene, "deformation_transfer", None) if context.scene is not None else None
+
+
+class DT_OT_shape_keys_refresh(bpy.types.Operator):
+    """List the source's shape keys (new keys are checked; your choices are kept)"""
+    bl_idname = "deformation_transfer.shape_keys_refresh"
+    bl_label = "Refresh Shape Keys"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context):
+        s = _settings(context)
+        if s is None or s.source is None or s.source.type != 'MESH':
+            cls.poll_message_set("Choose a source mesh first")
+            return False
+        return True
+
+    def execute(self, context):
+        s = _settings(context)
+        shapekey_transfer.sync_key_list(s.shape_keys, s.source)
+        if len(s.shape_keys.choices) == 0:
+            self.report({'WARNING'}, f"'{s.source.name}' has no shape keys besides its Basis")
+        return {'FINISHED'}
+
+
+class DT_OT_shape_keys_select(bpy.types.Operator):
+    """Check or uncheck every listed shape key that matches the filter"""
+    bl_idname = "deformation_transfer.shape_keys_select"
+    bl_label = "Select Shape Keys"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    use: BoolProperty(name="Check", default=True)
+
+    @classmethod
+    def poll(cls, context):
+        return DT_OT_shape_keys_refresh.poll(context)
+
+    def execute(self, context):
+        s = _settings(context)
+        opts = s.shape_keys
+        shapekey_transfer.sync_key_list(opts, s.source)
+        for item in opts.choices:
+            if shapekey_transfer.matches_filter(item.name, opts.key_filter):
+                item.use = self.use
+        return {'FINISHED'}
+
+
+class DT_OT_setup_add(bpy.types.Operator):
+    """Add a transfer setup (a copy of the active one with Duplicate) and make it active"""
+    bl_idname = "deformation_transfer.setup_add"
+    bl_label = "Add Setup"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    duplicate: BoolProperty(name="Duplicate", default=False)
+
+    @classmethod
+    def poll(cls, context):
+        return _settings(context) is not None and hasattr(context.scene, setups.SETUPS)
+
+    def execute(self, context):
+        i = setups.add(context.scene, duplicate=self.duplicate)
+        self.report({'INFO'}, f"Setup '{setups.items(context.scene)[i].name}' added")
+        return {'FINISHED'}
+
+
+class DT_OT_setup_remove(bpy.types.Operator):
+    """Remove the active setup (its objects and their keys stay as they are)"""
+    bl_idname = "deformation_transfer.setup_remove"
+    bl_label = "Remove Setup"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context):
+        if _settings(context) is None or not hasattr(context.scene, setups.SETUPS):
+            return False
+        if len(setups.items(context.scene)) <= 1:
+            cls.poll_message_set("The last setup cannot be removed")
+            return False
+        return True
+
+    def execute(self, context):
+        try:
+            setups.remove(context.scene)
+        except ValueError as exc:
+            self.report({'ERROR'}, str(exc))
+            return {'CANCELLED'}
+        return {'FINISHED'}
+
+
+class DT_OT_transfer_all(_JobOperator, bpy.types.Operator):
+    """Run the transfer of every setup in turn (one progress bar, one undo step)"""
+    bl_idname = "deformation_transfer.transfer_all"
+    bl_label = "Transfer All"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    def make_job(self, context):
+        self._done = []
+        return setups.transfer_all_job(context.scene, context.view_layer, bpy.data.filepath,
+                                       done=self._done)
+
+    def done_message(self, result):
+        return (f"Transfer all: {len(result['done'])} setup(s) done"
+                + (f", {len(result['failed'])} failed" if result["failed"] else ""))
+
+    def warnings(self, context, result):
+        out = [f"Setup '{name}' not done: {msg}" for name, msg in result["failed"]]
+        for name, res in result["done"]:
+            if res.get("shape_keys"):
+                out += [f"Setup '{name}': {w}" for w in shapekey_transfer.warnings(res)]
+        return out
+
+    def _cancelled(self):
+        done = getattr(self, "_done", [])
+        if done:  # keep one undo step for what was written
+            self.report({'WARNING'}, f"Cancelled after {len(done)} setup(s) ({', '.join(done)}): "
+                                     "Ctrl Z undoes them")
+            return {'FINISHED'}
+        self.report({'WARNING'}, "Cancelled: nothing was changed")
+        return {'CANCELLED'}
+
+    def _step(self, context):
+        try:
+            out = tick_outcome(self._runner)
+        except Exception:
+            self._end(context)
+            raise
+        if out is None:
+            return None
+        self._end(context)
+        status, level, message, value = out
+        if level is None:
+            self._report_done(context, value)
+        elif status == {'CANCELLED'} and level == 'WARNING':
+            return self._cancelled()
+        else:
+            self.report({level}, message)
+        return status
+
+
+classes = (DT_OT_shape_keys_refresh, DT_OT_shape_keys_select, DT_OT_setup_add, DT_OT_setup_remove,
+           DT_OT_transfer_all)

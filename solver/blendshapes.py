@@ -1,0 +1,108 @@
+"""Named shape keys (blendshapes) as poses for the transfer, and back (no bpy).
+
+A relative shape key ``K`` with relative key ``R`` adds ``value * (K - R)`` to the mesh, so the
+pose it shows alone at 1 is ``basis + K - R``.  That pose is what is transferred.  On the target,
+the key ``K'`` (relative to ``R'``, the target key of ``R``'s name) is stored as
+``K' = P + R' - basis'`` so that, alone at 1, the target shows the transferred pose ``P``.
+
+All coordinates are ``(n, 3)`` / ``(k, n, 3)`` float arrays in one space (Blender: the object's
+local space, units of the mesh); names are str.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import DeformationTransferError
+
+
+class ShapeKeyError(DeformationTransferError):
+    """The shape keys cannot be transferred (none chosen, relative-key cycle, counts ...)."""
+
+
+def relative_order(names, relative, reference):
+    """Check the relative-key structure and give the order to write the keys in.
+
+    ``names``: the chosen key names (list of str, unique, the reference key not among them);
+    ``relative``: ``{name: relative key name}`` for (at least) every chosen key;
+    ``reference``: the reference (Basis) key's name.
+
+    Returns the chosen names in an order where every key comes after the chosen key it is relative
+    to (stable: source order otherwise).  Raises :class:`ShapeKeyError` for a key relative to itself
+    and for a cycle of relative keys (A -> B -> ... -> A) on the chains of relative keys starting at the chosen keys.
+    """
+    names = list(names)
+    if len(set(names)) != len(names):
+        raise ShapeKeyError("Two chosen shape keys have the same name")
+    for n in names:
+        r = relative.get(n, reference)
+        if n != reference and r == n:
+            raise ShapeKeyError(f"The shape key '{n}' is relative to itself: set its relative key "
+                                "(Basis, usually)")
+    depth = {}
+    for start in names:
+        path, seen, n = [], set(), start
+        while True:
+            if n == reference or n not in relative:  # the Basis, or a key outside the map
+                d = 0
+                break
+            if n in depth:
+                d = depth[n]
+                break
+            if n in seen:
+                cyc = path[path.index(n):]
+                raise ShapeKeyError("The shape keys " + " -> ".join(f"'{c}'" for c in cyc + [n])
+                                    + " are relative to each other in a cycle: make one of them "
+                                    "relative to the Basis")
+            seen.add(n)
+            path.append(n)
+            n = relative[n]
+        for p in reversed(path):
+            d += 1
+            depth[p] = d
+    pos = {n: i for i, n in enumerate(names)}
+    return sorted(names, key=lambda n: (depth[n], pos[n]))
+
+
+def key_poses(basis, keys, relative_keys):
+    """Poses shown by each key alone at 1: ``basis + keys - relative_keys``.
+
+    ``basis`` (n, 3); ``keys`` (k, n, 3); ``relative_keys`` (k, n, 3) (the key each one is relative
+    to; the basis itself for keys relative to the Basis).  Returns (k, n, 3) float64.
+    """
+    basis = np.asarray(basis, dtype=np.float64)
+    keys = np.asarray(keys, dtype=np.float64)
+    rel = np.asarray(relative_keys, dtype=np.float64)
+    n = len(basis)
+    if basis.ndim != 2 or basis.shape[1] != 3:
+        raise ShapeKeyError(f"The basis must have shape (n, 3), got {basis.shape}")
+    for what, a in (("shape keys", keys), ("relative keys", rel)):
+        if a.ndim != 3 or a.shape[1:] != (n, 3):
+            raise ShapeKeyError(f"The {what} have {a.shape[1] if a.ndim == 3 else '?'} vertices, the "
+                                f"basis has {n}")
+    if len(keys) != len(rel):
+        raise ShapeKeyError("Every shape key needs its relative key")
+    out = keys - rel
+    out += basis
+    if not np.isfinite(out).all():
+        raise ShapeKeyError("A shape key contains non-finite coordinates")
+    return out
+
+
+def key_data_for_poses(poses, target_basis, target_relative):
+    """Target key data so that each key alone at 1 shows ``poses``: ``poses + relative - basis``.
+
+    ``poses`` (k, n, 3); ``target_basis`` (n, 3); ``target_relative`` (k, n, 3) the target keys they
+    are relative to (the basis for keys relative to the Basis).  Returns (k, n, 3) float64.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    out = poses + np.asarray(target_relative, dtype=np.float64)
+    out -= np.asarray(target_basis, dtype=np.float64)
+    return out
+
+
+def data_checksum(co) -> list:
+    """Two numbers identifying a key's coordinates ``(n, 3)`` (float32 as stored): the plain and a
+    position-weighted sum, float64.  Used to tell whether a key still holds what was written."""
+    a = np.asarray(co, dtype=np.float32).reshape(-1).astype(np.float64)
+    w = np.arange(1, len(a) + 1, dtype=np.float64) / max(len(a), 1)
+    return [float(a.sum()), float(a @ w)]
