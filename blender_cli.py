@@ -10,6 +10,9 @@
     blender -b --command deformation_transfer edit --blend FILE --source OBJ --target OBJ \\
         --edit FRAME=EDITED_OBJ [--edit ...] [--mode posed|reference] \\
         [--frame-start N --frame-end M] [--pc2 FILE] [--save]
+    blender -b --command deformation_transfer transfer --blend FILE --source OBJ --target OBJ \\
+        --shape-keys [--keys PATTERN] [--save]          (named shape keys; blender_cli_shapekeys.py)
+    blender -b --command deformation_transfer transfer --blend FILE --setup NAME | --all [--save]
 
 With ``--blend`` the names after ``--source``/``--target`` are objects of that file: the
 source is read through the evaluated depsgraph frame by frame (armature, shape keys,
@@ -82,6 +85,10 @@ def main(argv=None, stdout=None, stderr=None) -> int:
 def _main_blend(argv, stdout, stderr) -> int:
     err = stderr if stderr is not None else sys.stderr
     try:
+        # named shape keys and stored setups (issue 13): --shape-keys / --setup NAME / --all
+        from . import blender_cli_shapekeys
+        if blender_cli_shapekeys.wants(argv):
+            return blender_cli_shapekeys.main(argv, stdout, stderr)
         parser = cli._Parser(prog=PROG, description="Deformation transfer on objects of a .blend")
         sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=cli._Parser)
         runs = {}

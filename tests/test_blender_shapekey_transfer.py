@@ -433,3 +433,64 @@ def test_old_layout_file_opens_with_its_setup_and_save_reload_rerun_is_identical
     assert len(setups.items(scene)) == 1 and storage.has_correspondence(setups.items(scene)[0])
     assert _transfer() == {'FINISHED'}
     _same_state(before, _state(bpy.data.objects["Tgt"]))
+
+
+# ------------------------------------------------------------------------------ headless
+def _cli(argv):
+    import io
+
+    from deformation_transfer import blender_cli
+    out, err = io.StringIO(), io.StringIO()
+    code = blender_cli.main(argv, stdout=out, stderr=err)
+    return code, out.getvalue(), err.getvalue()
+
+
+def test_headless_shape_keys_setup_and_all(tmp_path):
+    import json
+    scene, src, tgt = _identity_scene()
+    path = str(tmp_path / "f.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    code, out, err = _cli(["transfer", "--blend", path, "--source", "Src", "--target", "Tgt",
+                           "--shape-keys", "--keys", "Smile*", "--save", "--json", "-q"])
+    assert code == 0, err
+    res = json.loads(out)
+    assert res["created"] == ["Smile", "Smile Corrective"]
+    bpy.ops.wm.open_mainfile(filepath=path)
+    tgt = bpy.data.objects["Tgt"]
+    assert [kb.name for kb in tgt.data.shape_keys.key_blocks] == ["Basis", "Smile", "Smile Corrective"]
+    assert np.abs(_pose(tgt, "Smile Corrective") - _pose(bpy.data.objects["Src"], "Smile Corrective")).max() < 1e-5
+    # stored setups: a second one onto a copy, a third whose target is then deleted
+    scene = bpy.context.scene
+    V, faces = S.tube(8, 10)
+    t2 = S.mesh_object("Tgt2", V, faces, location=(1, -3, 0), rotation=(0.2, 0, 0))
+    t3 = S.mesh_object("Tgt3", V, faces, location=(1, -6, 0), rotation=(0.2, 0, 0))
+    setups.ensure_list(scene)
+    for name, t in (("Second", t2), ("Third", t3)):
+        setups.add(scene, duplicate=True)
+        scene.deformation_transfer.target = t
+        bpy.ops.deformation_transfer.identity_correspondence()
+        setups.items(scene)[len(setups.items(scene)) - 1].name = name
+    setups.activate(scene, 0)
+    bpy.data.objects.remove(t3)
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    code, out, err = _cli(["transfer", "--blend", path, "--setup", "Second", "--keys", "Jaw", "--save", "-q"])
+    assert code == 0, err
+    bpy.ops.wm.open_mainfile(filepath=path)
+    assert [kb.name for kb in bpy.data.objects["Tgt2"].data.shape_keys.key_blocks] == ["Basis", "Jaw.Open"]
+    code, out, err = _cli(["transfer", "--blend", path, "--all", "--save", "--json", "-q"])
+    assert code == 0, err
+    res = json.loads(out)
+    assert res["setups_done"] == ["Src -> Tgt", "Second"] and res["failed"][0]["setup"] == "Third"
+    assert "setup 'Third' not done" in err
+    bpy.ops.wm.open_mainfile(filepath=path)
+    assert len(bpy.data.objects["Tgt2"].data.shape_keys.key_blocks) == 6
+    # bad input: one line, exit 2, file unchanged
+    mtime = os.path.getmtime(path)
+    for argv, match in ((["--setup", "Nope", "--save"], "no such setup"),
+                        (["--source", "Src", "--target", "Tgt", "--shape-keys", "--keys", "zzz", "--save"],
+                         "No shape key"),
+                        (["--source", "Tgt2", "--target", "Tgt", "--shape-keys", "--save"],
+                         "Stale correspondence")):
+        code, out, err = _cli(["transfer", "--blend", path] + argv + ["-q"])
+        assert code == 2 and err.count("\n") == 1 and match in err and "error:" in err, (argv, err)
+    assert os.path.getmtime(path) == mtime
