@@ -99,6 +99,7 @@ def main(argv, stdout=None, stderr=None) -> int:
                               f"transferred {len(done)} setup(s)"
                               + (f"; not done: {', '.join(n for n, _ in res['failed'])}" if res["failed"] else "")
                               + f"; saved {path}")
+        original = getattr(scene, setups.LOADED) if len(col) else None
         if args.setup is not None:
             i = setups.find(scene, args.setup)
             if i is None:
@@ -129,14 +130,18 @@ def main(argv, stdout=None, stderr=None) -> int:
         label = f"setup '{args.setup}'" if args.setup is not None else \
             f"shape keys of '{st.source.name}' onto '{st.target.name}'"
         rep.progress(f"transferring {label}")
+        label_src = st.source.name if st.source is not None else None
+        label_tgt = st.target.name if st.target is not None else None
         with rep.phase("transfer"):
             res = jobs.run_sync(setups.transfer_job_for_active(scene, view_layer, path, pattern=args.keys),
                                 cb("transfer"))
+        if original is not None and 0 <= original < len(col):
+            setups.activate(scene, original)  # the file keeps its active setup
         warnings = shapekey_transfer.warnings(res) if res.get("shape_keys") else []
         for w in warnings:
             rep.progress("warning: " + w)
         _save(args, rep, bpy, path)
-        out = {"blend": path, "setup": args.setup, "source": st.source.name, "target": st.target.name,
+        out = {"blend": path, "setup": args.setup, "source": label_src, "target": label_tgt,
                "transfer_timings": res.get("timings", {}), "warnings": warnings}
         if res.get("shape_keys"):
             out.update({k: res[k] for k in ("created", "updated", "skipped", "orphaned")})

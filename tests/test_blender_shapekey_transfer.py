@@ -477,6 +477,7 @@ def test_headless_shape_keys_setup_and_all(tmp_path):
     assert code == 0, err
     bpy.ops.wm.open_mainfile(filepath=path)
     assert [kb.name for kb in bpy.data.objects["Tgt2"].data.shape_keys.key_blocks] == ["Basis", "Jaw.Open"]
+    assert bpy.context.scene.deformation_transfer.target.name == "Tgt"  # the file's active setup kept
     code, out, err = _cli(["transfer", "--blend", path, "--all", "--save", "--json", "-q"])
     assert code == 0, err
     res = json.loads(out)
