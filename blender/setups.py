@@ -301,6 +301,8 @@ def register():
 
 
 def unregister():
+    from . import shapekey_transfer
+    shapekey_transfer._solver_cache.clear()
     for name in (LOADED, INDEX, SETUPS):
         if hasattr(bpy.types.Scene, name):
             delattr(bpy.types.Scene, name)

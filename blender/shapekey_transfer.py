@@ -10,8 +10,8 @@ expression and variables; variables pointing at the source's shape-key datablock
 at the target's.
 
 Ownership mark: the target's ``Key`` datablock holds the ID property :data:`MARK`,
-``{target key name: {"source": source key name, "checksum": [a, b]}}`` for the keys this add-on
-wrote (checksum of the float32 coordinates written).  It is re-validated on every run: an entry
+``{target key name: {"source": source key name, "checksum": digest}}`` for the keys this add-on
+wrote (a digest of the float32 coordinates written, :func:`..solver.blendshapes.data_checksum`).  It is re-validated on every run: an entry
 whose key is gone or whose coordinates differ from what was written (the user sculpted or
 recreated it) is dropped, and that key counts as the user's.  Re-running rewrites only the
 coordinates (and relative key) of owned keys, keeping their names, values, mute, slider ranges,
@@ -156,12 +156,11 @@ def owned_keys(tgt):
         if kb is None or kb == key.reference_key or len(kb.data) != n:
             continue
         try:
-            want = [float(x) for x in entry["checksum"]]
+            want = str(entry["checksum"])
             src_name = str(entry["source"])
         except (KeyError, TypeError, ValueError):
             continue
-        got = data_checksum(_co(kb, n, tgt.name))
-        if np.allclose(got, want, rtol=0.0, atol=1e-9 * max(1.0, abs(want[0]), abs(want[1]))):
+        if data_checksum(_co(kb, n, tgt.name)) == want:
             out[name] = src_name
     return out
 
@@ -321,6 +320,34 @@ def write_keys(tgt, src, order, info, poses_local, actions, owned):
 
 
 # ------------------------------------------------------------------------------ the job
+_solver_cache = {}
+
+
+def cached_solver(Vt, Ft, Vs, Fs, corr):
+    """The factored :class:`~..solver.TransferSolver` for these reference meshes (world space)
+    and correspondence, and whether it was cached: ``(solver, cached)``.  The last one is kept,
+    so re-running the same setup skips the factoring; the key is a digest of every input array,
+    so any change builds a new one."""
+    import hashlib
+
+    from ..solver import TransferSolver
+    h = hashlib.blake2b(digest_size=20)
+    for a in (Vt, Ft, Vs, Fs, corr.pairs):
+        a = np.ascontiguousarray(a)
+        h.update(str((a.dtype.str, a.shape)).encode())
+        h.update(a.tobytes())
+    scale = float(getattr(corr, "motion_scale", 1.0))
+    key = (h.hexdigest(), scale)
+    solver = _solver_cache.get(key)
+    if solver is not None:
+        return solver, True
+    _solver_cache.clear()
+    solver = TransferSolver(Vt, Ft, corr.pairs, source_vertices=Vs, source_triangles=Fs,
+                            backend="auto", motion_scale=scale)
+    _solver_cache[key] = solver
+    return solver, False
+
+
 def transfer_job(scene, view_layer=None, pattern=None):
     """Generator (:mod:`.jobs`): transfer the chosen source shape keys onto the target.
 
@@ -328,7 +355,7 @@ def transfer_job(scene, view_layer=None, pattern=None):
     the scene changes; the keys are written only in the last step.
     """
     from . import pipeline
-    from ..solver import TransferSolver
+    from ..solver.blendshapes import affine
     settings = pipeline.settings_of(scene)
     src, tgt = pipeline.check_objects(settings)
     if settings.source_reference != 'REST':
@@ -345,30 +372,30 @@ def transfer_job(scene, view_layer=None, pattern=None):
         raise BlenderInputError(f"Stale correspondence: made for {corr.source_counts[0]} source "
                                 f"vertices, '{src.name}' has {len(Vs)}: Fit again")
     actions, owned = plan(tgt, order, info, bool(settings.shape_keys.overwrite_user_keys))
-    poses_world = geometry.apply_matrix(Ms, poses_local)
+    poses_world = affine(Ms, poses_local)
     n_src, n_tgt = len(src.data.vertices), len(tgt.data.vertices)
     t_read = time.perf_counter() - t0
     yield Step(0.3, f"Read {len(order)} shape keys")
 
     def work(progress):
         t1 = time.perf_counter()
-        solver = TransferSolver(Vt, Ft, corr.pairs, source_vertices=Vs, source_triangles=Fs,
-                                backend="auto", motion_scale=getattr(corr, "motion_scale", 1.0))
+        solver, cached = cached_solver(Vt, Ft, Vs, Fs, corr)
+        t_factor = time.perf_counter() - t1
         progress(0.5, "Solving")
         out = solver.transfer(poses_world, progress=progress)
-        return out, time.perf_counter() - t1
-    world, t_solve = yield Work(work, "Solving shape-key transfer")
+        return out, time.perf_counter() - t1, t_factor, cached
+    world, t_solve, t_factor, cached = yield Work(work, "Solving shape-key transfer")
     pipeline._recheck(settings, src, tgt, n_src, n_tgt)
     world = np.asarray(world)
     if not np.all(np.isfinite(world)):
         raise BlenderInputError("The transfer produced non-finite positions (degenerate meshes?)")
-    local = geometry.to_local(tgt, world)
+    local = affine(np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world)), world)
     # ---- the scene changes only from here on
     t2 = time.perf_counter()
     res = write_keys(tgt, src, order, info, local, actions, owned)
     t_write = time.perf_counter() - t2
-    timings = {"read_s": t_read, "solve_s": t_solve, "write_s": t_write,
-               "total_s": time.perf_counter() - t0, "keys": len(order)}
+    timings = {"read_s": t_read, "solve_s": t_solve, "factor_s": t_factor, "factor_cached": cached,
+               "write_s": t_write, "total_s": time.perf_counter() - t0, "keys": len(order)}
     settings.transfer_timings = (f"{len(order)} shape keys: read {t_read:.2f} s, solve {t_solve:.2f} s, "
                                  f"write {t_write:.2f} s")
     res.update({"timings": timings, "order": order, "result_world": world, "shape_keys": True})

@@ -100,9 +100,19 @@ def key_data_for_poses(poses, target_basis, target_relative):
     return out
 
 
-def data_checksum(co) -> list:
-    """Two numbers identifying a key's coordinates ``(n, 3)`` (float32 as stored): the plain and a
-    position-weighted sum, float64.  Used to tell whether a key still holds what was written."""
-    a = np.asarray(co, dtype=np.float32).reshape(-1).astype(np.float64)
-    w = np.arange(1, len(a) + 1, dtype=np.float64) / max(len(a), 1)
-    return [float(a.sum()), float(a @ w)]
+def data_checksum(co) -> str:
+    """A digest of a key's coordinates ``(n, 3)`` as stored (float32, exact): tells whether a key
+    still holds what was written.  Hex string."""
+    import hashlib
+    a = np.ascontiguousarray(np.asarray(co, dtype=np.float32))
+    return hashlib.blake2b(a.tobytes(), digest_size=16).hexdigest()
+
+
+def affine(matrix, points):
+    """Apply a ``(4, 4)`` affine matrix to points ``(..., 3)`` as one matrix product (fast for
+    stacks of poses); float64 ``(..., 3)``."""
+    P = np.asarray(points, dtype=np.float64)
+    M = np.asarray(matrix, dtype=np.float64)
+    out = P.reshape(-1, 3) @ M[:3, :3].T
+    out += M[:3, 3]
+    return out.reshape(P.shape)
