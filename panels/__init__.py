@@ -128,8 +128,11 @@ class DT_PT_transfer(_Panel, bpy.types.Panel):
     def draw(self, context):
         s = context.scene.deformation_transfer
         col = self.layout.column()
-        col.prop(s, "output", expand=True)
-        if s.output == 'POINT_CACHE':
+        if s.source_kind == 'SHAPE_KEYS':
+            col.label(text="Output: one target shape key per chosen source key", icon='SHAPEKEY_DATA')
+        else:
+            col.prop(s, "output", expand=True)
+        if s.output == 'POINT_CACHE' and s.source_kind != 'SHAPE_KEYS':
             col.prop(s, "cache_path")
         if s.target is not None and s.target.type == 'MESH':
             why = pointcache.other_deformers(s.target)

@@ -495,3 +495,64 @@ def test_headless_shape_keys_setup_and_all(tmp_path):
         code, out, err = _cli(["transfer", "--blend", path] + argv + ["-q"])
         assert code == 2 and err.count("\n") == 1 and match in err and "error:" in err, (argv, err)
     assert os.path.getmtime(path) == mtime
+
+
+# ------------------------------------------------------------------------------ panels
+class _Layout:
+    """Records prop()/operator()/template_list() calls; other layout calls give another recorder."""
+
+    def __init__(self, log):
+        object.__setattr__(self, "log", log)
+
+    def __getattr__(self, name):
+        if name in ("prop", "operator", "template_list", "label"):
+            def call(*args, **kw):
+                self.log.append((name, args, kw))
+                return type("R", (), {})()
+            return call
+        return lambda *a, **k: _Layout(self.log)
+
+    def __setattr__(self, name, value):
+        object.__setattr__(self, name, value)
+
+
+def _draw(cls):
+    log = []
+    cls.draw(type("P", (), {"layout": _Layout(log)})(), bpy.context)
+    for kind, args, kw in log:
+        if kind == "prop":
+            assert args[1] in args[0].bl_rna.properties, args[1]
+        elif kind == "operator":
+            mod, op = args[0].split(".")
+            assert getattr(getattr(bpy.ops, mod), op).get_rna_type() is not None
+        elif kind == "template_list":
+            assert args[3] in args[2].bl_rna.properties and args[5] in args[4].bl_rna.properties
+    return log
+
+
+def test_panels_show_the_key_list_and_the_setups():
+    from deformation_transfer import panels
+    from deformation_transfer.panels import setups as psetups
+    scene, src, tgt = _identity_scene()
+    names = lambda log, kind: [a[0] if kind == "operator" else a[1] for k, a, _ in log if k == kind]  # noqa: E731
+    log = _draw(panels.DT_PT_objects)
+    assert "source_kind" in names(log, "prop") and "frame_start" not in names(log, "prop")
+    assert "deformation_transfer.shape_keys_refresh" in names(log, "operator")
+    bpy.ops.deformation_transfer.shape_keys_refresh()
+    log = _draw(panels.DT_PT_objects)
+    assert any(k == "template_list" and a[0] == "DT_UL_shape_keys" for k, a, _ in log)
+    assert {"key_filter", "overwrite_user_keys"} <= set(names(log, "prop"))
+    assert "output" not in names(_draw(panels.DT_PT_transfer), "prop")
+    scene.deformation_transfer.source_kind = 'ANIMATION'
+    assert "frame_start" in names(_draw(panels.DT_PT_objects), "prop")
+    log = _draw(psetups.DT_PT_setups)
+    assert {"deformation_transfer.setup_add", "deformation_transfer.transfer_all"} <= set(names(log, "operator"))
+    setups.ensure_list(scene)
+    assert any(k == "template_list" and a[0] == "DT_UL_setups" for k, a, _ in _draw(psetups.DT_PT_setups))
+    # the list's filter uses the same matching as the job
+    ul = type("U", (), {"bitflag_filter_item": 1 << 30})()  # UIList cannot be made outside a window
+    opts = scene.deformation_transfer.shape_keys
+    opts.key_filter = "jaw, ü"
+    flags, _ = psetups.DT_UL_shape_keys.filter_items(ul, bpy.context, opts, "choices")
+    shown = [c.name for c, f in zip(opts.choices, flags) if f]
+    assert shown == ["Jaw.Open", "Brow Up ü"]
