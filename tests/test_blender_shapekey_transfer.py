@@ -556,3 +556,24 @@ def test_panels_show_the_key_list_and_the_setups():
     flags, _ = psetups.DT_UL_shape_keys.filter_items(ul, bpy.context, opts, "choices")
     shown = [c.name for c, f in zip(opts.choices, flags) if f]
     assert shown == ["Jaw.Open", "Brow Up ü"]
+
+
+def test_keys_equal_the_animation_path_showing_one_key_per_frame():
+    """The same poses through the frame transfer: frame i shows key i alone at 1 (evaluated by
+    Blender itself, float32); the DT keys equal the named keys to float32 round-off."""
+    from deformation_transfer.blender import pipeline
+    scene, src, tgt = _fitted_scene()
+    key = src.data.shape_keys
+    for kb in key.key_blocks:
+        kb.mute = False
+    res = jobs.run_sync(shapekey_transfer.transfer_job(scene, bpy.context.view_layer))
+    order = res["order"]
+    for kb in key.key_blocks[1:]:
+        for f in range(1, len(order) + 1):
+            kb.value = 1.0 if order[f - 1] == kb.name else 0.0
+            kb.keyframe_insert("value", frame=f)
+    s = scene.deformation_transfer
+    s.source_kind, s.use_scene_range, s.frame_start, s.frame_end = 'ANIMATION', False, 1, len(order)
+    anim = jobs.run_sync(pipeline.transfer_job(scene, bpy.context.view_layer))
+    diag = np.linalg.norm(np.ptp(res["result_world"][0], axis=0))
+    assert np.abs(anim["result_world"] - res["result_world"]).max() <= 1e-5 * diag
