@@ -577,3 +577,61 @@ def test_keys_equal_the_animation_path_showing_one_key_per_frame():
     anim = jobs.run_sync(pipeline.transfer_job(scene, bpy.context.view_layer))
     diag = np.linalg.norm(np.ptp(res["result_world"][0], axis=0))
     assert np.abs(anim["result_world"] - res["result_world"]).max() <= 1e-5 * diag
+
+
+def _three_setups():
+    scene, src, tgt1 = _identity_scene()
+    V, faces = S.tube(8, 10)
+    targets = [tgt1]
+    setups.ensure_list(scene)
+    for i in (2, 3):
+        t = S.mesh_object(f"Tgt{i}", V, faces, location=(1, -3 * i, 0), rotation=(0.2, 0, 0))
+        setups.add(scene, duplicate=True)
+        scene.deformation_transfer.target = t
+        assert bpy.ops.deformation_transfer.identity_correspondence() == {'FINISHED'}
+        targets.append(t)
+    setups.activate(scene, 1)
+    return scene, src, targets
+
+
+def test_transfer_all_one_progress_bar_and_modal_cancel_keeps_the_active_setup():
+    from deformation_transfer.operators.setups import DT_OT_transfer_all
+    scene, src, targets = _three_setups()
+    seen = []
+    res = jobs.run_sync(setups.transfer_all_job(scene), report=lambda f, m: seen.append(f))
+    assert len(res["done"]) == 3 and not res["failed"]
+    assert seen == sorted(seen) and seen[-1] == pytest.approx(1.0) and seen[0] < 0.34
+    assert scene.deformation_transfer.target == targets[1]
+    # modal: Esc right after the first setup is done (deterministic: pressed by the done hook);
+    # the first stays done, nothing else is written, the active setup is back
+    for t in targets:
+        t.shape_key_clear()
+
+    class Done(list):
+        def append(self, name):
+            super().append(name)
+            runner.cancel()
+    done = Done()
+    runner = jobs.ModalRunner(setups.transfer_all_job(scene, bpy.context.view_layer, done=done))
+    out = None
+    while out is None:
+        out = runner.tick(budget_s=0.0)
+    assert out == ('CANCELLED', None)
+    assert done == [setups.items(scene)[0].name]
+    assert targets[0].data.shape_keys is not None and targets[1].data.shape_keys is None
+    assert scene.deformation_transfer.target == targets[1] and scene.deformation_transfer_setup_index == 1
+    # the operator's report names every setup that failed
+    msgs = DT_OT_transfer_all.warnings(None, None, {"done": [], "failed": [("Gone", "No target object is set")]})
+    assert msgs == ["Setup 'Gone' not done: No target object is set"]
+
+
+def test_modal_cancel_of_a_shape_key_transfer_changes_nothing():
+    scene, src, tgt = _identity_scene()
+    runner = jobs.ModalRunner(shapekey_transfer.transfer_job(scene, bpy.context.view_layer))
+    assert runner.tick(budget_s=0.0) is None  # the keys are read
+    assert runner.tick(budget_s=0.0) is None  # the solve started in its thread
+    runner.cancel()                            # Esc (whether or not the thread has finished)
+    out = None
+    while out is None:
+        out = runner.tick()
+    assert out == ('CANCELLED', None) and tgt.data.shape_keys is None
