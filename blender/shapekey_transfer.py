@@ -1,13 +1,15 @@
 """Named shape-key transfer: the source's shape keys become target keys of the same names.
 
-For each chosen source key the pose it shows alone at 1 (Basis + key - its relative key) is
+For each chosen source key the pose it shows alone at 1 (Basis + key - its relative key, times
+the weights of the key's vertex group when it has one) is
 transferred through the stored correspondence (one batched :class:`~..solver.TransferSolver`
 solve for all keys), and written as the target key of that name, relative to the target key of
 the source's relative key's name, so that alone at 1 it shows the transferred pose
 (:mod:`..solver.blendshapes`).  New keys copy the source key's ``slider_min``/``slider_max``,
 ``interpolation``, ``mute`` and ``value``, and its driver (``key_blocks["NAME"].value``) with the
 expression and variables; variables pointing at the source's shape-key datablock are re-pointed
-at the target's.
+at the target's.  A source key's vertex group is baked into the transferred pose (the target key
+gets none).
 
 Ownership mark: the target's ``Key`` datablock holds the ID property :data:`MARK`,
 ``{target key name: {"source": source key name, "checksum": digest}}`` for the keys this add-on
@@ -129,7 +131,18 @@ def read_source_keys(src, names):
         return cache[name]
     K = np.stack([co(nm) for nm in order]).astype(np.float64)
     R = np.stack([co(relmap[nm]) for nm in order]).astype(np.float64)
-    poses = key_poses(basis, K, R)
+    groups = {nm: key.key_blocks[nm].vertex_group for nm in order}
+    W = None
+    if any(g and src.vertex_groups.get(g) is not None for g in groups.values()):
+        W = np.ones((len(order), n))
+        cache_w = {}
+        for i, nm in enumerate(order):
+            g = groups[nm]
+            if g and src.vertex_groups.get(g) is not None:
+                if g not in cache_w:
+                    cache_w[g] = group_weights(src, g)
+                W[i] = cache_w[g]
+    poses = key_poses(basis, K, R, W)
     info = {}
     for nm in order:
         kb = key.key_blocks[nm]
@@ -137,6 +150,20 @@ def read_source_keys(src, names):
                     "slider_min": kb.slider_min, "slider_max": kb.slider_max,
                     "interpolation": kb.interpolation, "mute": kb.mute, "value": kb.value}
     return order, info, poses, basis
+
+
+def group_weights(obj, name) -> np.ndarray:
+    """Per-vertex weights ``(n,)`` of the vertex group ``name`` (0 where a vertex is not in it).
+
+    Blender has no bulk access to vertex-group weights, so this walks the vertices once per
+    group (only for keys that have a vertex group)."""
+    idx = obj.vertex_groups[name].index
+    w = np.zeros(len(obj.data.vertices))
+    for v in obj.data.vertices:
+        for g in v.groups:
+            if g.group == idx:
+                w[v.index] = g.weight
+    return w
 
 
 # ------------------------------------------------------------------------------ ownership mark

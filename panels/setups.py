@@ -46,7 +46,13 @@ def draw_shape_keys(col, s):
     row.operator("deformation_transfer.shape_keys_select", text="All", icon='CHECKBOX_HLT').use = True
     row.operator("deformation_transfer.shape_keys_select", text="None", icon='CHECKBOX_DEHLT').use = False
     col.prop(opts, "overwrite_user_keys")
-    col.label(text="Source reference: its Basis shape key", icon='INFO')
+    if s.source_reference != 'REST':
+        box = col.box()
+        box.alert = True
+        box.label(text="Shape keys need Reference: Undeformed mesh", icon='ERROR')
+        box.label(text="(the source's Basis), then Fit again", icon='BLANK1')
+    else:
+        col.label(text="Source reference: its Basis shape key", icon='INFO')
 
 
 class DT_PT_setups(bpy.types.Panel):

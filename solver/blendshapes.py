@@ -63,11 +63,12 @@ def relative_order(names, relative, reference):
     return sorted(names, key=lambda n: (depth[n], pos[n]))
 
 
-def key_poses(basis, keys, relative_keys):
-    """Poses shown by each key alone at 1: ``basis + keys - relative_keys``.
+def key_poses(basis, keys, relative_keys, weights=None):
+    """Poses shown by each key alone at 1: ``basis + weights * (keys - relative_keys)``.
 
     ``basis`` (n, 3); ``keys`` (k, n, 3); ``relative_keys`` (k, n, 3) (the key each one is relative
-    to; the basis itself for keys relative to the Basis).  Returns (k, n, 3) float64.
+    to; the basis itself for keys relative to the Basis); ``weights`` optional (k, n) per-vertex
+    factors (a key's vertex group; None = 1 everywhere).  Returns (k, n, 3) float64.
     """
     basis = np.asarray(basis, dtype=np.float64)
     keys = np.asarray(keys, dtype=np.float64)
@@ -82,6 +83,11 @@ def key_poses(basis, keys, relative_keys):
     if len(keys) != len(rel):
         raise ShapeKeyError("Every shape key needs its relative key")
     out = keys - rel
+    if weights is not None:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != out.shape[:2]:
+            raise ShapeKeyError(f"Key weights must have shape {out.shape[:2]}, got {w.shape}")
+        out *= w[:, :, None]
     out += basis
     if not np.isfinite(out).all():
         raise ShapeKeyError("A shape key contains non-finite coordinates")

@@ -635,3 +635,36 @@ def test_modal_cancel_of_a_shape_key_transfer_changes_nothing():
     while out is None:
         out = runner.tick()
     assert out == ('CANCELLED', None) and tgt.data.shape_keys is None
+
+
+def _evaluated_local(obj):
+    dg = bpy.context.evaluated_depsgraph_get()
+    me = obj.evaluated_get(dg).to_mesh()
+    V = np.array([v.co[:] for v in me.vertices])
+    obj.evaluated_get(dg).to_mesh_clear()
+    return V
+
+
+def test_vertex_group_of_a_key_is_baked_into_the_pose_and_frame_reference_is_refused():
+    scene, src, tgt = _identity_scene()
+    g = src.vertex_groups.new(name="L")
+    V = _co(src.data.shape_keys.reference_key)
+    g.add([i for i in range(len(V)) if V[i, 0] > 0], 1.0, 'REPLACE')
+    g.add([i for i in range(len(V)) if V[i, 0] <= 0 and V[i, 2] > 2], 0.25, 'REPLACE')
+    key = src.data.shape_keys
+    key.key_blocks["Smile"].vertex_group = "L"
+    assert _transfer() == {'FINISHED'}
+    tkey = tgt.data.shape_keys
+    assert tkey.key_blocks["Smile"].vertex_group == ""
+    for obj in (src, tgt):  # what Blender shows with Smile alone at 1
+        for kb in obj.data.shape_keys.key_blocks[1:]:
+            kb.value = 1.0 if kb.name == "Smile" else 0.0
+            kb.driver_remove("value")
+    bpy.context.view_layer.update()
+    shown_src, shown_tgt = _evaluated_local(src), _evaluated_local(tgt)
+    assert np.abs(shown_src - V).max() > 0.1  # the key does something, only where weighted
+    assert np.abs(shown_src - V)[(V[:, 0] <= 0) & (V[:, 2] <= 2)].max() == 0.0
+    assert np.abs(shown_tgt - shown_src).max() < 2e-5
+    # a frame reference cannot be the source reference of shape keys
+    scene.deformation_transfer.source_reference = 'FRAME'
+    _transfer_fails("Undeformed mesh")
