@@ -13,8 +13,8 @@ gets none).
 
 Ownership mark: the target's ``Key`` datablock holds the ID property :data:`MARK`,
 ``{target key name: {"source": source key name, "checksum": digest}}`` for the keys this add-on
-wrote (a digest of the float32 coordinates written, :func:`..solver.blendshapes.data_checksum`).  It is re-validated on every run: an entry
-whose key is gone or whose coordinates differ from what was written (the user sculpted or
+wrote (a digest of the float32 coordinates written, :func:`..solver.blendshapes.data_checksum`).
+It is re-validated on every run: an entry whose key is gone or whose coordinates differ from what was written (the user sculpted or
 recreated it) is dropped, and that key counts as the user's.  Re-running rewrites only the
 coordinates (and relative key) of owned keys, keeping their names, values, mute, slider ranges,
 drivers and animation; user keys with a chosen name are left alone (reported) unless
