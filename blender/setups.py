@@ -152,7 +152,6 @@ def add(scene, duplicate=False):
     if duplicate:
         copy_group(src.state, item.state)
         _copy_corr(src, item)
-        item.name = default_name(scene, item.state)
         base = src.name + " copy"
         names = {it.name for it in col if it != item}
         item.name, n = base, 2
