@@ -115,10 +115,12 @@ def data_checksum(co) -> str:
 
 
 def affine(matrix, points):
-    """Apply a ``(4, 4)`` affine matrix to points ``(..., 3)`` as one matrix product (fast for
-    stacks of poses); float64 ``(..., 3)``."""
+    """Apply a ``(4, 4)`` affine matrix to points ``(..., 3)``; float64 ``(..., 3)``.
+
+    (A stacked ``matmul`` with the 3x3 part: measured faster than one tall ``(N, 3) @ (3, 3)``
+    product, which BLAS handles poorly for a 3-wide matrix.)"""
     P = np.asarray(points, dtype=np.float64)
     M = np.asarray(matrix, dtype=np.float64)
-    out = P.reshape(-1, 3) @ M[:3, :3].T
+    out = P @ M[:3, :3].T
     out += M[:3, 3]
-    return out.reshape(P.shape)
+    return out
