@@ -668,3 +668,28 @@ def test_vertex_group_of_a_key_is_baked_into_the_pose_and_frame_reference_is_ref
     # a frame reference cannot be the source reference of shape keys
     scene.deformation_transfer.source_reference = 'FRAME'
     _transfer_fails("Undeformed mesh")
+
+
+def test_transfer_all_runs_each_setup_by_its_source_kind():
+    from deformation_transfer.blender import shapekeys
+    scene, src, targets = _three_setups()
+    kb = src.data.shape_keys.key_blocks["Smile"]
+    for f, v in ((1, 0.0), (3, 1.0)):
+        kb.value = v
+        kb.keyframe_insert("value", frame=f)
+    setups.activate(scene, 1)
+    s = scene.deformation_transfer
+    s.source_kind, s.use_scene_range, s.frame_start, s.frame_end = 'ANIMATION', False, 1, 3
+    setups.activate(scene, 0)
+    res = jobs.run_sync(setups.transfer_all_job(scene))
+    assert len(res["done"]) == 3
+    assert [k.name for k in shapekeys.transfer_keys(targets[1])] == ["DT 0001", "DT 0002", "DT 0003"]
+    assert "Smile" not in targets[1].data.shape_keys.key_blocks
+    for t in (targets[0], targets[2]):
+        assert "Smile" in t.data.shape_keys.key_blocks and not shapekeys.transfer_keys(t)
+    assert setups.items(scene)[1].state.source_kind == 'ANIMATION' and s.source_kind == 'SHAPE_KEYS'
+    # DT 0003 is the source as Blender shows it at frame 3 (same shape, identity correspondence)
+    shown = S.evaluated_local(src, 3)
+    dt3 = _co(targets[1].data.shape_keys.key_blocks["DT 0003"])
+    assert np.abs(shown - _co(src.data.shape_keys.reference_key)).max() > 0.1
+    assert np.abs(dt3 - shown).max() < 1e-5
