@@ -693,3 +693,36 @@ def test_transfer_all_runs_each_setup_by_its_source_kind():
     dt3 = _co(targets[1].data.shape_keys.key_blocks["DT 0003"])
     assert np.abs(shown - _co(src.data.shape_keys.reference_key)).max() > 0.1
     assert np.abs(dt3 - shown).max() < 1e-5
+
+
+def test_relative_key_not_chosen_must_exist_on_the_target():
+    scene, src, tgt = _identity_scene()
+    with pytest.raises(ValueError, match="relative to 'Smile'.*choose 'Smile' too"):
+        jobs.run_sync(shapekey_transfer.transfer_job(scene, pattern="*Corrective"))
+    assert tgt.data.shape_keys is None
+    res = jobs.run_sync(shapekey_transfer.transfer_job(scene, pattern="Smile"))  # both Smile keys
+    assert res["order"] == ["Smile", "Smile Corrective"]
+    res = jobs.run_sync(shapekey_transfer.transfer_job(scene, pattern="*Corrective"))
+    assert res["updated"] == ["Smile Corrective"]
+    tk = tgt.data.shape_keys.key_blocks
+    assert tk["Smile Corrective"].relative_key == tk["Smile"]
+    assert np.abs(_pose(tgt, "Smile Corrective") - _pose(src, "Smile Corrective")).max() < 1e-5
+
+
+def test_driver_on_a_unicode_63_byte_key_driven_by_a_dotted_name():
+    scene, src, tgt = _identity_scene()
+    ctrl = bpy.data.objects.new("ctrl.face ü", None)
+    scene.collection.objects.link(ctrl)
+    ctrl["jaw.open"] = 0.0
+    fc = src.data.shape_keys.key_blocks[LONG].driver_add("value")
+    v = fc.driver.variables.new()
+    v.name, v.type = "j", 'SINGLE_PROP'
+    v.targets[0].id, v.targets[0].data_path = ctrl, '["jaw.open"]'
+    fc.driver.type, fc.driver.expression = 'SCRIPTED', "j"
+    assert _transfer() == {'FINISHED'}
+    for x in (0.2, 0.9, 0.0):
+        ctrl["jaw.open"] = x
+        ctrl.update_tag()
+        bpy.context.view_layer.update()
+        assert tgt.data.shape_keys.key_blocks[LONG].value == pytest.approx(x, abs=1e-6)
+        assert src.data.shape_keys.key_blocks[LONG].value == pytest.approx(x, abs=1e-6)
