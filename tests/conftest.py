@@ -30,16 +30,23 @@ def build_extension():
 
 
 @pytest.fixture(scope="session")
-def default_zip(tmp_path_factory, build_extension):
-    """The default build for linux-x64 (wheels for every supported Python), made entirely under a
-    temporary folder: the checkout's wheel cache is only read (hard-linked), never written."""
-    tmp = tmp_path_factory.mktemp("default_zip")
-    wheels = tmp / "wheels"
+def wheel_cache(tmp_path_factory):
+    """A temporary wheel cache for test builds, seeded from the checkout's ``wheels/`` (hard
+    links: the checkout is only read, never written); missing wheels are downloaded into it."""
+    wheels = tmp_path_factory.mktemp("wheel_cache") / "wheels"
     cache = os.path.join(REPO, "wheels")
     if os.path.isdir(cache):
         shutil.copytree(cache, wheels, copy_function=os.link)
+    return str(wheels)
+
+
+@pytest.fixture(scope="session")
+def default_zip(tmp_path_factory, build_extension, wheel_cache):
+    """The default build for linux-x64 (wheels for every supported Python), made entirely under
+    temporary folders."""
+    tmp = tmp_path_factory.mktemp("default_zip")
     return build_extension.build(["linux-x64"], build_extension.DEFAULT_PYTHONS, str(tmp / "dist"),
-                                 validate=True, wheels_dir=str(wheels), stage_root=str(tmp / "stage"))
+                                 validate=True, wheels_dir=wheel_cache, stage_root=str(tmp / "stage"))
 
 
 def pytest_sessionfinish(session, exitstatus):
