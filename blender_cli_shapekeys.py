@@ -47,6 +47,9 @@ def _parser():
     p.add_argument("--correspondence", choices=("stored", "identity"), default="stored")
     p.add_argument("--save", action="store_true", help="save the .blend with the results")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--json-out", metavar="FILE", default=None,
+                   help="write that JSON object to FILE (atomically): parse this, not stdout, "
+                        "where Blender prints its own lines")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     return p
 
@@ -69,7 +72,13 @@ def main(argv, stdout=None, stderr=None) -> int:
     path = os.path.abspath(args.blend)
     if not os.path.isfile(path):
         raise cli.UsageError(f"--blend '{args.blend}' is not a file")
-    rep = cli.Reporter("transfer", args.json, args.quiet, stdout=stdout, stderr=stderr)
+    extra = {}
+    if args.json_out is not None:  # the robust-cli branch's --json-out, where the cli has it
+        if not hasattr(cli, "check_json_out"):
+            raise cli.UsageError("--json-out is not supported by this version")
+        cli.check_json_out(args)
+        extra["json_out"] = args.json_out
+    rep = cli.Reporter("transfer", args.json, args.quiet, stdout=stdout, stderr=stderr, **extra)
     import bpy
 
     from .blender import geometry, jobs, pipeline, setups, shapekey_transfer

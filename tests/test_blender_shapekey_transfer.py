@@ -726,3 +726,19 @@ def test_driver_on_a_unicode_63_byte_key_driven_by_a_dotted_name():
         bpy.context.view_layer.update()
         assert tgt.data.shape_keys.key_blocks[LONG].value == pytest.approx(x, abs=1e-6)
         assert src.data.shape_keys.key_blocks[LONG].value == pytest.approx(x, abs=1e-6)
+
+
+def test_headless_json_out(tmp_path):
+    import json
+
+    from deformation_transfer import cli
+    if not hasattr(cli, "check_json_out"):
+        pytest.skip("this cli has no --json-out")
+    scene, src, tgt = _identity_scene()
+    path = str(tmp_path / "f.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    out = tmp_path / "r.json"
+    code, _, err = _cli(["transfer", "--blend", path, "--source", "Src", "--target", "Tgt",
+                         "--shape-keys", "--save", "--json-out", str(out), "-q"])
+    assert code == 0, err
+    assert json.loads(out.read_text())["created"][0] == "Smile"
