@@ -1,9 +1,8 @@
 """Named shape-key transfer: the source's shape keys become target keys of the same names.
 
 For each chosen source key the pose it shows alone at 1 (Basis + key - its relative key, times
-the weights of the key's vertex group when it has one) is
-transferred through the stored correspondence (one batched :class:`~..solver.TransferSolver`
-solve for all keys), and written as the target key of that name, relative to the target key of
+the weights of the key's vertex group when it has one) is transferred through the stored
+correspondence (one batched :class:`~..solver.TransferSolver` solve for all keys), and written as the target key of that name, relative to the target key of
 the source's relative key's name, so that alone at 1 it shows the transferred pose
 (:mod:`..solver.blendshapes`).  New keys copy the source key's ``slider_min``/``slider_max``,
 ``interpolation``, ``mute`` and ``value``, and its driver (``key_blocks["NAME"].value``) with the
@@ -14,8 +13,9 @@ gets none).
 Ownership mark: the target's ``Key`` datablock holds the ID property :data:`MARK`,
 ``{target key name: {"source": source key name, "checksum": digest}}`` for the keys this add-on
 wrote (a digest of the float32 coordinates written, :func:`..solver.blendshapes.data_checksum`).
-It is re-validated on every run: an entry whose key is gone or whose coordinates differ from what was written (the user sculpted or
-recreated it) is dropped, and that key counts as the user's.  Re-running rewrites only the
+It is re-validated on every run: an entry whose key is gone or whose coordinates differ from
+what was written (the user sculpted or recreated it) is dropped, and that key counts as the
+user's.  Re-running rewrites only the
 coordinates (and relative key) of owned keys, keeping their names, values, mute, slider ranges,
 drivers and animation; user keys with a chosen name are left alone (reported) unless
 ``overwrite_user_keys`` is on.  The target's reference (Basis) key is never written.
