@@ -101,12 +101,13 @@ def main(argv, stdout=None, stderr=None) -> int:
                 print(f"{PROG_ERR}: warning: setup '{name}' not done: {cli._one_line(msg)}",
                       file=rep.stderr, flush=True)
             done = [n for n, _ in res["done"]]
+            failed = ", ".join(n for n, _ in res["failed"])
             _save(args, rep, bpy, path)
             return rep.finish({"blend": path, "setups_done": done,
                                "failed": [{"setup": n, "error": m} for n, m in res["failed"]],
                                "saved": bool(args.save)},
                               f"transferred {len(done)} setup(s)"
-                              + (f"; not done: {', '.join(n for n, _ in res['failed'])}" if res["failed"] else "")
+                              + (f"; not done: {failed}" if failed else "")
                               + f"; saved {path}")
         original = getattr(scene, setups.LOADED) if len(col) else None
         if args.setup is not None:

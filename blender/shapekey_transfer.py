@@ -4,8 +4,9 @@ For each chosen source key the pose it shows alone at 1 (Basis + key - its relat
 the weights of the key's vertex group when it has one) is transferred through the stored
 correspondence (one batched :class:`~..solver.TransferSolver` solve for all keys), and written
 as the target key of that name, relative to the target key of the source's relative key's name,
-so that alone at 1 it shows the transferred pose (:mod:`..solver.blendshapes`).  New keys copy the source key's ``slider_min``/``slider_max``,
-``interpolation``, ``mute`` and ``value``, and its driver (``key_blocks["NAME"].value``) with the
+so that alone at 1 it shows the transferred pose (:mod:`..solver.blendshapes`).  New keys copy
+the source key's ``slider_min``/``slider_max``, ``interpolation``, ``mute`` and ``value``, and
+its driver (``key_blocks["NAME"].value``) with the
 expression and variables; variables pointing at the source's shape-key datablock are re-pointed
 at the target's.  A source key's vertex group is baked into the transferred pose (the target key
 gets none).

@@ -28,7 +28,8 @@ def relative_order(names, relative, reference):
 
     Returns the chosen names in an order where every key comes after the chosen key it is relative
     to (stable: source order otherwise).  Raises :class:`ShapeKeyError` for a key relative to itself
-    and for a cycle of relative keys (A -> B -> ... -> A) on the chains of relative keys starting at the chosen keys.
+    and for a cycle of relative keys (A -> B -> ... -> A) on the chains of relative keys starting
+    at the chosen keys.
     """
     names = list(names)
     if len(set(names)) != len(names):
