@@ -5,8 +5,9 @@
     blender -b --command deformation_transfer transfer --blend FILE --setup NAME [--keys PATTERN] [--save]
     blender -b --command deformation_transfer transfer --blend FILE --all [--save]
 
-``--shape-keys`` transfers the source's named shape keys onto the target (the stored setup of
-that source -> target becomes active when there is one).  ``--setup NAME`` runs one stored setup
+``--shape-keys`` transfers the source's named shape keys onto the target (using the stored setup
+of that source -> target when there is one; in a file with setups but none for this pair, a new
+setup is added, the others are left as they are; the file's active setup stays active).  ``--setup NAME`` runs one stored setup
 as it is set up (its source kind: shape keys or animation), ``--all`` every stored setup in turn:
 a setup that cannot run (its target deleted ...) is reported by name on stderr (``warning:``)
 and in the JSON's ``failed``, the others are done, and the exit status stays 0.  Other bad
@@ -125,10 +126,12 @@ def main(argv, stdout=None, stderr=None) -> int:
                     raise cli.UsageError(f"--{role} '{name}': no such object in the file")
                 geometry.check_mesh_object(obj, role)
                 objs.append(obj)
-            for j, it in enumerate(col):  # the stored setup of this pair, when there is one
-                if it.state.source == objs[0] and it.state.target == objs[1]:
-                    setups.activate(scene, j)
-                    break
+            match = next((j for j, it in enumerate(col)
+                          if it.state.source == objs[0] and it.state.target == objs[1]), None)
+            if match is not None:    # the stored setup of this pair
+                setups.activate(scene, match)
+            elif len(col):           # the file's other setups stay as they are: a new one
+                setups.add(scene)
             st = scene.deformation_transfer
             st.source, st.target = objs
             st.source_kind = 'SHAPE_KEYS'

@@ -490,8 +490,8 @@ def test_headless_shape_keys_setup_and_all(tmp_path):
     for argv, match in ((["--setup", "Nope", "--save"], "no such setup"),
                         (["--source", "Src", "--target", "Tgt", "--shape-keys", "--keys", "zzz", "--save"],
                          "No shape key"),
-                        (["--source", "Tgt2", "--target", "Tgt", "--shape-keys", "--save"],
-                         "Stale correspondence")):
+                        (["--source", "Tgt2", "--target", "Tgt", "--shape-keys", "--save"],  # a new pair
+                         "No correspondence yet")):
         code, out, err = _cli(["transfer", "--blend", path] + argv + ["-q"])
         assert code == 2 and err.count("\n") == 1 and match in err and "error:" in err, (argv, err)
     assert os.path.getmtime(path) == mtime
@@ -742,3 +742,22 @@ def test_headless_json_out(tmp_path):
                          "--shape-keys", "--save", "--json-out", str(out), "-q"])
     assert code == 0, err
     assert json.loads(out.read_text())["created"][0] == "Smile"
+
+
+def test_headless_shape_keys_in_a_file_with_setups_adds_a_setup_for_a_new_pair(tmp_path):
+    scene, src, tgt = _identity_scene()
+    V, faces = S.tube(8, 10)
+    S.mesh_object("Hero", V, faces, location=(1, 9, 0), rotation=(0.2, 0, 0))
+    setups.ensure_list(scene)
+    path = str(tmp_path / "f.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    code, out, err = _cli(["transfer", "--blend", path, "--source", "Src", "--target", "Hero",
+                           "--shape-keys", "--correspondence", "identity", "--save", "-q"])
+    assert code == 0, err
+    bpy.ops.wm.open_mainfile(filepath=path)
+    scene = bpy.context.scene
+    col = setups.items(scene)
+    assert [it.state.target.name for it in col] == ["Tgt", "Hero"]
+    assert scene.deformation_transfer.target.name == "Tgt" and scene.deformation_transfer_setup_index == 0
+    assert storage.load(scene)[1]["target"] == "Tgt"            # the active setup's correspondence
+    assert len(bpy.data.objects["Hero"].data.shape_keys.key_blocks) == 6
