@@ -38,6 +38,10 @@ class DT_PT_objects(_Panel, bpy.types.Panel):
             ref = "Basis shape key" if s.target.data.shape_keys else "undeformed mesh"
             col.label(text=f"Target reference: {ref}", icon='INFO')
         col.separator()
+        col.prop(s, "source_kind", expand=True)
+        if s.source_kind == 'SHAPE_KEYS':
+            _setups.draw_shape_keys(col, s)
+            return
         col.prop(s, "use_scene_range")
         row = col.row(align=True)
         row.enabled = not s.use_scene_range
@@ -124,8 +128,11 @@ class DT_PT_transfer(_Panel, bpy.types.Panel):
     def draw(self, context):
         s = context.scene.deformation_transfer
         col = self.layout.column()
-        col.prop(s, "output", expand=True)
-        if s.output == 'POINT_CACHE':
+        if s.source_kind == 'SHAPE_KEYS':
+            col.label(text="Output: one target shape key per chosen source key", icon='SHAPEKEY_DATA')
+        else:
+            col.prop(s, "output", expand=True)
+        if s.output == 'POINT_CACHE' and s.source_kind != 'SHAPE_KEYS':
             col.prop(s, "cache_path")
         if s.target is not None and s.target.type == 'MESH':
             why = pointcache.other_deformers(s.target)
@@ -142,5 +149,6 @@ class DT_PT_transfer(_Panel, bpy.types.Panel):
 
 
 from . import editing as _editing  # noqa: E402  (Animation Editing; its sub-panel needs DT_PT_transfer first)
+from . import setups as _setups  # noqa: E402  (setup list, shape-key list)
 
-classes = (DT_UL_markers, DT_PT_objects, DT_PT_markers, DT_PT_correspondence, DT_PT_transfer) + _editing.classes
+classes = _setups.classes + (DT_UL_markers, DT_PT_objects, DT_PT_markers, DT_PT_correspondence, DT_PT_transfer) + _editing.classes
