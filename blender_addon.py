@@ -1,7 +1,7 @@
 """Registration of the Blender side (called by the package's register()/unregister())."""
 import bpy
 
-from .blender import editing as editing_properties, overlay, properties
+from .blender import editing as editing_properties, live, overlay, properties
 from . import blender_cli, operators, panels
 
 _classes = operators.classes + panels.classes
@@ -13,11 +13,13 @@ def register():
     for cls in _classes:
         bpy.utils.register_class(cls)
     overlay.register()  # no-op in background mode
+    live.register()  # live preview handlers (blender/live.py)
     blender_cli.register()  # blender --command deformation_transfer ...
 
 
 def unregister():
     blender_cli.unregister()
+    live.unregister()
     overlay.unregister()
     for cls in reversed(_classes):
         if getattr(cls, "is_registered", False):

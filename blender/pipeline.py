@@ -316,13 +316,15 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
     src, tgt = check_objects(settings)
     frames = frame_numbers(settings, scene)
     t0 = time.perf_counter()
-    Vs, Fs = read_source_reference(scene, settings, src, view_layer)
-    Vt, Ft = geometry.read_rest(tgt)
-    corr = load_correspondence(scene, src, tgt, settings, Vs, Fs, Vt, Ft)
-    output = settings.output
-    path = cache_path_for(settings, blend_filepath, tgt) if output == 'POINT_CACHE' else None
-    n = len(src.data.vertices)
-    src_frames = yield from read_frames_stepwise(scene, view_layer, src, frames, "source", 0.5)
+    from . import live
+    with live.paused():  # no live solve for the frames this job steps through
+        Vs, Fs = read_source_reference(scene, settings, src, view_layer)
+        Vt, Ft = geometry.read_rest(tgt)
+        corr = load_correspondence(scene, src, tgt, settings, Vs, Fs, Vt, Ft)
+        output = settings.output
+        path = cache_path_for(settings, blend_filepath, tgt) if output == 'POINT_CACHE' else None
+        n = len(src.data.vertices)
+        src_frames = yield from read_frames_stepwise(scene, view_layer, src, frames, "source", 0.5)
     t_read = time.perf_counter() - t0
     # transfer with an edit of one source frame (issue 5; blender/editing.py): None when off
     from . import editing
@@ -349,6 +351,7 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
     local = geometry.to_local(tgt, world)
     # ---- the scene changes only from here on
     t2 = time.perf_counter()
+    live.stop(tgt)  # Bake: a live target is restored (Live off) before the result is written
     pointcache.write_result(tgt, local, frames, output, path)
     t_write = time.perf_counter() - t2
     timings = {"read_s": t_read, "factor_s": t_factor, "solve_s": t_solve, "write_s": t_write,

@@ -1,4 +1,4 @@
 """Operators of the add-on (thin: they call blender/ and the core)."""
-from . import display, editing, jobs, markers
+from . import display, editing, jobs, live, markers
 
-classes = jobs.classes + markers.classes + display.classes + editing.classes
+classes = jobs.classes + markers.classes + display.classes + editing.classes + live.classes

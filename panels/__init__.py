@@ -1,7 +1,7 @@
 """3D View sidebar panels, tab "Deformation Transfer" (layout only; no logic)."""
 import bpy
 
-from ..blender import colors, pipeline, pointcache, storage
+from ..blender import colors, live, pipeline, pointcache, storage
 
 CATEGORY = "Deformation Transfer"
 
@@ -134,9 +134,13 @@ class DT_PT_transfer(_Panel, bpy.types.Panel):
                 box.alert = True
                 box.label(text=f"Target has deforming modifiers: {', '.join(why)}", icon='ERROR')
                 box.label(text="The result would be deformed twice: disable them", icon='BLANK1')
-        row = col.row()
+        is_live = live.is_live(s.target)
+        row = col.row(align=True)
         row.scale_y = 1.4
-        row.operator("deformation_transfer.transfer", icon='PLAY')
+        row.operator("deformation_transfer.transfer", icon='PLAY', text="Bake" if is_live else "Transfer")
+        row.operator("deformation_transfer.live", text="Live", icon='REC', depress=is_live).enable = not is_live
+        if is_live:
+            col.label(text=live.status_text(s.target), icon='INFO')
         if s.transfer_timings:
             col.label(text=s.transfer_timings)
 
