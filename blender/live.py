@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import contextlib
 import sys
+import threading
 import time
 
 import numpy as np
@@ -58,7 +59,7 @@ _MAX_MESSAGES = 50
 
 # ------------------------------------------------------------------------------- runtime state
 _registry: dict = {}          # target object name -> LiveEntry
-_state = {"guard": 0, "paused": 0}
+_state = {"guard": 0, "paused": 0, "render_refused": set()}
 messages: list = []           # (level, text) of the reports made from handlers (newest last)
 
 
@@ -94,7 +95,7 @@ def report(level, text):
     if bpy is not None:
         try:
             op = getattr(bpy.ops.deformation_transfer, "live_report", None)
-            if op is not None and not bpy.app.background:
+            if op is not None and not bpy.app.background and threading.current_thread() is threading.main_thread():
                 op(level=level, message=text)
                 shown = True
         except Exception:
@@ -566,15 +567,49 @@ def _persistent(fn):
     return bpy.app.handlers.persistent(fn) if bpy is not None else fn
 
 
+def render_refusal(scene, entry, depsgraph):
+    """Why a render frame cannot show the live pose of ``entry`` ('' when it can).
+
+    An animation render (F12 on a range, ``blender -b file.blend -a``) calls ``frame_change_post``
+    with the render depsgraph on every frame, and the live pose written there is what is rendered
+    (tested against the baked render). Two cases cannot work and are refused with a report (the
+    target is not changed during that render): a render from the interface without Render > Lock
+    Interface (the handler would change data the viewport draws from another thread; Blender's
+    handler documentation asks for the lock), and a source disabled in renders (the render
+    depsgraph does not deform it, so its pose there is the undeformed mesh)."""
+    if not bpy.app.background and not scene.render.use_lock_interface:
+        return ("the render runs beside the interface: enable Render > Lock Interface to render the "
+                "live pose, or Bake (Transfer) first")
+    names = {o.original.name for o in depsgraph.objects}
+    if entry.source_name not in names:
+        return (f"its source '{entry.source_name}' is disabled in renders, so the render does not "
+                "deform it: hide it from the camera instead (Object > Visibility), or Bake first")
+    return ""
+
+
 @_persistent
 def on_frame_change(scene, depsgraph=None):
     if _state["guard"] or _state["paused"] or not _registry:
         return
     if depsgraph is None:
         depsgraph = bpy.context.evaluated_depsgraph_get()
+    rendering = getattr(depsgraph, "mode", 'VIEWPORT') == 'RENDER'
     for entry in list(_registry.values()):
-        if entry.scene_name == scene.name:
-            _solve_entry(entry, scene, depsgraph)
+        if entry.scene_name != scene.name:
+            continue
+        if rendering:
+            why = render_refusal(scene, entry, depsgraph)
+            if why:
+                if entry.target_name not in _state["render_refused"]:
+                    _state["render_refused"].add(entry.target_name)
+                    report('ERROR', f"Live preview of '{entry.target_name}' is not rendered: {why}")
+                continue
+        _solve_entry(entry, scene, depsgraph)
+
+
+@_persistent
+def on_render_init(*_args):
+    _state["render_refused"].clear()
 
 
 @_persistent
@@ -635,7 +670,7 @@ def on_undo_redo(*_args):
 def _handlers():
     return (("frame_change_post", on_frame_change), ("depsgraph_update_post", on_depsgraph_update),
             ("load_pre", on_load_pre), ("load_post", on_load_post), ("undo_post", on_undo_redo),
-            ("redo_post", on_undo_redo))
+            ("redo_post", on_undo_redo), ("render_init", on_render_init))
 
 
 def register():

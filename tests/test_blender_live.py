@@ -480,3 +480,77 @@ def test_edit_is_included_live(scene):
         assert np.abs(baked - shown[f]).max() <= 1e-6 * diag
     # and the edit made a difference
     assert np.abs(shown[4] - plain.transfer(_evaluated(src)) - _own_offsets(tgt)).max() > 0.01 * diag
+
+
+# -------------------------------------------------------------------------------- render
+def _render_setup(sc, src, tmp_path):
+    cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
+    sc.collection.objects.link(cam)
+    cam.location, cam.rotation_euler = (16, 0, 2.5), (np.pi / 2, 0, np.pi / 2)  # looking along -x
+    cam.data.type, cam.data.ortho_scale = 'ORTHO', 12
+    sc.camera = cam
+    sc.render.engine = 'CYCLES'
+    sc.cycles.samples = 1
+    sc.cycles.device = 'CPU'
+    sc.render.resolution_x = sc.render.resolution_y = 48
+    sc.render.resolution_percentage = 100
+    sc.render.film_transparent = True
+    sc.render.image_settings.file_format = 'PNG'
+    sc.frame_start, sc.frame_end, sc.frame_step = 1, 8, 7
+
+
+def _render(sc, prefix):
+    """Render the animation (frames 1 and 8); returns {frame: RGBA pixels}."""
+    sc.render.filepath = prefix
+    bpy.ops.render.render(animation=True)
+    out = {}
+    for f in (1, 8):
+        img = bpy.data.images.load(f"{prefix}{f:04d}.png")
+        px = np.empty(len(img.pixels), dtype=np.float32)
+        img.pixels.foreach_get(px)
+        bpy.data.images.remove(img)
+        out[f] = px
+    return out
+
+
+def test_render_of_an_animation_shows_the_live_pose_of_every_frame(tmp_path):
+    """The animation render calls frame_change_post with the render depsgraph on every frame: the
+    live pose is rendered, pixel for pixel what the baked shape keys render."""
+    S.reset()
+    src, arm, tgt = _pair("R", 0.0, own_keys=False)
+    sc = bpy.context.scene
+    _render_setup(sc, src, tmp_path)
+    src.visible_camera = False             # the source stays in the render, unseen
+    _live_on()
+    live_px = _render(sc, str(tmp_path / "live_"))
+    assert not any(level == 'ERROR' for level, _ in live.messages)
+    assert np.abs(live_px[1] - live_px[8]).max() > 0.5      # the pose changed between the frames
+    assert bpy.ops.deformation_transfer.transfer() == {'FINISHED'}   # Bake
+    baked_px = _render(sc, str(tmp_path / "baked_"))
+    for f in (1, 8):
+        assert np.abs(live_px[f] - baked_px[f]).max() <= 1e-3
+    S.reset()
+
+
+def test_render_refuses_clearly_when_the_source_is_disabled_in_renders(tmp_path):
+    S.reset()
+    src, arm, tgt = _pair("R", 0.0, own_keys=False)
+    sc = bpy.context.scene
+    _render_setup(sc, src, tmp_path)
+    src.hide_render = True                 # the render depsgraph would not deform the source
+    sc.frame_set(4)
+    _live_on()
+    kb = tgt.data.shape_keys.key_blocks[live.KEY_NAME]
+    shown = np.empty(3 * len(kb.data), dtype=np.float32)
+    kb.data.foreach_get("co", shown)
+    live.messages.clear()
+    sc.render.filepath = str(tmp_path / "hidden_")
+    bpy.ops.render.render(animation=True)
+    errors = [m for level, m in live.messages if level == 'ERROR']
+    assert len(errors) == 1 and "disabled in renders" in errors[0] and "Bake" in errors[0]
+    assert live.is_live(tgt)               # the viewport preview goes on
+    sc.frame_set(4)
+    after = np.empty_like(shown)
+    kb.data.foreach_get("co", after)
+    assert np.array_equal(after, shown)
+    S.reset()
