@@ -22,6 +22,9 @@ class DT_OT_live(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
+        s = polls.transfer_settings(context)
+        if s is not None and live.is_live(s.target):
+            return True  # it can always be turned off
         return polls.source_and_target(cls, context)
 
     def execute(self, context):
@@ -53,6 +56,10 @@ class DT_OT_live_report(bpy.types.Operator):
     level: EnumProperty(items=[('INFO', "Info", ""), ('WARNING', "Warning", ""), ('ERROR', "Error", "")],
                         default='INFO')
     message: StringProperty(default="")
+
+    @classmethod
+    def poll(cls, context):
+        return True  # a message can always be shown
 
     def execute(self, context):
         self.report({self.level}, self.message)

@@ -554,3 +554,33 @@ def test_render_refuses_clearly_when_the_source_is_disabled_in_renders(tmp_path)
     kb.data.foreach_get("co", after)
     assert np.array_equal(after, shown)
     S.reset()
+
+
+def test_transfer_panel_shows_live_toggle_bake_and_status(scene):
+    from deformation_transfer import panels
+    sc, src, arm, tgt = scene
+    log = []
+
+    class Layout:
+        def __getattr__(self, name):
+            if name in ("prop", "operator", "label"):
+                def call(*args, **kw):
+                    log.append((name, args, kw))
+                    return type("Props", (), {})()
+                return call
+            return lambda *a, **k: Layout()
+
+    def draw():
+        log.clear()
+        panels.DT_PT_transfer.draw(type("P", (), {"layout": Layout()})(), bpy.context)
+        return {(a[0] if a else "", kw.get("text", "")): kw for k, a, kw in log if k == "operator"}, \
+            [kw.get("text", "") for k, a, kw in log if k == "label"]
+    ops, labels = draw()
+    assert ops[("deformation_transfer.live", "Live")]["depress"] is False
+    assert ("deformation_transfer.transfer", "Transfer") in ops
+    _live_on()
+    sc.frame_set(3)
+    ops, labels = draw()
+    assert ops[("deformation_transfer.live", "Live")]["depress"] is True
+    assert ("deformation_transfer.transfer", "Bake") in ops
+    assert any(t.startswith("Live: ") and "ms per frame" in t for t in labels)
