@@ -186,8 +186,9 @@ def status_text(obj) -> str:
 def _check_target_editable(tgt):
     if tgt.library is not None or getattr(tgt.data, "library", None) is not None:
         raise BlenderInputError(f"The target '{tgt.name}' is linked from a library: Live needs a local mesh")
-    if tgt.data.users > 1:
-        raise BlenderInputError(f"The target mesh '{tgt.data.name}' is shared by {tgt.data.users} users: Live "
+    users = tgt.data.users - int(tgt.data.use_fake_user)
+    if users > 1:
+        raise BlenderInputError(f"The target mesh '{tgt.data.name}' is shared by {users} users: Live "
                                 "would change all of them (make it single-user first)")
     key = tgt.data.shape_keys
     if key is not None and not key.use_relative:
@@ -369,10 +370,13 @@ def _solve(entry, scene, depsgraph, view_layer=None):
     """Solve one live pair for the current state of ``depsgraph`` and write the target's key."""
     tgt = bpy.data.objects.get(entry.target_name)
     if tgt is None or not is_live(tgt):
-        raise BlenderInputError(f"The live target '{entry.target_name}' was deleted or renamed")
+        tgt = _renamed_target(entry)
+    if tgt is None:
+        raise BlenderInputError(f"The live target '{entry.target_name}' was deleted")
     src = _source_of(_mark(tgt))
     ps = _check_pair(scene, src, tgt)
-    entry.source_name = src.name
+    if entry.source_name != src.name:
+        entry.source_name = tgt[MARK]["source"] = src.name
     if src.mode == 'EDIT' or tgt.mode == 'EDIT':
         return False  # their mesh data is stale in Edit Mode; solved again after leaving it
     if view_layer is None:
@@ -410,6 +414,18 @@ def _solve(entry, scene, depsgraph, view_layer=None):
     entry.last_frame = (scene.frame_current, scene.frame_subframe)
     entry.status = status_text(tgt)
     return True
+
+
+def _renamed_target(entry):
+    """The live target of ``entry`` after a rename (a marked object the registry does not know,
+    for the same source); the registry is re-keyed. None when it was deleted."""
+    for obj in bpy.data.objects:
+        if is_live(obj) and obj.name not in _registry and str(_mark(obj).get("source", "")) == entry.source_name:
+            _registry.pop(entry.target_name, None)
+            entry.target_name = obj.name
+            _registry[obj.name] = entry
+            return obj
+    return None
 
 
 def _fail(entry, exc):

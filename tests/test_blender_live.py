@@ -584,3 +584,66 @@ def test_transfer_panel_shows_live_toggle_bake_and_status(scene):
     assert ops[("deformation_transfer.live", "Live")]["depress"] is True
     assert ("deformation_transfer.transfer", "Bake") in ops
     assert any(t.startswith("Live: ") and "ms per frame" in t for t in labels)
+
+
+def test_bake_to_a_point_cache_turns_live_off(scene, tmp_path):
+    sc, src, arm, tgt = scene
+    diag = _diag(tgt)
+    _live_on()
+    shown = {}
+    for f in (2, 7):
+        sc.frame_set(f)
+        # the Mesh Cache modifier replaces the vertices: the target's own keys are not added on top
+        shown[f] = _evaluated(tgt) - _own_offsets(tgt)
+    s = sc.deformation_transfer
+    s.output, s.cache_path = 'POINT_CACHE', str(tmp_path / "tgt.pc2")
+    assert bpy.ops.deformation_transfer.transfer() == {'FINISHED'}
+    assert not live.is_live(tgt) and live.entry_for(tgt) is None
+    assert [kb.name for kb in tgt.data.shape_keys.key_blocks] == ["Basis", "Bulge"]
+    assert tgt.modifiers[0].type == 'MESH_CACHE'
+    for f in (2, 7):
+        sc.frame_set(f)
+        assert np.abs(_evaluated(tgt) - shown[f]).max() <= 1e-5 * diag
+
+
+def test_renamed_target(scene):
+    """The correspondence is fitted for the objects' names: renamed and named back, Live goes on; a
+    lasting rename makes it stale, Live turns off and the renamed target is restored."""
+    sc, src, arm, tgt = scene
+    solver = _expected_solver(sc, src, tgt)
+    diag = _diag(tgt)
+    before = _snapshot(tgt)
+    _live_on()
+    entry = live.entry_for(tgt)
+    tgt.name = "Renamed"
+    tgt.name = "ATgt"
+    sc.frame_set(6)
+    assert live.entry_for(tgt) is entry and entry.solves == 2
+    assert np.abs(_evaluated(tgt) - solver.transfer(_evaluated(src)) - _own_offsets(tgt)).max() <= 1e-6 * diag
+    tgt.name = "Renamed"
+    sc.frame_set(7)
+    assert live.messages[-1][0] == 'ERROR' and "Fitted for" in live.messages[-1][1]
+    before["props"] = before["props"]
+    tgt.name = "ATgt"
+    _restored(before, tgt)
+
+
+def test_undo_of_a_pose_change_shows_the_restored_pose(scene):
+    sc, src, arm, tgt = scene
+    diag = _diag(tgt)
+    sc.frame_set(5)
+    _live_on()
+    bpy.ops.ed.undo_push(message="Live")
+    shown = _evaluated(tgt)
+    arm.pose.bones["upper"].rotation_euler = (0.1, 0.9, 0.3)
+    bpy.context.view_layer.update()
+    posed = _evaluated(tgt)
+    assert np.abs(posed - shown).max() > 0.01 * diag
+    bpy.ops.ed.undo_push(message="pose")
+    assert bpy.ops.ed.undo() == {'FINISHED'}
+    tgt, src = bpy.data.objects["ATgt"], bpy.data.objects["ASrc"]
+    assert live.is_live(tgt)
+    assert np.abs(_evaluated(tgt) - shown).max() <= 1e-6 * diag
+    assert bpy.ops.ed.redo() == {'FINISHED'}
+    tgt = bpy.data.objects["ATgt"]
+    assert np.abs(_evaluated(tgt) - posed).max() <= 1e-6 * diag
