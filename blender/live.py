@@ -638,34 +638,44 @@ def on_depsgraph_update(scene, depsgraph=None):
         return
     changed, moved, scene_updated = set(), set(), False
     for u in depsgraph.updates:
-        idv = getattr(u.id, "original", None) or u.id
-        if isinstance(idv, bpy.types.Object):
-            if u.is_updated_geometry or u.is_updated_transform:
-                changed.add(idv.name)
-            if u.is_updated_transform:
-                moved.add(idv.name)
-        elif isinstance(idv, bpy.types.Scene) and idv.name == scene.name:
+        try:
+            idv = getattr(u.id, "original", None) or u.id
+            if isinstance(idv, bpy.types.Object):
+                if u.is_updated_geometry or u.is_updated_transform:
+                    changed.add(idv.name)
+                if u.is_updated_transform:
+                    moved.add(idv.name)
+            elif isinstance(idv, bpy.types.Scene) and idv.name == scene.name:
+                scene_updated = True
+        except ReferenceError:  # an ID removed meanwhile
             scene_updated = True
     for entry in list(_registry.values()):
         if entry.scene_name != scene.name:
             continue
-        run = entry.source_name in changed or entry.target_name in moved
-        tgt = bpy.data.objects.get(entry.target_name)
-        edit_name = str(_mark(tgt).get("edit_object", "")) if is_live(tgt) and _mark(tgt).get("use_edit") else None
-        if tgt is None or not is_live(tgt):
-            run = True  # deleted or renamed: the solve reports it and turns Live off
-        if edit_name is not None and edit_name in changed:
-            entry.solver = None  # the edit's gradients changed: factorize again
-            run = True
-        if not run and scene_updated and entry.solver is not None:
-            try:
-                tgt = bpy.data.objects.get(entry.target_name)
-                src = _source_of(_mark(tgt)) if tgt is not None and is_live(tgt) else None
-                run = src is None or _signature(pair_settings(scene, src, tgt), tgt) != entry.signature
-            except Exception:
-                run = True
+        try:
+            run = _needs_solve(entry, scene, changed, moved, scene_updated)
+        except Exception as exc:  # never raise from the handler on every update
+            _fail(entry, exc)
+            continue
         if run:
             _solve_entry(entry, scene, depsgraph)
+
+
+def _needs_solve(entry, scene, changed, moved, scene_updated):
+    """Whether a depsgraph update concerns this live pair (see :func:`on_depsgraph_update`)."""
+    tgt = bpy.data.objects.get(entry.target_name)
+    if tgt is None or not is_live(tgt):
+        return True  # deleted or renamed: the solve finds it again, or reports and turns Live off
+    if entry.source_name in changed or entry.target_name in moved:
+        return True
+    mark = _mark(tgt)
+    if mark.get("use_edit") and str(mark.get("edit_object", "")) in changed:
+        entry.solver = None  # the edit's gradients changed: factorize again
+        return True
+    if scene_updated and entry.solver is not None:
+        src = _source_of(mark)
+        return src is None or _signature(pair_settings(scene, src, tgt), tgt) != entry.signature
+    return False
 
 
 @_persistent
