@@ -435,7 +435,9 @@ def _fail(entry, exc):
     tgt = bpy.data.objects.get(name)
     restored = ""
     try:
-        if tgt is not None and is_live(tgt):
+        if tgt is not None and is_live(tgt) and tgt.mode == 'EDIT':
+            restored = f"; leave Edit Mode on '{name}' and turn Live off to restore it"
+        elif tgt is not None and is_live(tgt):
             restore(tgt)
             restored = f"; '{name}' restored"
     except Exception as exc2:  # pragma: no cover - restoring must not raise from a handler
@@ -583,6 +585,16 @@ def _persistent(fn):
     return bpy.app.handlers.persistent(fn) if bpy is not None else fn
 
 
+def _of_scene(entry, scene):
+    """The entry belongs to ``scene`` (or its scene was renamed/removed: any scene showing it)."""
+    if entry.scene_name == scene.name:
+        return True
+    if entry.scene_name not in bpy.data.scenes and entry.target_name in scene.objects:
+        entry.scene_name = scene.name
+        return True
+    return False
+
+
 def render_refusal(scene, entry, depsgraph):
     """Why a render frame cannot show the live pose of ``entry`` ('' when it can).
 
@@ -611,7 +623,7 @@ def on_frame_change(scene, depsgraph=None):
         depsgraph = bpy.context.evaluated_depsgraph_get()
     rendering = getattr(depsgraph, "mode", 'VIEWPORT') == 'RENDER'
     for entry in list(_registry.values()):
-        if entry.scene_name != scene.name:
+        if not _of_scene(entry, scene):
             continue
         if rendering:
             why = render_refusal(scene, entry, depsgraph)
@@ -650,7 +662,7 @@ def on_depsgraph_update(scene, depsgraph=None):
         except ReferenceError:  # an ID removed meanwhile
             scene_updated = True
     for entry in list(_registry.values()):
-        if entry.scene_name != scene.name:
+        if not _of_scene(entry, scene):
             continue
         try:
             run = _needs_solve(entry, scene, changed, moved, scene_updated)
