@@ -647,3 +647,20 @@ def test_undo_of_a_pose_change_shows_the_restored_pose(scene):
     assert bpy.ops.ed.redo() == {'FINISHED'}
     tgt = bpy.data.objects["ATgt"]
     assert np.abs(_evaluated(tgt) - posed).max() <= 1e-6 * diag
+
+
+def test_a_new_fit_for_the_pair_is_picked_up(scene):
+    sc, src, arm, tgt = scene
+    _live_on()
+    entry = live.entry_for(tgt)
+    old_solver = entry.solver
+    sc.deformation_transfer.markers.remove(0)
+    assert bpy.ops.deformation_transfer.fit() == {'FINISHED'}
+    sc.frame_set(4)
+    assert live.is_live(tgt) and entry.solver is not old_solver      # factorized again, still live
+    solver = _expected_solver(sc, src, tgt)
+    diag = _diag(tgt)
+    assert np.abs(_evaluated(tgt) - solver.transfer(_evaluated(src)) - _own_offsets(tgt)).max() <= 1e-6 * diag
+    # the copy in the mark follows: a reload uses the new fit
+    assert float(storage.decode(tgt[live.MARK]["corr"]["meta"])["time"]) == \
+        float(storage.load_meta(sc)["time"])
