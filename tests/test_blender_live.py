@@ -664,3 +664,34 @@ def test_a_new_fit_for_the_pair_is_picked_up(scene):
     # the copy in the mark follows: a reload uses the new fit
     assert float(storage.decode(tgt[live.MARK]["corr"]["meta"])["time"]) == \
         float(storage.load_meta(sc)["time"])
+
+
+def test_a_source_shape_key_value_change_is_followed(scene):
+    sc, src, arm, tgt = scene
+    V = np.empty(3 * len(src.data.vertices), dtype=np.float32)
+    src.data.vertices.foreach_get("co", V)
+    src.shape_key_add(name="Basis", from_mix=False)
+    fat = src.shape_key_add(name="Fat", from_mix=False)
+    fat.data.foreach_set("co", (V.reshape(-1, 3) * [1.5, 1.5, 1.0]).ravel())
+    fat.value = 0.0
+    bpy.context.view_layer.update()
+    _live_on()
+    entry = live.entry_for(tgt)
+    n = entry.solves
+    before = _evaluated(tgt)
+    fat.value = 0.8
+    bpy.context.view_layer.update()
+    assert entry.solves == n + 1
+    assert np.abs(_evaluated(tgt) - before).max() > 0.01 * _diag(tgt)
+
+
+def test_unregister_removes_the_handlers():
+    handlers = [(name, fn) for name, fn in live._handlers()]
+    assert all(fn in getattr(bpy.app.handlers, name) for name, fn in handlers)
+    deformation_transfer.unregister()
+    try:
+        assert not any(fn in getattr(bpy.app.handlers, name) for name, fn in handlers)
+        assert not live.entries()
+    finally:
+        deformation_transfer.register()
+    assert all(getattr(bpy.app.handlers, name).count(fn) == 1 for name, fn in handlers)
