@@ -468,6 +468,8 @@ def start(scene, src, tgt, view_layer=None, depsgraph=None):
         raise BlenderInputError(f"Live is already on for '{tgt.name}'")
     if is_live(src):
         raise BlenderInputError(f"The source '{src.name}' is itself a live target: turn its Live off first")
+    if any(str(_mark(o).get("source", "")) == tgt.name for o in live_targets()):
+        raise BlenderInputError(f"The target '{tgt.name}' is the source of a live preview: chains are not live")
     _check_target_editable(tgt)
     ps = _check_pair(scene, src, tgt)
     t0 = time.perf_counter()
