@@ -363,7 +363,6 @@ def _write(tgt, data):
         raise BlenderInputError(f"The live shape key of '{tgt.name}' was removed or renamed")
     kb.data.foreach_set("co", data)
     tgt.data.shape_keys.update_tag()
-    tgt.data.update_tag()
 
 
 def _solve(entry, scene, depsgraph, view_layer=None):
