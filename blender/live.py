@@ -694,6 +694,7 @@ def _needs_solve(entry, scene, changed, moved, scene_updated):
 @_persistent
 def on_load_pre(*_args):
     _registry.clear()
+    _state["paused"] = _state["guard"] = 0  # a job that never closed cannot keep Live paused
 
 
 @_persistent
