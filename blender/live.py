@@ -79,6 +79,7 @@ class LiveEntry:
         self.out_buf = None      # (n_t * 3,) float32: the pose written to the key
         self.n_source = self.n_target = 0
         self.target_inv = None   # (4, 4) inverse of the target's matrix_world at build time
+        self.source_matrix = None  # (4, 4) the source's matrix_world at build time
         self.solves = 0
         self.timings = {}
         self.prepare_s = 0.0
@@ -329,6 +330,7 @@ def _build(entry, scene, src, tgt, view_layer, ps):
     entry.src_buf = np.empty(3 * len(Vs), dtype=np.float32)
     entry.out_buf = np.empty(3 * len(Vt), dtype=np.float32)
     entry.target_inv = np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world))
+    entry.source_matrix = geometry.matrix_to_numpy(src.matrix_world)
     entry.signature = _signature(ps, tgt)
     entry.geometry_generation = pipeline._geometry_generation[0]
     entry.prepare_s = time.perf_counter() - t0
@@ -679,6 +681,11 @@ def _needs_solve(entry, scene, changed, moved, scene_updated):
     tgt = bpy.data.objects.get(entry.target_name)
     if tgt is None or not is_live(tgt):
         return True  # deleted or renamed: the solve finds it again, or reports and turns Live off
+    if entry.source_name in moved and entry.solver is not None:
+        src = bpy.data.objects.get(entry.source_name)
+        if src is not None and not np.allclose(geometry.matrix_to_numpy(src.matrix_world), entry.source_matrix,
+                                               rtol=0, atol=1e-9):
+            entry.solver = None  # the user moved the source: its world-space reference, again (as Bake)
     if entry.source_name in changed or entry.target_name in moved:
         return True
     mark = _mark(tgt)

@@ -695,3 +695,21 @@ def test_unregister_removes_the_handlers():
     finally:
         deformation_transfer.register()
     assert all(getattr(bpy.app.handlers, name).count(fn) == 1 for name, fn in handlers)
+
+
+def test_moving_the_source_object_is_followed_like_a_bake(scene):
+    sc, src, arm, tgt = scene
+    sc.frame_set(5)
+    _live_on()
+    entry = live.entry_for(tgt)
+    src.location.z += 1.0
+    src.rotation_euler.z += 0.4
+    bpy.context.view_layer.update()
+    solver = _expected_solver(sc, src, tgt)         # the reference as placed now (what Bake reads)
+    diag = _diag(tgt)
+    assert np.abs(_evaluated(tgt) - solver.transfer(_evaluated(src)) - _own_offsets(tgt)).max() <= 1e-6 * diag
+    n = entry.solves
+    arm.pose.bones["upper"].rotation_euler = (0.4, 0.0, 0.1)     # posing does not factorize again
+    old = entry.solver
+    bpy.context.view_layer.update()
+    assert entry.solves == n + 1 and entry.solver is old
