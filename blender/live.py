@@ -99,6 +99,10 @@ def report(level, text):
             if op is not None and not bpy.app.background and threading.current_thread() is threading.main_thread():
                 op(level=level, message=text)
                 shown = True
+                for window in bpy.context.window_manager.windows:  # the panel shows the new state
+                    for area in window.screen.areas:
+                        if area.type == 'VIEW_3D':
+                            area.tag_redraw()
         except Exception:
             shown = False
     if not shown:
