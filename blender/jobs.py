@@ -40,15 +40,16 @@ def read_frames_stepwise(scene, view_layer, obj, frames, role, share=1.0):
     (``X = yield from read_frames_stepwise(...)``). The scene's frame is always restored."""
     import numpy as np
 
-    from . import geometry
+    from . import geometry, live
     X = np.empty((len(frames), len(obj.data.vertices), 3))
     old = (scene.frame_current, scene.frame_subframe)
-    try:
-        for i, V in geometry.iter_frames(scene, view_layer, obj, frames, role):
-            X[i] = V
-            yield Step(share * (i + 1) / len(frames), f"Reading {role} frame {frames[i]}")
-    finally:
-        scene.frame_set(old[0], subframe=old[1])
+    with live.paused():  # no live-preview solve for the frames a job steps through
+        try:
+            for i, V in geometry.iter_frames(scene, view_layer, obj, frames, role):
+                X[i] = V
+                yield Step(share * (i + 1) / len(frames), f"Reading {role} frame {frames[i]}")
+        finally:
+            scene.frame_set(old[0], subframe=old[1])
     return X
 
 

@@ -713,3 +713,17 @@ def test_moving_the_source_object_is_followed_like_a_bake(scene):
     old = entry.solver
     bpy.context.view_layer.update()
     assert entry.solves == n + 1 and entry.solver is old
+
+
+def test_jobs_stepping_through_frames_do_not_solve(scene):
+    from deformation_transfer.blender import jobs
+    sc, src, arm, tgt = scene
+    sc.frame_set(3)
+    _live_on()
+    entry = live.entry_for(tgt)
+    n = entry.solves
+    X = jobs.run_sync(jobs.read_frames_stepwise(sc, bpy.context.view_layer, src, [1, 2, 5, 8], "source"))
+    assert X.shape == (4, len(src.data.vertices), 3) and np.abs(X[0] - X[3]).max() > 0.1
+    assert entry.solves == n and sc.frame_current == 3
+    sc.frame_set(4)
+    assert entry.solves == n + 1
