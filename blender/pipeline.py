@@ -317,14 +317,14 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
     frames = frame_numbers(settings, scene)
     t0 = time.perf_counter()
     from . import live
-    with live.paused():  # no live solve for the frames this job steps through
+    with live.paused():  # no live-preview solve for a FRAME reference read with frame_set
         Vs, Fs = read_source_reference(scene, settings, src, view_layer)
-        Vt, Ft = geometry.read_rest(tgt)
-        corr = load_correspondence(scene, src, tgt, settings, Vs, Fs, Vt, Ft)
-        output = settings.output
-        path = cache_path_for(settings, blend_filepath, tgt) if output == 'POINT_CACHE' else None
-        n = len(src.data.vertices)
-        src_frames = yield from read_frames_stepwise(scene, view_layer, src, frames, "source", 0.5)
+    Vt, Ft = geometry.read_rest(tgt)
+    corr = load_correspondence(scene, src, tgt, settings, Vs, Fs, Vt, Ft)
+    output = settings.output
+    path = cache_path_for(settings, blend_filepath, tgt) if output == 'POINT_CACHE' else None
+    n = len(src.data.vertices)
+    src_frames = yield from read_frames_stepwise(scene, view_layer, src, frames, "source", 0.5)
     t_read = time.perf_counter() - t0
     # transfer with an edit of one source frame (issue 5; blender/editing.py): None when off
     from . import editing
