@@ -602,7 +602,7 @@ def _of_scene(entry, scene):
     return False
 
 
-def render_refusal(scene, entry, depsgraph):
+def render_refusal(scene, entry, depsgraph, background=None):
     """Why a render frame cannot show the live pose of ``entry`` ('' when it can).
 
     An animation render (F12 on a range, ``blender -b file.blend -a``) calls ``frame_change_post``
@@ -612,7 +612,8 @@ def render_refusal(scene, entry, depsgraph):
     Interface (the handler would change data the viewport draws from another thread; Blender's
     handler documentation asks for the lock), and a source disabled in renders (the render
     depsgraph does not deform it, so its pose there is the undeformed mesh)."""
-    if not bpy.app.background and not scene.render.use_lock_interface:
+    background = bpy.app.background if background is None else background
+    if not background and not scene.render.use_lock_interface:
         return ("the render runs beside the interface: enable Render > Lock Interface to render the "
                 "live pose, or Bake (Transfer) first")
     names = {o.original.name for o in depsgraph.objects}

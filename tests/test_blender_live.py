@@ -727,3 +727,20 @@ def test_jobs_stepping_through_frames_do_not_solve(scene):
     assert entry.solves == n and sc.frame_current == 3
     sc.frame_set(4)
     assert entry.solves == n + 1
+
+
+def test_a_render_from_the_interface_needs_lock_interface(scene):
+    """From the UI, frame_change_post runs in the render thread beside the viewport (Blender's
+    handler docs: lock the interface); the refusal is decided per render frame."""
+    sc, src, arm, tgt = scene
+    _live_on()
+    entry = live.entry_for(tgt)
+    dg = bpy.context.evaluated_depsgraph_get()
+    sc.render.use_lock_interface = False
+    assert "Lock Interface" in live.render_refusal(sc, entry, dg, background=False)
+    assert live.render_refusal(sc, entry, dg, background=True) == ""
+    sc.render.use_lock_interface = True
+    assert live.render_refusal(sc, entry, dg, background=False) == ""
+    src.hide_viewport = True                 # not evaluated in this depsgraph: refused
+    bpy.context.view_layer.update()
+    assert "disabled in renders" in live.render_refusal(sc, entry, bpy.context.evaluated_depsgraph_get())
