@@ -243,8 +243,8 @@ def test_handler_error_turns_live_off_with_a_report(scene, monkeypatch):
 
 
 # --------------------------------------------------------------------- byte-for-byte restore
-@pytest.mark.parametrize("own_keys", [True, False])
-def test_live_off_restores_the_target_byte_for_byte(own_keys):
+@pytest.mark.parametrize("own_keys,reload", [(True, False), (False, False), (False, True)])
+def test_live_off_restores_the_target_byte_for_byte(own_keys, reload, tmp_path):
     S.reset()
     src, arm, tgt = _pair("B", 0.0, own_keys=own_keys)
     arm_mod = tgt.modifiers.new("Smooth", 'SMOOTH')      # a deforming modifier of its own
@@ -259,6 +259,12 @@ def test_live_off_restores_the_target_byte_for_byte(own_keys):
     assert [m.name for m in tgt.modifiers] == ["Smooth"]
     for f in (5, 3, 8):
         sc.frame_set(f)
+    if reload:  # a target without shape keys of its own, saved live: the Basis Live made goes too
+        bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "k.blend"))
+        bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "k.blend"))
+        tgt = bpy.data.objects["BTgt"]
+        bpy.context.scene.frame_set(6)
+        assert live.entry_for(tgt).solves == 1
     assert bpy.ops.deformation_transfer.live(enable=False) == {'FINISHED'}
     _restored(before, tgt)
     if not own_keys:
