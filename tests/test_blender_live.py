@@ -750,3 +750,23 @@ def test_a_render_from_the_interface_needs_lock_interface(scene):
     src.hide_viewport = True                 # not evaluated in this depsgraph: refused
     bpy.context.view_layer.update()
     assert "disabled in renders" in live.render_refusal(sc, entry, bpy.context.evaluated_depsgraph_get())
+
+
+def test_the_targets_own_deforming_modifiers_apply_on_top(scene):
+    sc, src, arm, tgt = scene
+    smooth = tgt.modifiers.new("Smooth", 'SMOOTH')
+    smooth.factor, smooth.iterations = 0.8, 3
+    diag = _diag(tgt)
+    _live_on()
+    shown = {}
+    for f in (2, 6):
+        sc.frame_set(f)
+        shown[f] = _evaluated(tgt)
+        smooth.show_viewport = False
+        raw = _evaluated(tgt)
+        smooth.show_viewport = True
+        assert np.abs(shown[f] - raw).max() > 1e-4 * diag      # the smoothing is visible on top
+    assert bpy.ops.deformation_transfer.transfer() == {'FINISHED'}   # Bake: shape keys, then the stack
+    for f in (2, 6):
+        sc.frame_set(f)
+        assert np.abs(_evaluated(tgt) - shown[f]).max() <= 1e-6 * diag
