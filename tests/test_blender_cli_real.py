@@ -13,37 +13,24 @@ import sys
 import numpy as np
 import pytest
 
+import _real_blender
+
 from deformation_transfer.fileio import read_pc2
 from deformation_transfer.render import read_png
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CANDIDATE = os.environ.get("BLENDER") or os.path.join(REPO, "..", "shared", "real-blender", "blender")
 
 
 def _blender():
-    if not (os.path.isfile(CANDIDATE) and os.access(CANDIDATE, os.X_OK)):
-        pytest.skip(f"no real Blender: {CANDIDATE} not found (set BLENDER=/path/to/blender)")
-    try:
-        r = subprocess.run([CANDIDATE, "-b", "--factory-startup", "--python-expr",
-                            "import sys; print('DT_PYVER=%d.%d' % sys.version_info[:2])"],
-                           capture_output=True, text=True, timeout=120)
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        pytest.skip(f"real Blender {CANDIDATE} does not run: {exc}")
-    ver = [l.split("=", 1)[1] for l in r.stdout.splitlines() if l.startswith("DT_PYVER=")]
-    if r.returncode != 0 or not ver:
-        pytest.skip(f"real Blender {CANDIDATE} does not run (exit {r.returncode}; its set-up: "
-                    "../shared/real-blender/setup.sh)")
-    return os.path.abspath(CANDIDATE), ver[0]
+    return _real_blender.find()
 
 
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory, default_zip):
-    if os.environ.get("DT_TEST_LANE") == "4.2":
-        pytest.skip("the real Blender binary does not depend on the bpy lane: run once, in the current lane")
     blender, pyver = _blender()
     base = tmp_path_factory.mktemp("real_blender")
     zip_path = default_zip
-    env = dict(os.environ, BLENDER_USER_RESOURCES=str(base / "user"))
+    env = _real_blender.clean_env(BLENDER_USER_RESOURCES=str(base / "user"))
     os.makedirs(env["BLENDER_USER_RESOURCES"])
     inst = subprocess.run([blender, "--command", "extension", "install-file", "-r",
                            "user_default", "--enable", zip_path],

@@ -11,25 +11,13 @@ import subprocess
 
 import pytest
 
+import _real_blender
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CANDIDATES = [os.environ.get("BLENDER", ""),
-              os.path.join(REPO, "..", "shared", "real-blender", "blender"),
-              os.path.join(REPO, "..", "..", "shared", "real-blender", "blender")]
 
 
 def _blender():
-    if os.environ.get("DT_TEST_LANE") == "4.2":
-        pytest.skip("the real Blender binary does not depend on the bpy lane: run once, in the current lane")
-    for exe in CANDIDATES:
-        if exe and os.path.isfile(exe) and os.access(exe, os.X_OK):
-            try:
-                r = subprocess.run([exe, "-b", "--factory-startup", "--python-expr", "print('DT_OK')"],
-                                   capture_output=True, text=True, timeout=120)
-            except (OSError, subprocess.TimeoutExpired):
-                continue
-            if r.returncode == 0 and "DT_OK" in r.stdout:
-                return exe
-    pytest.skip("no real Blender runs (set BLENDER=/path/to/blender; ../shared/real-blender/setup.sh)")
+    return _real_blender.find()[0]
 
 
 def test_transfer_all_is_one_undo_step_restoring_every_target(tmp_path):
@@ -37,7 +25,7 @@ def test_transfer_all_is_one_undo_step_restoring_every_target(tmp_path):
     pkg = tmp_path / "pkg"
     pkg.mkdir()
     os.symlink(REPO, pkg / "deformation_transfer")
-    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"), BLENDER_CHROOT_BINDS=REPO)
+    env = _real_blender.clean_env(BLENDER_USER_RESOURCES=str(tmp_path / "user"), BLENDER_CHROOT_BINDS=REPO)
     r = subprocess.run([exe, "-b", "--factory-startup", "--python-exit-code", "1", "--python",
                         os.path.join(REPO, "tests", "real_blender_shapekey_undo.py"), "--",
                         str(pkg), os.path.join(REPO, "tests")],
