@@ -242,7 +242,7 @@ def stale_reason(meta, src, tgt, settings, Vs=None, Vt=None, check_shapes=True):
 
 def markers_changed(meta, settings) -> str:
     """'' when the marker list is the one the stored fit used, else the reason (issue 12)."""
-    if "markers" not in meta:
+    if "markers" not in meta or not hasattr(settings, "markers"):  # (setups' pair settings: no list)
         return ""
     then = np.asarray(meta["markers"], dtype=np.int64).reshape(-1, 2)
     if then.shape[0] == 0:  # the identity correspondence uses no markers
@@ -380,7 +380,9 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
     src, tgt = check_objects(settings)
     frames = frame_numbers(settings, scene)
     t0 = time.perf_counter()
-    Vs, Fs = read_source_reference(scene, settings, src, view_layer)
+    from . import live
+    with live.paused():  # no live-preview solve for a FRAME reference read with frame_set
+        Vs, Fs = read_source_reference(scene, settings, src, view_layer)
     Vt, Ft = geometry.read_rest(tgt)
     corr = load_correspondence(scene, src, tgt, settings, Vs, Fs, Vt, Ft)
     output = settings.output
@@ -415,6 +417,7 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
     local = geometry.to_local(tgt, world)
     # ---- the scene changes only from here on
     t2 = time.perf_counter()
+    live.stop(tgt)  # Bake: a live target is restored (Live off) before the result is written
     pointcache.write_result(tgt, local, frames, output, path)
     t_write = time.perf_counter() - t2
     timings = {"read_s": t_read, "factor_s": t_factor, "solve_s": t_solve, "write_s": t_write,

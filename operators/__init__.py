@@ -1,4 +1,5 @@
 """Operators of the add-on (thin: they call blender/ and the core)."""
-from . import display, editing, jobs, markers
+from . import display, editing, jobs, live, markers, setups
 
-classes = jobs.classes + markers.classes + display.classes + editing.classes
+classes = (jobs.classes + markers.classes + display.classes + editing.classes + setups.classes
+           + live.classes)

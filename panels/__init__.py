@@ -1,7 +1,7 @@
 """3D View sidebar panels, tab "Deformation Transfer" (layout only; no logic)."""
 import bpy
 
-from ..blender import colors, pipeline, pointcache, storage
+from ..blender import colors, live, pipeline, pointcache, storage
 
 CATEGORY = "Deformation Transfer"
 
@@ -38,6 +38,10 @@ class DT_PT_objects(_Panel, bpy.types.Panel):
             ref = "Basis shape key" if s.target.data.shape_keys else "undeformed mesh"
             col.label(text=f"Target reference: {ref}", icon='INFO')
         col.separator()
+        col.prop(s, "source_kind", expand=True)
+        if s.source_kind == 'SHAPE_KEYS':
+            _setups.draw_shape_keys(col, s)
+            return
         col.prop(s, "use_scene_range")
         row = col.row(align=True)
         row.enabled = not s.use_scene_range
@@ -145,8 +149,11 @@ class DT_PT_transfer(_Panel, bpy.types.Panel):
     def draw(self, context):
         s = context.scene.deformation_transfer
         col = self.layout.column()
-        col.prop(s, "output", expand=True)
-        if s.output == 'POINT_CACHE':
+        if s.source_kind == 'SHAPE_KEYS':
+            col.label(text="Output: one target shape key per chosen source key", icon='SHAPEKEY_DATA')
+        else:
+            col.prop(s, "output", expand=True)
+        if s.output == 'POINT_CACHE' and s.source_kind != 'SHAPE_KEYS':
             col.prop(s, "cache_path")
         if s.target is not None and s.target.type == 'MESH':
             why = pointcache.other_deformers(s.target)
@@ -155,13 +162,18 @@ class DT_PT_transfer(_Panel, bpy.types.Panel):
                 box.alert = True
                 box.label(text=f"Target has deforming modifiers: {', '.join(why)}", icon='ERROR')
                 box.label(text="The result would be deformed twice: disable them", icon='BLANK1')
-        row = col.row()
+        is_live = live.is_live(s.target)
+        row = col.row(align=True)
         row.scale_y = 1.4
-        row.operator("deformation_transfer.transfer", icon='PLAY')
+        row.operator("deformation_transfer.transfer", icon='PLAY', text="Bake" if is_live else "Transfer")
+        row.operator("deformation_transfer.live", text="Live", icon='REC', depress=is_live).enable = not is_live
+        if is_live:
+            col.label(text=live.status_text(s.target), icon='INFO')
         if s.transfer_timings:
             col.label(text=s.transfer_timings)
 
 
 from . import editing as _editing  # noqa: E402  (Animation Editing; its sub-panel needs DT_PT_transfer first)
+from . import setups as _setups  # noqa: E402  (setup list, shape-key list)
 
-classes = (DT_UL_markers, DT_PT_objects, DT_PT_markers, DT_PT_correspondence, DT_PT_transfer) + _editing.classes
+classes = _setups.classes + (DT_UL_markers, DT_PT_objects, DT_PT_markers, DT_PT_correspondence, DT_PT_transfer) + _editing.classes

@@ -13,37 +13,24 @@ import sys
 import numpy as np
 import pytest
 
+import _real_blender
+
 from deformation_transfer.fileio import read_pc2
 from deformation_transfer.render import read_png
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CANDIDATE = os.environ.get("BLENDER") or os.path.join(REPO, "..", "shared", "real-blender", "blender")
 
 
 def _blender():
-    if not (os.path.isfile(CANDIDATE) and os.access(CANDIDATE, os.X_OK)):
-        pytest.skip(f"no real Blender: {CANDIDATE} not found (set BLENDER=/path/to/blender)")
-    try:
-        r = subprocess.run([CANDIDATE, "-b", "--factory-startup", "--python-expr",
-                            "import sys; print('DT_PYVER=%d.%d' % sys.version_info[:2])"],
-                           capture_output=True, text=True, timeout=120)
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        pytest.skip(f"real Blender {CANDIDATE} does not run: {exc}")
-    ver = [l.split("=", 1)[1] for l in r.stdout.splitlines() if l.startswith("DT_PYVER=")]
-    if r.returncode != 0 or not ver:
-        pytest.skip(f"real Blender {CANDIDATE} does not run (exit {r.returncode}; its set-up: "
-                    "../shared/real-blender/setup.sh)")
-    return os.path.abspath(CANDIDATE), ver[0]
+    return _real_blender.find()
 
 
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory, default_zip):
-    if os.environ.get("DT_TEST_LANE") == "4.2":
-        pytest.skip("the real Blender binary does not depend on the bpy lane: run once, in the current lane")
     blender, pyver = _blender()
     base = tmp_path_factory.mktemp("real_blender")
     zip_path = default_zip
-    env = dict(os.environ, BLENDER_USER_RESOURCES=str(base / "user"))
+    env = _real_blender.clean_env(BLENDER_USER_RESOURCES=str(base / "user"))
     os.makedirs(env["BLENDER_USER_RESOURCES"])
     inst = subprocess.run([blender, "--command", "extension", "install-file", "-r",
                            "user_default", "--enable", zip_path],
@@ -96,3 +83,52 @@ def test_real_blender_bad_input(installed, args):
     lines = [l for l in r.stderr.splitlines() if l.strip()]
     assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
     assert len(lines) == 1 and lines[0].startswith("blender --command deformation_transfer: error:"), lines
+
+
+def _json_file(path):
+    import json
+    with open(path) as fh:
+        text = fh.read()
+    assert text.count("\n") == 1, text      # one object, nothing else
+    return json.loads(text)
+
+
+def test_real_blender_json_out_is_parseable(installed, demo_out):
+    """Issue 10 case 10: inside Blender 4.3 stdout can end with Blender's own lines after the
+    --json object; --json-out FILE holds just that object (written atomically)."""
+    out, _ = demo_out
+    base = installed[2]
+    corr = base / "corr_json.npz"
+    r = _cmd(installed, "correspond", "--blend", str(out / "demo.blend"), "--source", "Horse",
+             "--target", "Camel", "--out", str(corr), "--json", "--json-out",
+             str(base / "correspond.json"), "-q")
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    j = _json_file(base / "correspond.json")
+    assert j["command"] == "correspond" and j["pairs"] > 0 and str(corr) in j["outputs"]
+    assert corr.stat().st_size > 1000
+    assert any(line.startswith('{"command": "correspond"') for line in r.stdout.splitlines())
+    chunks = []
+    for s, e in ((1, 4), (5, 8)):
+        p = base / f"json_{s}.pc2"
+        r = _cmd(installed, "transfer", "--blend", str(out / "demo.blend"), "--source", "Horse",
+                 "--target", "Camel", "--frame-start", str(s), "--frame-end", str(e), "--pc2",
+                 str(p), "--json-out", str(base / f"transfer_{s}.json"), "-q")
+        assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+        j = _json_file(base / f"transfer_{s}.json")
+        assert j["command"] == "transfer" and (j["frame_start"], j["frame_end"]) == (s, e)
+        chunks.append(str(p))
+    r = _cmd(installed, "join-pc2", "--out", str(base / "json_all.pc2"), *chunks[::-1], "--json",
+             "--json-out", str(base / "join.json"), "-q")
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    j = _json_file(base / "join.json")
+    assert j["command"] == "join-pc2" and j["samples"] == 8 and j["start"] == 1.0
+    assert read_pc2(str(base / "json_all.pc2"))[0].shape[0] == 8
+    assert [f for f in os.listdir(base) if f.startswith(".")] == []      # no temporaries
+
+
+def test_real_blender_transfer_without_blend_names_blend(installed):
+    r = _cmd(installed, "transfer", "--source", "Horse", "--target", "Camel", "-q")
+    lines = [l for l in r.stderr.splitlines() if l.strip()]
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    assert len(lines) == 1 and "needs --blend FILE" in lines[0], lines
+    assert "--correspondence CORR.npz|identity" in lines[0] and "required" not in lines[0]
