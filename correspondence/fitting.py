@@ -568,16 +568,11 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None):
         "n_unknowns": int(system.free.size),
         "n_measured_vertices": int(on_surface.sum()),
         "motion_scale": motion_scale,
-        "oriented": bool(similarity.oriented),
-        "marker_residual_relative": float(similarity.rms_residual),
-        "marker_residual_max_relative": float(similarity.max_residual),
         "settle_passes": int(settle_info["settle_passes"]),
     }
-    orientation = {}
-    if settings.orient and similarity.oriented:
-        from .orientation import orientation_correction
-        orientation = {"correction": [float(v) for v in orientation_correction(similarity).ravel()],
-                       "source_markers": [float(v) for v in Vs[M[:, 0]].ravel()]}
+    from .orientation import orientation_record
+    orientation_stats, orientation = orientation_record(similarity, Vs, M, settings.orient)
+    stats.update(orientation_stats)
     if settle_info["settle_movement"] is not None:
         stats["settle_movement_relative"] = float(settle_info["settle_movement"])
     timings["stats"] = time.perf_counter() - t0

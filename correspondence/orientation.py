@@ -192,6 +192,25 @@ def orientation_correction(sim):
     return sim.raw_rotation.T @ sim.rotation
 
 
+def orientation_record(sim, Vs, markers, orient):
+    """What a fit stores about the orientation: ``(stats, orientation)``.
+
+    sim: the fit-time MarkerSimilarity (``check_orientable`` / ``marker_similarity`` of the
+    source and target references and the deduplicated markers (q, 2), rows as
+    ``np.unique(markers, axis=0)``); Vs (ns, 3) the source reference. stats: ``oriented``,
+    ``marker_residual_relative``, ``marker_residual_max_relative`` (plain numbers);
+    orientation: ``Correspondence.orientation`` ({} unless ``orient`` and a rotation was fixed).
+    Any fitting path (direct, coarse-to-fine) records it the same way."""
+    stats = {"oriented": bool(sim.oriented), "marker_residual_relative": float(sim.rms_residual),
+             "marker_residual_max_relative": float(sim.max_residual)}
+    orientation = {}
+    if orient and sim.oriented:
+        M = np.unique(np.asarray(markers, dtype=np.int64).reshape(-1, 2), axis=0)
+        orientation = {"correction": [float(v) for v in orientation_correction(sim).ravel()],
+                       "source_markers": [float(v) for v in np.asarray(Vs, float)[M[:, 0]].ravel()]}
+    return stats, orientation
+
+
 def _scale_for(X, Y, R, fallback):
     """Least-squares scale of ``Y ≈ s R X + t`` for a given rotation."""
     Xc, Yc = X - X.mean(0), Y - Y.mean(0)
