@@ -230,8 +230,8 @@ def source_map(Vs, Vt, markers, orient=True, correction=None, source_markers_at_
     rebuilt as at fit time (see ``orientation_correction``); None: the rotation snapped now.
     """
     sim = marker_similarity(Vs, Vt, markers)
-    if not orient or not sim.oriented:
-        return sim.scale * np.eye(3) if not sim.oriented else _unrotated_scale(Vs, Vt, markers, sim)
+    if not orient or not sim.oriented:  # the size ratio alone
+        return sim.scale * np.eye(3)
     if correction is None:
         return sim.scale * sim.rotation
     D = np.asarray(correction, dtype=np.float64).reshape(3, 3)
@@ -248,19 +248,3 @@ def source_map(Vs, Vt, markers, orient=True, correction=None, source_markers_at_
         U[:, -1] = -U[:, -1]
         R = U @ Wt
     return _scale_for(X, Y, R, sim.scale) * R
-
-
-def _unrotated_scale(Vs, Vt, markers, sim):
-    """orient off with markers that do fix a rotation: the scale of the similarity (the size
-    ratio as the markers see it), no rotation."""
-    return sim.scale * np.eye(3)
-
-
-def describe_similarity(sim):
-    """One plain sentence about the marker similarity (for the Fit report)."""
-    pct = 100.0 * sim.rms_residual
-    if sim.rms_residual > RESIDUAL_WARNING:
-        return (f"the markers disagree with any rotation and scale by {pct:.1f} % of the size "
-                f"(worst {100.0 * sim.max_residual:.1f} %): the reference poses may differ in "
-                "stance, or some markers are misplaced")
-    return f"the markers agree with a rotation and scale to {pct:.1f} % of the size"
