@@ -107,6 +107,19 @@ def iter_frames(scene, view_layer, obj, frames, role: str = "source"):
     """Generator: for every frame number in ``frames`` set the scene there and yield
     ``(index, world vertices (n,3))``.  The caller restores the scene frame afterwards
     (see :func:`read_frames`)."""
+    from . import reading
+    if reading.can_isolate(obj):  # only what the job reads is evaluated (blender/reading.py)
+        import bpy
+        depsgraph = view_layer.depsgraph if view_layer is not None else None
+        if depsgraph is None:
+            depsgraph = bpy.context.evaluated_depsgraph_get()
+        if not obj.evaluated_get(depsgraph).is_evaluated:
+            evaluated_vertices(obj, depsgraph, role)  # raises its clear message
+        with reading.reader_scene(scene, obj) as (tmp, tmp_layer):
+            for i, f in enumerate(frames):
+                tmp.frame_set(int(f))
+                yield i, evaluated_vertices(obj, tmp_layer.depsgraph, role)
+        return
     for i, f in enumerate(frames):
         scene.frame_set(int(f))
         depsgraph = view_layer.depsgraph if view_layer is not None else None
@@ -135,7 +148,8 @@ def read_frames(scene, obj, frames, progress=None, view_layer=None, role: str = 
             if progress is not None:
                 progress((i + 1) / max(len(frames), 1), f"Reading {role} frame {frames[i]}")
     finally:
-        scene.frame_set(old_frame, subframe=old_sub)
+        if (scene.frame_current, scene.frame_subframe) != (old_frame, old_sub):
+            scene.frame_set(old_frame, subframe=old_sub)
     return out
 
 

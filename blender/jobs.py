@@ -48,7 +48,8 @@ def read_frames_stepwise(scene, view_layer, obj, frames, role, share=1.0):
             X[i] = V
             yield Step(share * (i + 1) / len(frames), f"Reading {role} frame {frames[i]}")
     finally:
-        scene.frame_set(old[0], subframe=old[1])
+        if (scene.frame_current, scene.frame_subframe) != old:
+            scene.frame_set(old[0], subframe=old[1])
     return X
 
 

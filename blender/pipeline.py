@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from . import geometry, pointcache, storage
+from . import geometry, pointcache, safety, storage
 from .errors import BlenderInputError
 from .jobs import Step, Work, read_frames_stepwise
 
@@ -200,9 +200,8 @@ def stale_reason(meta, src, tgt, settings, Vs=None, Vt=None, check_shapes=True):
     """
     if src is None or tgt is None or src.type != 'MESH' or tgt.type != 'MESH':
         return "Source or target missing"
-    if meta.get("source") != src.name or meta.get("target") != tgt.name:
-        return (f"Fitted for '{meta.get('source')}' -> '{meta.get('target')}', not "
-                f"'{src.name}' -> '{tgt.name}': Fit again")
+    # the objects are followed by the settings' pointers (a renamed object keeps its fit); which
+    # meshes were fitted is judged by counts and shapes below, not by names
     for role, obj in (("source", src), ("target", tgt)):
         nv = len(obj.data.vertices)
         if int(meta.get(f"{role}_vertices", -1)) != nv:
@@ -259,11 +258,20 @@ def _recheck(settings, src, tgt, n_src, n_tgt):
         raise BlenderInputError("The source or target changed while the job was running: run it again")
 
 
+def check_job_objects(src, tgt, output):
+    """Checks of the objects a job writes or solves with (issue 10): the target must be saved with
+    this .blend (not linked; shape keys need a local mesh) and neither transform may be degenerate."""
+    safety.check_output_object(tgt, output, "target")
+    safety.check_transform(src, "source")
+    safety.check_transform(tgt, "target")
+
+
 def fit_job(scene, view_layer=None):
     """Generator: fit the correspondence for the scene's source/target/markers and store it."""
     from ..correspondence import FitSettings, fit_correspondence
     settings = settings_of(scene)
     src, tgt = check_objects(settings)
+    check_job_objects(src, tgt, 'ANY')
     markers = marker_array(settings)
     check_markers(markers, src, tgt)
     t0 = time.perf_counter()
@@ -290,6 +298,7 @@ def identity_job(scene, view_layer=None):
     from ..correspondence import Correspondence
     settings = settings_of(scene)
     src, tgt = check_objects(settings)
+    check_job_objects(src, tgt, 'ANY')
     Vs, Fs = read_source_reference(scene, settings, src, view_layer)
     Vt, Ft = geometry.read_rest(tgt)
     if len(Vs) != len(Vt) or len(Fs) != len(Ft) or not np.array_equal(Fs, Ft):
@@ -306,8 +315,31 @@ def cache_path_for(settings, blend_filepath, tgt):
     return pointcache.resolve_cache_path(settings.cache_path, blend_filepath, tgt.name)
 
 
+#: frames read, solved and written per batch by the transfer (point-cache output streams them)
+BATCH_FRAMES = 64
+
+
+class _LazyFrames:
+    """``frames[i]``: the source at ``frame_numbers[i]``, read on demand (the edit input needs one)."""
+
+    def __init__(self, scene, view_layer, obj, frame_numbers):
+        self.scene, self.view_layer, self.obj, self.frame_numbers = scene, view_layer, obj, frame_numbers
+
+    def __len__(self):
+        return len(self.frame_numbers)
+
+    def __getitem__(self, i):
+        return geometry.read_frames(self.scene, self.obj, [self.frame_numbers[i]], view_layer=self.view_layer)[0]
+
+
 def transfer_job(scene, view_layer=None, blend_filepath=""):
-    """Generator: transfer the source's animation over the frame range onto the target."""
+    """Generator: transfer the source's animation over the frame range onto the target.
+
+    Frames are read, solved and (point cache) written in batches of :data:`BATCH_FRAMES`, so the
+    memory of a point-cache job does not grow with the number of frames; shape-key output (every
+    frame becomes a key in Blender anyway) is refused up front above ``safety``'s size limit.
+    Every check (linked target, transform, size, cache path) is made before reading frames.
+    """
     from ..solver import TransferSolver
     if view_layer is None:
         import bpy
@@ -315,45 +347,102 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
     settings = settings_of(scene)
     src, tgt = check_objects(settings)
     frames = frame_numbers(settings, scene)
+    output = settings.output
+    check_job_objects(src, tgt, output)
+    if output != 'POINT_CACHE':
+        safety.check_shape_key_size(len(frames), len(tgt.data.vertices))
+    path = cache_path_for(settings, blend_filepath, tgt) if output == 'POINT_CACHE' else None
     t0 = time.perf_counter()
     Vs, Fs = read_source_reference(scene, settings, src, view_layer)
     Vt, Ft = geometry.read_rest(tgt)
     corr = load_correspondence(scene, src, tgt, settings, Vs, Fs, Vt, Ft)
-    output = settings.output
-    path = cache_path_for(settings, blend_filepath, tgt) if output == 'POINT_CACHE' else None
     n = len(src.data.vertices)
-    src_frames = yield from read_frames_stepwise(scene, view_layer, src, frames, "source", 0.5)
-    t_read = time.perf_counter() - t0
     # transfer with an edit of one source frame (issue 5; blender/editing.py): None when off
     from . import editing
-    target_frames = editing.transfer_target_frames(scene, src, frames, src_frames, Vs, Fs, Vt, Ft, corr.pairs,
-                                                   view_layer)
+    target_frames = editing.transfer_target_frames(scene, src, frames, _LazyFrames(scene, view_layer, src, frames),
+                                                   Vs, Fs, Vt, Ft, corr.pairs, view_layer)
+    # solve relative to the target's origin: float64 throughout, and far-away objects lose nothing
+    origin = geometry.matrix_to_numpy(tgt.matrix_world)[:3, 3].copy()
+    t_read = time.perf_counter() - t0
 
-    def work(progress):
+    def factor(progress):
         t1 = time.perf_counter()
-        solver = TransferSolver(Vt, Ft, corr.pairs, source_vertices=Vs, source_triangles=Fs,
+        solver = TransferSolver(Vt - origin, Ft, corr.pairs, source_vertices=Vs - origin, source_triangles=Fs,
                                 target_frames=target_frames, backend="auto",
                                 motion_scale=getattr(corr, "motion_scale", 1.0))
-        t_factor = time.perf_counter() - t1
-        progress(0.6, "Solving")
-        try:
-            out = solver.transfer(src_frames, progress=progress)
-        except TypeError:  # a core without the progress argument
-            out = solver.transfer(src_frames)
-        return out, t_factor, time.perf_counter() - t1 - t_factor, dict(getattr(solver, "timings", {}))
-    world, t_factor, t_solve, core_timings = yield Work(work, "Solving transfer")
-    _recheck(settings, src, tgt, n, len(Vt))
-    world = np.asarray(world)
-    if not np.all(np.isfinite(world)):
-        raise BlenderInputError("The transfer produced non-finite positions (degenerate meshes?)")
-    local = geometry.to_local(tgt, world)
+        return solver, time.perf_counter() - t1
+    solver, t_factor = None, 0.0
+    M = geometry.matrix_to_numpy(tgt.matrix_world)
+    inv = np.linalg.inv(M[:3, :3])
+    keep = [] if output != 'POINT_CACHE' else None
+    core_timings = {}
+    t_solve = t_write = 0.0
+    stream = pointcache.Pc2Stream(path, len(frames), len(Vt), frames[0]) if output == 'POINT_CACHE' else None
+    if stream is not None:
+        stream.__enter__()
+    try:
+        for b0 in range(0, len(frames), BATCH_FRAMES):
+            batch = frames[b0:b0 + BATCH_FRAMES]
+            share = (b0, len(batch), len(frames))
+            tr = time.perf_counter()
+            X = np.empty((len(batch), n, 3))
+            reader = geometry.iter_frames(scene, view_layer, src, batch, "source")
+            try:
+                for i, V in reader:
+                    X[i] = V
+                    yield Step(0.1 + 0.8 * (share[0] + i + 1) / share[2], f"Reading source frame {batch[i]}")
+            finally:
+                reader.close()  # removes the reader's temporary scene at once (also on cancel)
+            X -= origin
+            t_read += time.perf_counter() - tr
+            if solver is None:  # factor once, after the first batch was read
+                solver, t_factor = yield Work(factor, "Factoring")
+                _recheck(settings, src, tgt, n, len(Vt))
+
+            def solve(progress, X=X, share=share):
+                t1 = time.perf_counter()
+                sub = lambda f, m="": progress(0.1 + 0.8 * (share[0] + f * share[1]) / share[2], m)  # noqa: E731
+                try:
+                    out = solver.transfer(X, progress=sub)
+                except TypeError:  # a core without the progress argument
+                    out = solver.transfer(X)
+                return out, time.perf_counter() - t1
+            world_rel, dt = yield Work(solve, "Solving transfer")
+            t_solve += dt
+            for k, v in dict(getattr(solver, "timings", {})).items():
+                core_timings[k] = v
+            _recheck(settings, src, tgt, n, len(Vt))
+            world_rel = np.asarray(world_rel)
+            if not np.all(np.isfinite(world_rel)):
+                raise BlenderInputError("The transfer produced non-finite positions (degenerate meshes?)")
+            local = world_rel @ inv.T  # (world - origin) in the target's local axes
+            del world_rel, X
+            if stream is not None:
+                tw = time.perf_counter()
+                stream.write(local)
+                t_write += time.perf_counter() - tw
+            else:
+                keep.append(local.astype(np.float32))
+        if stream is not None:
+            tw = time.perf_counter()
+            stream.__exit__(None, None, None)
+            t_write += time.perf_counter() - tw
+    except BaseException:
+        if stream is not None:
+            stream.__exit__(*__import__("sys").exc_info())
+        raise
     # ---- the scene changes only from here on
     t2 = time.perf_counter()
-    pointcache.write_result(tgt, local, frames, output, path)
-    t_write = time.perf_counter() - t2
+    warnings = []
+    local = np.concatenate(keep) if keep is not None else None
+    pointcache.write_result(tgt, local, frames, output, path, warnings=warnings, pc2_written=True)
+    t_write += time.perf_counter() - t2
     timings = {"read_s": t_read, "factor_s": t_factor, "solve_s": t_solve, "write_s": t_write,
                "frames": len(frames)}
     settings.transfer_timings = (f"{len(frames)} frames: read {t_read:.2f} s, factor {t_factor:.2f} s, "
                                  f"solve {t_solve:.2f} s, write {t_write:.2f} s")
-    return {"timings": timings, "core_timings": core_timings, "result_world": world,
-            "frames": frames, "path": path}
+    result = {"timings": timings, "core_timings": core_timings, "frames": frames, "path": path,
+              "warnings": warnings}
+    if local is not None:
+        result["result_world"] = local.astype(np.float64) @ M[:3, :3].T + M[:3, 3]
+    return result

@@ -9,6 +9,7 @@ import os
 import numpy as np
 
 from ..fileio import pc2
+from . import safety
 from .errors import BlenderInputError
 
 MODIFIER_NAME = "DT Point Cache"
@@ -37,8 +38,9 @@ DEFORMING_MODIFIERS = frozenset({
 def other_deformers(obj) -> list:
     """Names of ``obj``'s enabled (viewport or render) deforming modifiers other than the DT Point
     Cache: on a transfer target the result is deformed by them a second time. Cheap (panel draw)."""
+    own = safety.owned_modifier(obj)
     return [m.name for m in obj.modifiers
-            if m.type in DEFORMING_MODIFIERS and m.name != MODIFIER_NAME and (m.show_viewport or m.show_render)]
+            if m.type in DEFORMING_MODIFIERS and m != own and (m.show_viewport or m.show_render)]
 
 
 def deformer_warning(obj) -> str:
@@ -57,8 +59,95 @@ def write_pc2(path: str, frames_local: np.ndarray, start_frame: float = 1.0, sam
         raise BlenderInputError(f"Point-cache data has shape {frames_local.shape}, expected (k, n, 3)")
     if not np.all(np.isfinite(frames_local)):
         raise BlenderInputError("The transferred positions contain NaN or infinite values")
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    pc2.write_pc2(path, frames_local, start=float(start_frame), sample_rate=float(sample_rate))
+    with Pc2Stream(path, len(frames_local), frames_local.shape[1], start_frame, sample_rate) as out:
+        out.write(frames_local)
+
+
+class Pc2Stream:
+    """A PC2 file written batch by batch (peak memory: one batch), atomically.
+
+    ``with Pc2Stream(path, k, n, start) as out: out.write(batch (b, n, 3)); ...``: the samples go to a
+    temporary file next to ``path`` that replaces ``path`` only when all ``k`` were written; on any
+    error (or an early exit) the temporary file and the folders made for it are removed and an
+    OSError becomes one :class:`BlenderInputError` line. ``path`` is untouched until the end.
+    """
+
+    def __init__(self, path, n_samples, n_points, start_frame=1.0, sample_rate=1.0):
+        self.path = os.path.abspath(path)
+        self.k, self.n = int(n_samples), int(n_points)
+        self.start, self.rate = float(start_frame), float(sample_rate)
+        self.written = 0
+        self._fh = None
+        self._tmp = None
+        self._made = []
+
+    def _fail(self, exc):
+        self._cleanup()
+        if isinstance(exc, OSError):
+            raise BlenderInputError(safety.os_error_message(exc, self.path)) from None
+        raise exc
+
+    def __enter__(self):
+        try:
+            folder = os.path.dirname(self.path)
+            missing = []
+            while folder and not os.path.exists(folder):
+                missing.append(folder)
+                folder = os.path.dirname(folder)
+            for d in reversed(missing):
+                os.mkdir(d)
+                self._made.append(d)
+            self._tmp = f"{self.path}.{os.getpid()}.tmp"
+            self._fh = open(self._tmp, "wb")
+            self._fh.write(pc2._HEADER.pack(pc2.SIGNATURE, 1, self.n, self.start, self.rate, self.k))
+        except OSError as exc:
+            self._fail(exc)
+        return self
+
+    def write(self, batch):
+        batch = np.asarray(batch)
+        if batch.ndim != 3 or batch.shape[1:] != (self.n, 3) or self.written + len(batch) > self.k:
+            self._fail(BlenderInputError(f"Point-cache batch has shape {batch.shape}, expected (b, {self.n}, 3)"))
+        if not np.all(np.isfinite(batch)):
+            self._fail(BlenderInputError("The transferred positions contain NaN or infinite values"))
+        try:
+            self._fh.write(np.ascontiguousarray(batch, dtype="<f4").tobytes())
+        except OSError as exc:
+            self._fail(exc)
+        self.written += len(batch)
+
+    def _cleanup(self):
+        if self._fh is not None:
+            try:
+                self._fh.close()
+            except OSError:
+                pass
+            self._fh = None
+        if self._tmp and os.path.exists(self._tmp):
+            try:
+                os.remove(self._tmp)
+            except OSError:
+                pass
+        for d in reversed(self._made):
+            try:
+                os.rmdir(d)
+            except OSError:
+                pass
+        self._made = []
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is not None or self.written != self.k:
+            self._cleanup()
+            return False
+        try:
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+            self._fh.close()
+            self._fh = None
+            os.replace(self._tmp, self.path)
+        except OSError as e:
+            self._fail(e)
+        return False
 
 
 def read_pc2(path: str) -> tuple[np.ndarray, float, float]:
@@ -71,31 +160,33 @@ def read_pc2(path: str) -> tuple[np.ndarray, float, float]:
 
 
 def default_cache_path(blend_filepath: str, obj_name: str) -> str:
-    """``<blend folder>/<blend name>_<object>.pc2``; the temp folder for an unsaved file."""
-    import tempfile
+    """``<blend folder>/<blend name>_<object>.pc2``. An unsaved file has no default: it is refused
+    (two unsaved files would share one name in the temp folder)."""
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in obj_name)
-    if blend_filepath:
-        folder = os.path.dirname(blend_filepath)
-        stem = os.path.splitext(os.path.basename(blend_filepath))[0]
-        return os.path.join(folder, f"{stem}_{safe}.pc2")
-    return os.path.join(tempfile.gettempdir(), f"untitled_{safe}.pc2")
+    if not blend_filepath:
+        raise BlenderInputError("Point-cache output in an unsaved file: save the .blend first (the cache "
+                                "goes next to it), or give a cache file path")
+    folder = os.path.dirname(blend_filepath)
+    stem = os.path.splitext(os.path.basename(blend_filepath))[0]
+    return os.path.join(folder, f"{stem}_{safe}.pc2")
 
 
 def resolve_cache_path(user_path: str, blend_filepath: str, obj_name: str) -> str:
     """Absolute path of the point cache: the user's (``//`` = next to the .blend) or the default
-    ``<blend folder>/<blend name>_<object>.pc2``. A ``//`` path needs a saved .blend; a path that
-    cannot be written (a folder, or a folder without write access) is refused before any work."""
+    ``<blend folder>/<blend name>_<object>.pc2``. A ``//`` path or the default needs a saved .blend;
+    a path that cannot be written (a bad name, a folder, a file where a folder should be, a folder
+    without write access) is refused before any work (``safety.check_writable_file``)."""
     import bpy
     if user_path:
         if user_path.startswith("//") and not blend_filepath:
             raise BlenderInputError(f"The cache path '{user_path}' is relative to the .blend file: "
                                     "save the .blend first, or give an absolute path")
+        if "\0" in user_path:
+            raise BlenderInputError("Cannot write the point cache: its path contains a NUL character")
         path = os.path.abspath(bpy.path.abspath(user_path, start=os.path.dirname(blend_filepath) or None))
     else:
         path = default_cache_path(blend_filepath, obj_name)
-    folder = os.path.dirname(path) or "."
-    if os.path.isdir(path) or (os.path.exists(folder) and not os.access(folder, os.W_OK)):
-        raise BlenderInputError(f"Cannot write the point cache to {path}")
+    safety.check_writable_file(path)
     return path
 
 
@@ -106,9 +197,10 @@ def setup_mesh_cache(obj, path: str, start_frame: int):
     The modifier goes to the top of the stack: it replaces the mesh's own vertices, so it must come
     before any modifier that changes the topology (Subdivision, Mirror...)."""
     import bpy
-    mod = obj.modifiers.get(MODIFIER_NAME)
-    if mod is None or mod.type != 'MESH_CACHE':
+    mod = safety.owned_modifier(obj)
+    if mod is None:  # never a user modifier of the same name: Blender gives ours a free name
         mod = obj.modifiers.new(MODIFIER_NAME, 'MESH_CACHE')
+        safety.mark_modifier(obj, mod)
     index = list(obj.modifiers).index(mod)
     if index != 0:
         obj.modifiers.move(index, 0)
@@ -131,17 +223,24 @@ def setup_mesh_cache(obj, path: str, start_frame: int):
     return mod
 
 
-def write_result(obj, frames_local, frame_numbers, output: str, path: str | None):
+def write_result(obj, frames_local, frame_numbers, output: str, path: str | None, warnings=None,
+                 pc2_written=False):
     """Write a result onto ``obj``: ``output`` 'POINT_CACHE' (PC2 at ``path`` + Mesh Cache modifier,
-    the object's DT shape keys removed) or 'SHAPE_KEYS' (one DT key per frame, the DT Point Cache
-    modifier removed), so the two kinds never play on top of each other."""
+    the object's DT shape keys removed) or 'SHAPE_KEYS' (one DT key per frame, the add-on's Mesh
+    Cache modifier removed), so the two kinds never play on top of each other. Only what the add-on
+    made is removed (``safety``). ``pc2_written``: the PC2 file was already streamed to ``path``."""
     from . import shapekeys
     if output == 'POINT_CACHE':
-        write_pc2(path, frames_local, start_frame=frame_numbers[0])
+        if not pc2_written:
+            write_pc2(path, frames_local, start_frame=frame_numbers[0])
         shapekeys.remove_transfer_keys(obj)
-        setup_mesh_cache(obj, path, frame_numbers[0])
+        mod = setup_mesh_cache(obj, path, frame_numbers[0])
+        if mod.name != MODIFIER_NAME and warnings is not None and MODIFIER_NAME in obj.modifiers:
+            warnings.append(f"'{obj.name}' has a modifier of its own named '{MODIFIER_NAME}' (left untouched): "
+                            f"the point cache plays in '{mod.name}'")
     else:
-        mod = obj.modifiers.get(MODIFIER_NAME)
+        mod = safety.owned_modifier(obj)
         if mod is not None:
             obj.modifiers.remove(mod)
-        shapekeys.write_shape_keys(obj, frames_local, frame_numbers)
+        safety.forget_modifier(obj)
+        shapekeys.write_shape_keys(obj, frames_local, frame_numbers, warnings=warnings)

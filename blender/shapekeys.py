@@ -1,63 +1,62 @@
-"""Writing a transferred animation as one shape key per frame (``DT 0001``, ``DT 0002``...).
+"""Writing a transferred animation as one shape key per frame, named by its scene frame
+(``DT 0001`` for frame 1, ``DT 0120`` for frame 120).
 
 Each key is keyed to 1 on its own frame and 0 on the frames either side, with constant
-interpolation, so playback shows exactly the transferred pose on every frame.  Re-running
-removes only the keys of the previous transfer (names ``<prefix>NNNN``) and their F-curves.
+interpolation, so playback shows exactly the transferred pose on every frame; before the first
+and after the last frame the nearest transferred pose is held (as the point cache does).
+Re-running removes only the keys the add-on wrote (``safety.owned_keys``: listed on the Key and
+unchanged since), never a user key of a similar name; a name taken by a user key is reported and
+the add-on's key gets Blender's next free name.
 """
 from __future__ import annotations
 
-import re
-
 import numpy as np
 
-from . import animation
+from . import animation, safety
 from .errors import BlenderInputError
 
 DEFAULT_PREFIX = "DT "
 
 
-def key_name(prefix: str, number: int) -> str:
-    """``key_name("DT ", 1) == "DT 0001"`` (sortable)."""
-    return f"{prefix}{number:04d}"
-
-
-def _pattern(prefix: str):
-    return re.compile(re.escape(prefix) + r"\d{4,}$")
-
-
-def _path_pattern(prefix: str):
-    return re.compile(r'key_blocks\["' + re.escape(prefix) + r'\d{4,}"\]')
+def key_name(prefix: str, frame: int) -> str:
+    """``key_name("DT ", 120) == "DT 0120"``: the key of scene frame 120 (sortable)."""
+    return f"{prefix}{frame:04d}"
 
 
 def transfer_keys(obj, prefix: str = DEFAULT_PREFIX):
-    """The shape keys of ``obj`` written by a previous transfer (list of ShapeKey)."""
-    key = obj.data.shape_keys
-    if key is None:
+    """The shape keys of ``obj`` written by a previous transfer (list of ShapeKey), found by the
+    add-on's mark (``safety.owned_keys``), not by their names."""
+    if obj.data.shape_keys is None:
         return []
-    pat = _pattern(prefix)
-    return [kb for kb in key.key_blocks if pat.match(kb.name) and kb != key.reference_key]
+    return safety.owned_keys(obj)
 
 
 def remove_transfer_keys(obj, prefix: str = DEFAULT_PREFIX) -> int:
-    """Remove the keys of a previous transfer and their F-curves; returns the number removed."""
+    """Remove the keys of a previous transfer and their value F-curves; returns the number removed."""
     key = obj.data.shape_keys
     if key is None:
         return 0
-    path_pat = _path_pattern(prefix)
-    animation.remove_fcurves(animation.fcurve_collection(key, 'KEY', create=False),
-                             lambda p: bool(path_pat.match(p)))
     doomed = transfer_keys(obj, prefix)
+    paths = {f'key_blocks["{kb.name}"].value' for kb in doomed}
+    animation.remove_fcurves(animation.fcurve_collection(key, 'KEY', create=False), lambda p: p in paths)
+    names = [kb.name for kb in doomed]
     for kb in reversed(doomed):
         obj.shape_key_remove(kb)
+    if obj.data.shape_keys is not None:
+        safety.forget_keys(obj.data.shape_keys, names)
     return len(doomed)
 
 
-def write_shape_keys(obj, frames_local: np.ndarray, frame_numbers, prefix: str = DEFAULT_PREFIX):
+def write_shape_keys(obj, frames_local: np.ndarray, frame_numbers, prefix: str = DEFAULT_PREFIX,
+                     warnings=None):
     """Write ``frames_local`` ``(k, n, 3)`` (target local space) as shape keys on ``obj``.
 
-    Key ``i`` is named ``<prefix>{i+1:04d}`` and keyed to 1 at ``frame_numbers[i]`` and 0 at the
-    frames either side (constant interpolation).  Keys from a previous run are replaced; other
-    shape keys and other animation are left alone.  Returns the list of key names.
+    The key of scene frame ``f`` is named ``<prefix>{f:04d}`` and keyed to 1 at ``f`` and 0 at the
+    frames either side (constant interpolation); the first and last keys stay at 1 before/after the
+    range (the nearest pose is held).  Keys from a previous run are replaced; other shape keys and
+    other animation are left alone.  A name already taken by a key the add-on did not make is kept
+    by that key: the new key gets the next free name and a line goes to ``warnings`` (a list).
+    Returns the list of key names.
     """
     frames_local = np.asarray(frames_local)
     frame_numbers = [int(f) for f in frame_numbers]
@@ -73,17 +72,35 @@ def write_shape_keys(obj, frames_local: np.ndarray, frame_numbers, prefix: str =
     key = obj.data.shape_keys
     basis = key.reference_key
     flat = frames_local.astype(np.float32).reshape(len(frames_local), -1)
-    names = []
+    names, made, clashes = [], [], []
     for i, f in enumerate(frame_numbers):
-        kb = obj.shape_key_add(name=key_name(prefix, i + 1), from_mix=False)
+        wanted = key_name(prefix, f)
+        kb = obj.shape_key_add(name=wanted, from_mix=False)
         kb.relative_key = basis
         kb.data.foreach_set("co", flat[i])
         kb.value = 0.0
+        if kb.name != wanted:
+            clashes.append((wanted, kb.name))
         names.append(kb.name)
+        made.append(kb)
+    safety.mark_keys(key, made)
     container = animation.fcurve_collection(key, 'KEY', create=True)
     group = prefix.strip() or "DT"
-    for name, f in zip(names, frame_numbers):
+    last = len(frame_numbers) - 1
+    for i, (name, f) in enumerate(zip(names, frame_numbers)):
         fc = animation.new_fcurve(container, f'key_blocks["{name}"].value', 0, group)
-        animation.set_keyframes(fc, [f - 1, f, f + 1], [0.0, 1.0, 0.0], 'CONSTANT')
+        if last == 0:
+            fr, vals = [f], [1.0]
+        elif i == 0:
+            fr, vals = [f, f + 1], [1.0, 0.0]
+        elif i == last:
+            fr, vals = [f - 1, f], [0.0, 1.0]
+        else:
+            fr, vals = [f - 1, f, f + 1], [0.0, 1.0, 0.0]
+        animation.set_keyframes(fc, fr, vals, 'CONSTANT')
     obj.data.update()
+    if clashes and warnings is not None:
+        shown = ", ".join(f"'{a}' -> '{b}'" for a, b in clashes[:3]) + (" ..." if len(clashes) > 3 else "")
+        warnings.append(f"{len(clashes)} shape key name(s) on '{obj.name}' belong to keys the add-on did not "
+                        f"make (left untouched); its keys were named {shown}")
     return names

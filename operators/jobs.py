@@ -166,7 +166,7 @@ class DT_OT_transfer(_JobOperator, bpy.types.Operator):
     def warnings(self, context, result):
         tgt = context.scene.deformation_transfer.target
         why = pointcache.deformer_warning(tgt) if tgt is not None else ""
-        return [why] if why else []
+        return list(result.get("warnings", [])) + ([why] if why else [])
 
     def done_message(self, result):
         t = result["timings"]

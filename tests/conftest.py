@@ -40,3 +40,19 @@ def default_zip(tmp_path_factory, build_extension):
         shutil.copytree(cache, wheels, copy_function=os.link)
     return build_extension.build(["linux-x64"], build_extension.DEFAULT_PYTHONS, str(tmp / "dist"),
                                  validate=True, wheels_dir=str(wheels), stage_root=str(tmp / "stage"))
+
+
+def pytest_sessionfinish(session, exitstatus):
+    session.config._dt_exitstatus = int(exitstatus)
+
+
+def pytest_unconfigure(config):
+    bpy = sys.modules.get("bpy")
+    if bpy is not None and tuple(bpy.app.version[:2]) == (4, 2):
+        # bpy 4.2's *module* build segfaults at interpreter exit once a registered property holds
+        # a Python callback (a PointerProperty poll): its C exit handlers free the RNA types after
+        # Python is finalised (gdb: bpy_class_free -> PyGILState_Ensure without an interpreter).
+        # 4.3+ and the real Blender binary exit cleanly. Every result is reported by now.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(getattr(config, "_dt_exitstatus", 0))

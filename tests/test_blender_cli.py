@@ -79,8 +79,8 @@ def test_transfer_save_writes_keys(demo, blend):
     assert code == 0, err
     bpy.ops.wm.open_mainfile(filepath=blend)
     keys = [kb.name for kb in bpy.data.objects["Camel"].data.shape_keys.key_blocks]
-    assert keys == ["Basis", "DT 0001", "DT 0002", "DT 0003"]
-    kb = bpy.data.objects["Camel"].data.shape_keys.key_blocks["DT 0002"]
+    assert keys == ["Basis", "DT 0002", "DT 0003", "DT 0004"]  # named by scene frame
+    kb = bpy.data.objects["Camel"].data.shape_keys.key_blocks["DT 0003"]
     co = np.empty(len(kb.data) * 3, np.float32)
     kb.data.foreach_get("co", co)
     assert np.abs(co.reshape(-1, 3) - world_to_target(demo.transferred[2])).max() < 1e-4

@@ -62,7 +62,7 @@ def test_shape_keys_play_back_and_rerun_replaces_only_dt_keys(scene):
     data = V[None] + rng.normal(scale=0.1, size=(k, len(V), 3))
     fr = list(range(3, 3 + k))
     names = shapekeys.write_shape_keys(obj, data, fr)
-    assert names == [f"DT {i:04d}" for i in range(1, k + 1)]
+    assert names == [f"DT {f:04d}" for f in fr]  # named by scene frame (issue 10, case 12)
     for i, f in enumerate(fr):
         np.testing.assert_allclose(S.evaluated_local(obj, f), data[i], atol=1e-5)
     key = obj.data.shape_keys
@@ -83,9 +83,12 @@ def test_shape_keys_play_back_and_rerun_replaces_only_dt_keys(scene):
     for i, f in enumerate([10, 11, 12]):
         np.testing.assert_allclose(S.evaluated_local(obj, f), data2[i], atol=1e-5)
     # constant interpolation keys: 0 on the neighbours, 1 on its own frame
-    fc = [c for c in _fcurves(key) if c.data_path == 'key_blocks["DT 0002"].value'][0]
+    fc = [c for c in _fcurves(key) if c.data_path == 'key_blocks["DT 0011"].value'][0]
     assert [tuple(p.co) for p in fc.keyframe_points] == [(10, 0), (11, 1), (12, 0)]
     assert {p.interpolation for p in fc.keyframe_points} == {'CONSTANT'}
+    # outside the range the nearest transferred pose is held (as the point cache does)
+    np.testing.assert_allclose(S.evaluated_local(obj, 2), data2[0], atol=1e-5)
+    np.testing.assert_allclose(S.evaluated_local(obj, 40), data2[-1], atol=1e-5)
 
 
 def _fcurves(key):
@@ -102,9 +105,9 @@ def test_shape_keys_on_mesh_without_keys_and_bad_data(scene):
         shapekeys.write_shape_keys(obj, np.full((1, len(V), 3), np.nan), [1])
     assert obj.data.shape_keys is None
     shapekeys.write_shape_keys(obj, V[None] * 2, [4])
-    assert [kb.name for kb in obj.data.shape_keys.key_blocks] == ["Basis", "DT 0001"]
+    assert [kb.name for kb in obj.data.shape_keys.key_blocks] == ["Basis", "DT 0004"]
     np.testing.assert_allclose(S.evaluated_local(obj, 4), V * 2, atol=1e-5)
-    np.testing.assert_allclose(S.evaluated_local(obj, 6), V, atol=1e-6)
+    np.testing.assert_allclose(S.evaluated_local(obj, 6), V * 2, atol=1e-5)  # a single frame is held
 
 
 def test_pc2_round_trip_and_mesh_cache_playback(scene, tmp_path):

@@ -87,7 +87,7 @@ def test_fit_then_transfer_shape_keys(rig_scene):
     assert bpy.ops.deformation_transfer.transfer() == {'FINISHED'}
     frames = list(range(scene.frame_start, scene.frame_end + 1))
     keys = shapekeys.transfer_keys(tgt)
-    assert [k.name for k in keys] == [f"DT {i:04d}" for i in range(1, len(frames) + 1)]
+    assert [k.name for k in keys] == [f"DT {f:04d}" for f in frames]
     expected, diag = _expected(scene, src, tgt, frames)
     moved = 0.0
     for i, f in enumerate(frames):

@@ -1,0 +1,197 @@
+"""Never lose the artist's work (issue 10, Blender side): what the add-on owns, and the checks made
+before any work.
+
+* **Shape keys.** ``ShapeKey`` is not an ID (no custom properties, 4.2 to 5.x), so the add-on's
+  keys are listed on their ``Key`` datablock: ``key["deformation_transfer_keys"] = {name:
+  [sum, weighted sum]}`` of the coordinates it wrote. A key is the add-on's only when its name is
+  listed *and* its coordinates still give that checksum: a user key of the same name, a key the
+  user renamed into the list or sculpted since, is the user's and is never touched.
+* **Modifier.** The Mesh Cache modifier is recognised by its ``persistent_uid`` (4.2+), stored on
+  the object as ``obj["deformation_transfer_modifier"]``: a user modifier named "DT Point Cache"
+  (any type) is never the add-on's, and renaming the add-on's modifier keeps it the add-on's.
+* **Linked data.** Outputs go only onto data that is saved with this .blend.
+* **Sizes, transforms, paths** are checked before reading or solving.
+"""
+from __future__ import annotations
+
+import errno
+import os
+
+import numpy as np
+
+from .errors import BlenderInputError
+
+KEYS_PROP = "deformation_transfer_keys"
+MODIFIER_PROP = "deformation_transfer_modifier"
+
+#: shape-key output is refused above this many frames or this estimated memory (use the point cache)
+MAX_SHAPE_KEY_FRAMES = 2000
+MAX_SHAPE_KEY_BYTES = 2 * 1024 ** 3
+#: bytes per vertex and frame of a shape-key transfer: the key in Blender (float32 xyz) and the
+#: float64 source/result arrays the job holds
+SHAPE_KEY_BYTES_PER_VERTEX_FRAME = 3 * 4 + 2 * 3 * 8
+
+
+# ------------------------------------------------------------------------------------ shape keys
+def key_checksum(kb) -> list:
+    """``[sum, index-weighted mean]`` of a shape key's float32 coordinates (float64 arithmetic)."""
+    co = np.empty(len(kb.data) * 3, dtype=np.float32)
+    kb.data.foreach_get("co", co)
+    c = co.astype(np.float64)
+    w = np.arange(1, len(c) + 1, dtype=np.float64)
+    return [float(c.sum()), float((c * w).sum() / max(len(c), 1))]
+
+
+def _owned_table(key) -> dict:
+    if key is None or KEYS_PROP not in key.keys():
+        return {}
+    table = key[KEYS_PROP]
+    return {k: [float(x) for x in table[k]] for k in table.keys()}
+
+
+def owned_keys(obj) -> list:
+    """The shape keys of ``obj`` that the add-on wrote and nobody changed since (list of ShapeKey)."""
+    key = obj.data.shape_keys
+    table = _owned_table(key)
+    if not table:
+        return []
+    out = []
+    for kb in key.key_blocks:
+        want = table.get(kb.name)
+        if want is None or kb == key.reference_key:
+            continue
+        got = key_checksum(kb)
+        if np.allclose(got, want, rtol=1e-12, atol=1e-12):
+            out.append(kb)
+    return out
+
+
+def mark_keys(key, kbs):
+    """Record ``kbs`` (just written by the add-on) as owned, forgetting names no longer present."""
+    table = {k: v for k, v in _owned_table(key).items() if k in key.key_blocks}
+    for kb in kbs:
+        table[kb.name] = key_checksum(kb)
+    key[KEYS_PROP] = table
+
+
+def forget_keys(key, names):
+    if key is None or KEYS_PROP not in key.keys():
+        return
+    table = {k: v for k, v in _owned_table(key).items() if k not in set(names) and k in key.key_blocks}
+    if table:
+        key[KEYS_PROP] = table
+    else:
+        del key[KEYS_PROP]
+
+
+# ------------------------------------------------------------------------------------- modifier
+def owned_modifier(obj, type_='MESH_CACHE'):
+    """The add-on's Mesh Cache modifier on ``obj`` (found by its persistent uid), or None."""
+    uid = obj.get(MODIFIER_PROP) if hasattr(obj, "get") else None
+    if uid is None:
+        return None
+    for m in obj.modifiers:
+        if getattr(m, "persistent_uid", None) == int(uid) and m.type == type_:
+            return m
+    return None
+
+
+def mark_modifier(obj, mod):
+    obj[MODIFIER_PROP] = int(mod.persistent_uid)
+
+
+def forget_modifier(obj):
+    if MODIFIER_PROP in obj.keys():
+        del obj[MODIFIER_PROP]
+
+
+# ----------------------------------------------------------------------------------- linked data
+def _library_name(idb):
+    lib = getattr(idb, "library", None)
+    return os.path.basename(lib.filepath) if lib is not None and lib.filepath else "a library"
+
+
+def check_output_object(obj, output: str, role: str = "target"):
+    """Refuse writing ``output`` ('SHAPE_KEYS', 'POINT_CACHE', or 'ANY' for Fit) onto linked data.
+
+    A linked object is never written (its changes are not saved). A library override keeps added
+    modifiers, but its mesh stays linked and shape keys added to it are lost on reload: shape-key
+    output needs a local mesh, point-cache output works on an override.
+    """
+    if obj is None:
+        return
+    if obj.library is not None:
+        raise BlenderInputError(
+            f"The {role} '{obj.name}' is linked from {_library_name(obj)} and cannot be changed: make it "
+            "local (Object > Relations > Make Local) or use a library override")
+    if output == 'SHAPE_KEYS':
+        mesh = obj.data
+        if mesh.library is not None or getattr(mesh, "override_library", None) is not None:
+            how = "library override" if obj.override_library is not None else "object"
+            raise BlenderInputError(
+                f"The {role} '{obj.name}' is a {how} whose mesh '{mesh.name}' is linked from "
+                f"{_library_name(mesh)}: shape keys on it are not saved; use Point cache output, or make "
+                "the mesh local (Object > Relations > Make Local > Object and Data)")
+
+
+# ------------------------------------------------------------------------------------ transforms
+def check_transform(obj, role: str):
+    """Refuse an object whose matrix cannot be inverted (a zero scale), before any work."""
+    M = np.array([list(r) for r in obj.matrix_world], dtype=np.float64)[:3, :3]
+    col = np.linalg.norm(M, axis=0)
+    det = abs(float(np.linalg.det(M)))
+    if not np.all(np.isfinite(M)) or col.min() <= 0 or det <= 1e-12 * float(np.prod(col)) or det == 0.0:
+        scale = ", ".join(f"{s:g}" for s in obj.scale)
+        raise BlenderInputError(
+            f"The {role} '{obj.name}' has a degenerate object transform (scale ({scale}) or a parent "
+            "flattens it): give it a non-zero scale on every axis")
+
+
+# ------------------------------------------------------------------------------------------ size
+def check_shape_key_size(n_frames: int, n_vertices: int):
+    """Refuse shape-key output that would not fit, with the estimate and the alternative."""
+    need = int(n_frames) * int(n_vertices) * SHAPE_KEY_BYTES_PER_VERTEX_FRAME
+    if n_frames > MAX_SHAPE_KEY_FRAMES or need > MAX_SHAPE_KEY_BYTES:
+        raise BlenderInputError(
+            f"Shape-key output of {n_frames} frames x {n_vertices} vertices would need about "
+            f"{need / 1e9:.1f} GB (limit {MAX_SHAPE_KEY_FRAMES} frames or {MAX_SHAPE_KEY_BYTES / 1e9:.1f} GB): "
+            "use Point cache output, which streams the frames to a file, or a shorter frame range")
+
+
+# ----------------------------------------------------------------------------------------- paths
+def check_writable_file(path: str, what: str = "point cache"):
+    """Refuse a file path that cannot be written, before any work: a bad name, a folder in its
+    place, a file where a folder should be, or a folder without write access."""
+    if "\0" in path:
+        raise BlenderInputError(f"Cannot write the {what}: its path contains a NUL character")
+    name = os.path.basename(path)
+    if not name or name in (".", ".."):
+        raise BlenderInputError(f"Cannot write the {what} to '{path}': it needs a file name")
+    for part in path.split(os.sep):
+        if len(os.fsencode(part)) > 255:
+            raise BlenderInputError(f"Cannot write the {what} to '{path}': the name '{part[:40]}...' is "
+                                    "longer than 255 bytes")
+    if os.path.isdir(path):
+        raise BlenderInputError(f"Cannot write the {what} to '{path}': it is a folder")
+    folder = os.path.dirname(os.path.abspath(path))
+    probe = folder
+    while not os.path.exists(probe):
+        parent = os.path.dirname(probe)
+        if parent == probe:
+            break
+        probe = parent
+    if not os.path.isdir(probe):
+        raise BlenderInputError(f"Cannot write the {what} to '{path}': '{probe}' is a file, not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise BlenderInputError(f"Cannot write the {what} to '{path}': no write permission in '{probe}'")
+
+
+def os_error_message(exc: OSError, path: str, what: str = "point cache") -> str:
+    """One line for an OSError met while writing ``path`` (no traceback text)."""
+    if exc.errno == errno.ENOSPC:
+        why = "the disk is full"
+    elif exc.errno in (errno.EACCES, errno.EPERM):
+        why = "permission denied"
+    else:
+        why = exc.strerror or type(exc).__name__
+    return f"Cannot write the {what} to '{path}': {why}; nothing was changed"
