@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from . import geometry, pointcache
+from . import geometry, pointcache, safety
 from .errors import BlenderInputError
 from .jobs import Work, read_frames_stepwise
 
@@ -192,6 +192,11 @@ def check_inputs(scene, blend_filepath=""):
     for o in [obj] + [o for _, o in edits]:
         if o.mode == 'EDIT':  # its mesh data is stale until Edit Mode is left
             raise BlenderInputError(f"'{o.name}' is in Edit Mode: leave Edit Mode first")
+    safety.check_transform(obj, "animated object")
+    for f, o in edits:
+        safety.check_transform(o, f"edited copy of frame {f}")
+    if s.output != 'POINT_CACHE':
+        safety.check_shape_key_size(len(frames), n)
     if s.output == 'POINT_CACHE':
         _cache_path(s, obj, blend_filepath)
     return obj, frames, edits
@@ -221,6 +226,13 @@ def _result_object(scene, obj, s):
 
 
 # ------------------------------------------------------------------------------------ the job
+def scene_frame_message(message: str, first_frame: int) -> str:
+    """A core message about "edited frame <index>" (0-based) with the scene frame instead."""
+    import re
+    return re.sub(r"(edited frame|original frame|edit) (\d+)",
+                  lambda m: f"{m.group(1)} {int(m.group(2)) + first_frame}", message)
+
+
 def propagate_job(scene, view_layer=None, blend_filepath=""):
     """Generator (blender/jobs): rebuild every frame of the animated object with the edits and write
     the result onto a new object. Nothing changes in the scene until the solve has finished."""
@@ -234,7 +246,12 @@ def propagate_job(scene, view_layer=None, blend_filepath=""):
     V, F = geometry.read_reference(scene, obj, s.reference, s.reference_frame, view_layer=view_layer,
                                    role="animated object")
     dg = view_layer.depsgraph
-    edited = {f - frames[0]: edited_world_vertices(o, n, f"edited copy of frame {f}", dg) for f, o in edits}
+    edited = {}
+    for f, o in edits:
+        E = edited_world_vertices(o, n, f"edited copy of frame {f}", dg)
+        if not np.all(np.isfinite(E)):
+            raise BlenderInputError(f"The edited copy of frame {f} ('{o.name}') has non-finite vertex coordinates")
+        edited[f - frames[0]] = E
     X = yield from read_frames_stepwise(scene, view_layer, obj, frames, "animated object", 0.4)
     scale = max(float(np.linalg.norm(V.max(0) - V.min(0))), 1e-12)
     if len(frames) > 1 and np.abs(X - X[0]).max() <= 1e-9 * scale and np.abs(X[0] - V).max() <= 1e-9 * scale:
@@ -245,7 +262,10 @@ def propagate_job(scene, view_layer=None, blend_filepath=""):
     def work(progress):
         t1 = time.perf_counter()
         progress(0.45, "Factoring")
-        ep = EditPropagator(V, F, X, edited, mode=mode, tolerance=FLOAT32_TOLERANCE)
+        try:
+            ep = EditPropagator(V, F, X, edited, mode=mode, tolerance=FLOAT32_TOLERANCE)
+        except ValueError as exc:  # the core counts frames from 0: say the scene frame
+            raise BlenderInputError(scene_frame_message(str(exc), frames[0])) from None
         t_setup = time.perf_counter() - t1
         progress(0.5, "Solving")
         out = ep.propagate(progress=lambda f, m="": progress(0.5 + 0.45 * f, m))
@@ -258,11 +278,13 @@ def propagate_job(scene, view_layer=None, blend_filepath=""):
     res = _result_object(scene, obj, s)
     local = geometry.to_local(res, world)
     path = _cache_path(s, obj, blend_filepath) if s.output == 'POINT_CACHE' else None
-    pointcache.write_result(res, local, frames, s.output, path)
+    warnings = []
+    pointcache.write_result(res, local, frames, s.output, path, warnings=warnings)
     t_write = time.perf_counter() - t2
     s.timings = (f"{len(frames)} frames, {len(edits)} edit(s): read {t_read:.2f} s, setup {t_setup:.2f} s, "
                  f"solve {t_solve:.2f} s, write {t_write:.2f} s")
     return {"result": res, "frames": frames, "result_world": world, "path": path, "core_timings": core,
+            "warnings": warnings,
             "timings": {"read_s": t_read, "setup_s": t_setup, "solve_s": t_solve, "write_s": t_write,
                         "frames": len(frames)}}
 

@@ -200,7 +200,6 @@ def setup_mesh_cache(obj, path: str, start_frame: int):
     mod = safety.owned_modifier(obj)
     if mod is None:  # never a user modifier of the same name: Blender gives ours a free name
         mod = obj.modifiers.new(MODIFIER_NAME, 'MESH_CACHE')
-        safety.mark_modifier(obj, mod)
     index = list(obj.modifiers).index(mod)
     if index != 0:
         obj.modifiers.move(index, 0)
@@ -220,6 +219,7 @@ def setup_mesh_cache(obj, path: str, start_frame: int):
     except (TypeError, ValueError):
         mod.flip_axis = (False, False, False)
     mod.factor = 1.0
+    safety.mark_modifier(obj, mod)
     return mod
 
 

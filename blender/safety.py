@@ -85,19 +85,44 @@ def forget_keys(key, names):
 
 
 # ------------------------------------------------------------------------------------- modifier
+SCENE_MODIFIERS_PROP = "deformation_transfer_modifiers"
+
+
+def _modifier_sign(mod) -> str:
+    # the modifiers of a library override get new uids on reload: the cache file the add-on wrote
+    return f"MESH_CACHE:{mod.filepath}"
+
+
 def owned_modifier(obj, type_='MESH_CACHE'):
-    """The add-on's Mesh Cache modifier on ``obj`` (found by its persistent uid), or None."""
+    """The add-on's Mesh Cache modifier on ``obj`` (found by its persistent uid), or None.
+
+    The uid is stored on the object; a library override drops that property and renews the uids on
+    reload, so for overrides the scenes showing the object also list the cache files of the Mesh
+    Cache modifiers the add-on set up (``"MESH_CACHE:<file path>"``)."""
     uid = obj.get(MODIFIER_PROP) if hasattr(obj, "get") else None
-    if uid is None:
-        return None
-    for m in obj.modifiers:
-        if getattr(m, "persistent_uid", None) == int(uid) and m.type == type_:
-            return m
+    if uid is not None:
+        for m in obj.modifiers:
+            if getattr(m, "persistent_uid", None) == int(uid) and m.type == type_:
+                return m
+    signs = set()
+    for scene in obj.users_scene:
+        if SCENE_MODIFIERS_PROP in scene.keys():
+            signs.update(str(v) for v in scene[SCENE_MODIFIERS_PROP])
+    if signs:
+        for m in obj.modifiers:
+            if m.type == type_ and _modifier_sign(m) in signs:
+                return m
     return None
 
 
 def mark_modifier(obj, mod):
+    """Mark ``mod`` (set up completely, its file path included) as the add-on's."""
     obj[MODIFIER_PROP] = int(mod.persistent_uid)
+    if obj.override_library is None:
+        return
+    for scene in obj.users_scene:
+        old = [str(v) for v in scene.get(SCENE_MODIFIERS_PROP, [])]
+        scene[SCENE_MODIFIERS_PROP] = sorted(set(old) | {_modifier_sign(mod)})
 
 
 def forget_modifier(obj):

@@ -52,7 +52,8 @@ class DT_OT_edit_make_copy(bpy.types.Operator):
             ob.select_set(False)
         copy.select_set(True)
         context.view_layer.objects.active = copy
-        self.report({'INFO'}, f"'{copy.name}': sculpt it, then Propagate")
+        step = "Transfer" if self.for_transfer else "Propagate"
+        self.report({'INFO'}, f"'{copy.name}': sculpt it, then {step}")
         return {'FINISHED'}
 
 
@@ -115,6 +116,9 @@ class DT_OT_edit_propagate(_JobOperator, bpy.types.Operator):
 
     def make_job(self, context):
         return editing.propagate_job(context.scene, context.view_layer, bpy.data.filepath)
+
+    def warnings(self, context, result):
+        return list(result.get("warnings", []))
 
     def done_message(self, result):
         t = result["timings"]
