@@ -235,6 +235,11 @@ def write_result(obj, frames_local, frame_numbers, output: str, path: str | None
             write_pc2(path, frames_local, start_frame=frame_numbers[0])
         shapekeys.remove_transfer_keys(obj)
         mod = setup_mesh_cache(obj, path, frame_numbers[0])
+        if warnings is not None:
+            from .geometry import rest_vertices
+            far = safety.float32_offset_warning(obj, rest_vertices(obj))
+            if far:
+                warnings.append(far)
         if mod.name != MODIFIER_NAME and warnings is not None and MODIFIER_NAME in obj.modifiers:
             warnings.append(f"'{obj.name}' has a modifier of its own named '{MODIFIER_NAME}' (left untouched): "
                             f"the point cache plays in '{mod.name}'")

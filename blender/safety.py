@@ -172,6 +172,24 @@ def check_transform(obj, role: str):
             "flattens it): give it a non-zero scale on every axis")
 
 
+def float32_offset_warning(obj, local_vertices) -> str:
+    """A warning when ``obj``'s local vertices ``(n, 3)`` lie so far from its origin (compared with
+    the mesh's size) that float32 storage (PC2, shape keys) loses visible precision; '' otherwise.
+    The point cache stores local coordinates, so an *object* offset costs nothing; only a mesh
+    modelled far from its own origin does."""
+    V = np.asarray(local_vertices, dtype=np.float64)
+    if not len(V):
+        return ""
+    size = float(np.linalg.norm(V.max(0) - V.min(0)))
+    far = float(np.abs(V).max())
+    err = far * 2.0 ** -24
+    if size <= 0 or err <= 1e-5 * size:
+        return ""
+    return (f"'{obj.name}''s vertices lie up to {far:.3g} from its origin: the point cache stores float32, "
+            f"about {err:.2g} ({100 * err / size:.2g} % of the mesh size) of precision is lost; set the origin "
+            "near the mesh (Object > Set Origin > Origin to Geometry) and transfer again")
+
+
 # ------------------------------------------------------------------------------------------ size
 def check_shape_key_size(n_frames: int, n_vertices: int):
     """Refuse shape-key output that would not fit, with the estimate and the alternative."""

@@ -44,7 +44,10 @@ def custom_props(idb) -> dict:
         keys = list(idb.keys())
     except TypeError:  # a type without ID properties
         return {}
-    return {k: repr(_plain(idb[k])) for k in keys}
+    # before 5.0 keys() also lists the storage of registered (RNA) properties, created on first
+    # access: those are add-on settings, not custom properties
+    registered = type(idb).bl_rna.properties.keys()
+    return {k: repr(_plain(idb[k])) for k in keys if k not in registered}
 
 
 def _fcurves_of(container):

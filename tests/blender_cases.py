@@ -306,9 +306,9 @@ def case_05_long_shape_key_output_refused_and_point_cache_streams(env):
     reads = []
     real = geometry.iter_frames
 
-    def counting(*a, **k):
+    def counting(*a, **k):  # (fails at once instead of reading 100000 frames)
         reads.append(1)
-        return real(*a, **k)
+        raise AssertionError("a frame was read before the refusal")
     geometry.iter_frames = counting
     try:
         msg = refused("transfer", ["100000 frames", "GB", "Point cache"])
@@ -393,6 +393,7 @@ def case_11_messages_that_do_not_mislead(env):
     copy.data.vertices.foreach_get("co", co)
     co[4] = np.nan
     copy.data.vertices.foreach_set("co", co)
+    copy.data.update()
     msg = refused("edit_propagate", ["frame 5"])
     assert "frame 2" not in msg, msg
     bpy.data.objects.remove(copy)
@@ -471,9 +472,18 @@ def case_14_far_object_plays_back_exactly(env):
     for i, f in enumerate(range(1, 7)):
         np.testing.assert_allclose(world(tgt, f), keys[i], atol=1e-5 * size)
         np.testing.assert_allclose(frames[i] @ M[:3, :3].T + M[:3, 3], keys[i], atol=1e-5 * size + 0.07)
-    # exactness of the shape keys against the rest pose: frame 1 (unbent) is the target itself
-    rest = S.evaluated_world(tgt, 1)
-    assert np.isfinite(rest).all()
+    assert "precision is lost" not in run_op("transfer")[2]  # an object offset costs nothing
+    # a mesh modelled 1e6 from its own origin: float32 cannot hold it, the user is told how much
+    import bpy
+    tgt.shape_key_clear()  # (the Basis would stay the reference)
+    V = np.array([v.co[:] for v in tgt.data.vertices]) + [1e6, 0, 0]
+    tgt.data.vertices.foreach_set("co", V.astype(np.float32).ravel())
+    tgt.data.update()
+    tgt.location = (-1e6, 0, 0)
+    bpy.context.view_layer.update()
+    ok("identity_correspondence")
+    text = run_op("transfer")[2]
+    assert "precision is lost" in text and "Origin to Geometry" in text, text[-500:]
 
 
 # -------------------------------------------------------------- case 15: only the source is read

@@ -273,14 +273,27 @@ def test_cancel_leaves_scene_unchanged(rig_scene):
         res = runner.tick()
     assert res == ('CANCELLED', None)
     assert _snapshot() == before and scene.frame_current == 3
-    # cancel while the solver runs in its worker thread
+    # cancel while the solver runs in its worker thread: the worker is held at its start until
+    # the cancel was requested, so it cannot finish first (deterministic, no race)
+    import threading
     runner = jobs.ModalRunner(pipeline.transfer_job(scene, bpy.context.view_layer))
-    while not runner.busy_in_thread:
+    gate, started = threading.Event(), []
+    real_run_work = runner._run_work
+
+    def gated(fn):
+        started.append(fn)
+        gate.wait(timeout=60)
+        real_run_work(fn)
+    runner._run_work = gated
+    while not started:
         assert runner.tick(budget_s=0.0) is None
+    assert runner.busy_in_thread
     runner.cancel()
-    while res is None or res[0] != 'CANCELLED':
+    gate.set()
+    res = None
+    while res is None:
         res = runner.tick()
-        assert res in (None, ('CANCELLED', None))
+    assert res == ('CANCELLED', None)
     assert _snapshot() == before
     # uncancelled modal run finishes and writes
     runner = jobs.ModalRunner(pipeline.transfer_job(scene, bpy.context.view_layer))
