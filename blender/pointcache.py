@@ -140,8 +140,6 @@ class Pc2Stream:
             self._cleanup()
             return False
         try:
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
             self._fh.close()
             self._fh = None
             os.replace(self._tmp, self.path)

@@ -36,8 +36,13 @@ SHAPE_KEY_BYTES_PER_VERTEX_FRAME = 3 * 4 + 2 * 3 * 8
 def key_checksum(kb) -> list:
     """``[sum, index-weighted mean]`` of a shape key's float32 coordinates (float64 arithmetic)."""
     co = np.empty(len(kb.data) * 3, dtype=np.float32)
-    kb.data.foreach_get("co", co)
-    c = co.astype(np.float64)
+    getattr(kb, "points", kb.data).foreach_get("co", co)  # ``points``: the fast path (4.1+)
+    return float32_checksum(co)
+
+
+def float32_checksum(co) -> list:
+    """:func:`key_checksum` of float32 coordinates already in hand (what was just written)."""
+    c = np.asarray(co, dtype=np.float32).ravel().astype(np.float64)
     w = np.arange(1, len(c) + 1, dtype=np.float64)
     return [float(c.sum()), float((c * w).sum() / max(len(c), 1))]
 
@@ -66,11 +71,12 @@ def owned_keys(obj) -> list:
     return out
 
 
-def mark_keys(key, kbs):
-    """Record ``kbs`` (just written by the add-on) as owned, forgetting names no longer present."""
+def mark_keys(key, kbs, written=None):
+    """Record ``kbs`` (just written by the add-on) as owned, forgetting names no longer present.
+    ``written``: the float32 coordinates written into each (saves reading them back)."""
     table = {k: v for k, v in _owned_table(key).items() if k in key.key_blocks}
-    for kb in kbs:
-        table[kb.name] = key_checksum(kb)
+    for i, kb in enumerate(kbs):
+        table[kb.name] = float32_checksum(written[i]) if written is not None else key_checksum(kb)
     key[KEYS_PROP] = table
 
 

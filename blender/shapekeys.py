@@ -77,13 +77,13 @@ def write_shape_keys(obj, frames_local: np.ndarray, frame_numbers, prefix: str =
         wanted = key_name(prefix, f)
         kb = obj.shape_key_add(name=wanted, from_mix=False)
         kb.relative_key = basis
-        kb.data.foreach_set("co", flat[i])
+        getattr(kb, "points", kb.data).foreach_set("co", flat[i])  # ``points``: the fast path (4.1+)
         kb.value = 0.0
         if kb.name != wanted:
             clashes.append((wanted, kb.name))
         names.append(kb.name)
         made.append(kb)
-    safety.mark_keys(key, made)
+    safety.mark_keys(key, made, flat)
     container = animation.fcurve_collection(key, 'KEY', create=True)
     group = prefix.strip() or "DT"
     last = len(frame_numbers) - 1
