@@ -554,6 +554,8 @@ def main(argv):
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
     print(f"BLENDER CASES {passed}/{len(CASES)}", flush=True)
+    _reset_keep_addon()
+    blender_smoke.disable_and_check(mod.__name__)
     return 0 if passed == len(CASES) else 1
 
 
