@@ -44,3 +44,45 @@ def test_cases_on_the_installed_zip(tmp_path, default_zip):
     print("\n".join(lines))
     assert f"BLENDER CASES {len(C.CASES)}/{len(C.CASES)}" in res.stdout, "\n".join(lines) + out[-4000:]
     assert res.returncode == 0, out[-4000:]
+
+
+def test_frame_reader_scene_is_temporary_and_simulations_read_in_place(registered):
+    """The temporary reader scene is gone after a read, after an error and after an early close;
+    objects with a simulation or a driver reading a scene are read in the user's scene."""
+    from deformation_transfer.blender import geometry, reading
+    from deformation_transfer.blender.errors import BlenderInputError
+    C.S.reset()
+    scene = bpy.context.scene
+    V, faces = C.S.tube()
+    obj = C.S.mesh_object("Src", V, faces)
+    C.S.bend_rig(obj, frames=(1, 5))
+    assert reading.can_isolate(obj)
+    want = [C.S.evaluated_world(obj, f) for f in (1, 5)]
+    scene.frame_set(3)
+    got = geometry.read_frames(scene, obj, [1, 5])
+    for a, b in zip(got, want):
+        assert abs(a - b).max() < 1e-6
+    assert [s.name for s in bpy.data.scenes] == [scene.name] and scene.frame_current == 3
+    gen = geometry.iter_frames(scene, bpy.context.view_layer, obj, [1, 2, 3])
+    next(gen)
+    assert reading.READER_SCENE in bpy.data.scenes
+    gen.close()
+    assert [s.name for s in bpy.data.scenes] == [scene.name]
+    sub = obj.modifiers.new("Sub", 'SUBSURF')
+    try:
+        geometry.read_frames(scene, obj, [1, 2])
+        raise AssertionError("no error")
+    except BlenderInputError as exc:
+        assert "vertex count" in str(exc)
+    assert [s.name for s in bpy.data.scenes] == [scene.name]
+    obj.modifiers.remove(sub)
+    obj.modifiers.new("Cloth", 'CLOTH')
+    assert not reading.can_isolate(obj)
+    obj.modifiers.remove(obj.modifiers["Cloth"])
+    fc = obj.driver_add("location", 0)
+    var = fc.driver.variables.new()
+    var.targets[0].id_type = 'SCENE'
+    var.targets[0].id = scene
+    var.targets[0].data_path = "frame_current"
+    assert not reading.can_isolate(obj)
+    C.S.reset()
