@@ -86,3 +86,31 @@ def test_frame_reader_scene_is_temporary_and_simulations_read_in_place(registere
     var.targets[0].data_path = "frame_current"
     assert not reading.can_isolate(obj)
     C.S.reset()
+
+
+REAL = os.environ.get("BLENDER") or os.path.join(REPO, "..", "shared", "real-blender", "blender")
+
+
+def test_cases_in_the_real_blender(tmp_path, default_zip):
+    """The same cases in a real ``blender`` executable ($BLENDER or ../shared/real-blender/blender,
+    Debian's Blender 4.3.2 with Python 3.13); skipped when there is none."""
+    if not (os.path.isfile(REAL) and os.access(REAL, os.X_OK)):
+        pytest.skip(f"no real Blender: {REAL} not found (set BLENDER=/path/to/blender)")
+    user = tmp_path / "user"
+    user.mkdir()
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(user))
+    env.pop("DT_SMOKE_HIDE_ENV_PACKAGES", None)
+    try:
+        res = subprocess.run([REAL, "-b", "--factory-startup", "--python-exit-code", "1", "--python",
+                              os.path.join(REPO, "tests", "blender_cases.py"), "--", default_zip],
+                             capture_output=True, text=True, env=env, timeout=900, cwd=REPO)  # (the
+        # chroot of ../shared/real-blender shows the current folder's checkout, /tmp and a few more)
+    except OSError as exc:
+        pytest.skip(f"real Blender {REAL} does not run: {exc}")
+    if "BLENDER CASES" not in res.stdout and "Blender" not in res.stdout + res.stderr:
+        pytest.skip(f"real Blender {REAL} does not start (exit {res.returncode})")
+    out = res.stdout + res.stderr
+    lines = [ln for ln in res.stdout.splitlines() if ln.startswith(("CASE ", "BLENDER CASES"))]
+    print("\n".join(lines))
+    assert f"BLENDER CASES {len(C.CASES)}/{len(C.CASES)}" in res.stdout, "\n".join(lines) + out[-4000:]
+    assert res.returncode == 0, out[-4000:]
