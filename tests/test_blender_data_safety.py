@@ -94,6 +94,8 @@ REAL = os.environ.get("BLENDER") or os.path.join(REPO, "..", "shared", "real-ble
 def test_cases_in_the_real_blender(tmp_path, default_zip):
     """The same cases in a real ``blender`` executable ($BLENDER or ../shared/real-blender/blender,
     Debian's Blender 4.3.2 with Python 3.13); skipped when there is none."""
+    if os.environ.get("DT_TEST_LANE") == "4.2":
+        pytest.skip("the real Blender binary does not depend on the bpy lane: run once, in the current lane")
     if not (os.path.isfile(REAL) and os.access(REAL, os.X_OK)):
         pytest.skip(f"no real Blender: {REAL} not found (set BLENDER=/path/to/blender)")
     user = tmp_path / "user"
