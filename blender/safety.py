@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 
 import numpy as np
 
@@ -54,12 +55,46 @@ def _owned_table(key) -> dict:
     return {k: [float(x) for x in table[k]] for k in table.keys()}
 
 
+LEGACY_NAME = re.compile(r"DT \d{4,}$")
+
+
+def legacy_keys(key) -> list:
+    """Keys written by versions before the mark (their Key has no list at all), adopted only when
+    the key's value F-curve is exactly what those versions wrote: in the group "DT", three
+    constant keyframes (f-1, 0), (f, 1), (f+1, 0). A user key of a similar name (no such curve)
+    is never adopted."""
+    from . import animation
+    container = animation.fcurve_collection(key, 'KEY', create=False)
+    if container is None:
+        return []
+    curves = {}
+    for fc in container.fcurves:
+        curves.setdefault(fc.data_path, []).append(fc)
+    out = []
+    for kb in key.key_blocks:
+        if kb == key.reference_key or not LEGACY_NAME.match(kb.name):
+            continue
+        fcs = curves.get(f'key_blocks["{kb.name}"].value', [])
+        if len(fcs) != 1 or fcs[0].group is None or fcs[0].group.name != "DT":
+            continue
+        kp = fcs[0].keyframe_points
+        if len(kp) != 3:
+            continue
+        co = np.empty(6, dtype=np.float32)
+        kp.foreach_get("co", co)
+        x, y = co[0::2], co[1::2]
+        if (np.array_equal(np.diff(x), [1.0, 1.0]) and np.array_equal(y, [0.0, 1.0, 0.0])
+                and all(p.interpolation == 'CONSTANT' for p in kp)):
+            out.append(kb)
+    return out
+
+
 def owned_keys(obj) -> list:
     """The shape keys of ``obj`` that the add-on wrote and nobody changed since (list of ShapeKey)."""
     key = obj.data.shape_keys
     table = _owned_table(key)
     if not table:
-        return []
+        return legacy_keys(key) if key is not None and KEYS_PROP not in key.keys() else []
     out = []
     for kb in key.key_blocks:
         want = table.get(kb.name)

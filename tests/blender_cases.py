@@ -180,6 +180,36 @@ def case_01_user_keys_never_touched(env):
     assert bpy.context.scene == scene
 
 
+def case_01b_keys_of_older_versions_are_adopted_exactly(env):
+    """A file from before the mark: its DT keys (value curve in group "DT", keyed 0/1/0 constant)
+    are replaced; user keys named like them, without that curve, are kept."""
+    import bpy
+    scene, src, tgt = rig_pair(env)
+    tgt.shape_key_add(name="Basis", from_mix=False)
+    animation = env.mod("blender.animation")
+    old = []
+    for i, f in enumerate((1, 2, 3)):  # what the old writer made: "DT 0001".. keyed around frame f
+        kb = tgt.shape_key_add(name=f"DT {i + 1:04d}", from_mix=False)
+        old.append(kb.name)
+    container = animation.fcurve_collection(tgt.data.shape_keys, 'KEY', create=True)
+    for name, f in zip(old, (1, 2, 3)):
+        fc = animation.new_fcurve(container, f'key_blocks["{name}"].value', 0, "DT")
+        animation.set_keyframes(fc, [f - 1, f, f + 1], [0.0, 1.0, 0.0], 'CONSTANT')
+    user = tgt.shape_key_add(name="DT 0500", from_mix=False)
+    mine = tgt.shape_key_add(name="DT 0007", from_mix=False)
+    mine.value = 0.5
+    mine.keyframe_insert("value", frame=7)
+    text = ok("transfer")
+    assert "did not make" not in text, text[-500:]
+    names = key_names(tgt)
+    assert names[:1] == ["Basis"] and "DT 0500" in names and "DT 0007" in names, names
+    owned = sorted(kb.name for kb in env.mod("blender.shapekeys").transfer_keys(tgt))
+    assert owned == [f"DT {f:04d}" for f in range(1, 7)], owned
+    assert len(names) == 1 + 6 + 2, names
+    assert user.name == "DT 0500" and mine.name == "DT 0007"
+    assert bpy.context.scene == scene
+
+
 # ------------------------------------------------------------------------- case 2: owned modifier
 def case_02_user_modifier_named_like_ours(env):
     """A user modifier "DT Point Cache" (not a Mesh Cache) survives both outputs; the add-on's own
