@@ -14,7 +14,7 @@ import numpy as np
 
 from . import geometry, pointcache, safety
 from .errors import BlenderInputError
-from .jobs import Work, read_frames_stepwise
+from .jobs import Work
 
 try:
     import bpy
@@ -206,12 +206,21 @@ def _cache_path(s, obj, blend_filepath):
     return pointcache.resolve_cache_path(s.cache_path, blend_filepath, obj.name + RESULT_SUFFIX)
 
 
+def _reusable_result(obj, s):
+    """The previous result object when it can take the new result, else None."""
+    res = s.result
+    if res is not None and res.name in bpy.data.objects and res != obj and res.type == 'MESH' \
+            and len(res.data.vertices) == len(obj.data.vertices) and res.users_collection \
+            and res.library is None:
+        return res
+    return None
+
+
 def _result_object(scene, obj, s):
     """The previous result object (reused) or a new one: a copy of ``obj``'s mesh without shape keys,
     at ``obj``'s world placement, with no modifiers, armature or parent."""
-    res = s.result
-    if res is not None and res.name in bpy.data.objects and res != obj and res.type == 'MESH' \
-            and len(res.data.vertices) == len(obj.data.vertices) and res.users_collection:
+    res = _reusable_result(obj, s)
+    if res is not None:
         return res
     mesh = obj.data.copy()
     mesh.name = obj.data.name + RESULT_SUFFIX
@@ -233,60 +242,121 @@ def scene_frame_message(message: str, first_frame: int) -> str:
                   lambda m: f"{m.group(1)} {int(m.group(2)) + first_frame}", message)
 
 
+#: frames read, propagated and written per batch (point-cache output streams them)
+BATCH_FRAMES = 64
+
+
 def propagate_job(scene, view_layer=None, blend_filepath=""):
     """Generator (blender/jobs): rebuild every frame of the animated object with the edits and write
-    the result onto a new object. Nothing changes in the scene until the solve has finished."""
+    the result onto a new object. Nothing changes in the scene until the solve has finished.
+
+    Frames are read, propagated and (point cache) written in batches of :data:`BATCH_FRAMES`
+    (``EditPropagator.propagate(batch, offset=...)``), so a point-cache job's memory does not grow
+    with the number of frames."""
     from ..editing import EditPropagator
+    from .jobs import Step
     if view_layer is None:
         view_layer = bpy.context.view_layer
     s = settings_of(scene)
     obj, frames, edits = check_inputs(scene, blend_filepath)
     n = len(obj.data.vertices)
+    reuse = _reusable_result(obj, s)
+    if reuse is not None:
+        safety.check_transform(reuse, "result object")
+    path = _cache_path(s, obj, blend_filepath) if s.output == 'POINT_CACHE' else None
     t0 = time.perf_counter()
     V, F = geometry.read_reference(scene, obj, s.reference, s.reference_frame, view_layer=view_layer,
                                    role="animated object")
     dg = view_layer.depsgraph
-    edited = {}
-    for f, o in edits:
+    originals = geometry.read_frames(scene, obj, [f for f, _ in edits], view_layer=view_layer,
+                                     role="animated object")
+    pairs = {}
+    for (f, o), orig in zip(edits, originals):
         E = edited_world_vertices(o, n, f"edited copy of frame {f}", dg)
         if not np.all(np.isfinite(E)):
             raise BlenderInputError(f"The edited copy of frame {f} ('{o.name}') has non-finite vertex coordinates")
-        edited[f - frames[0]] = E
-    X = yield from read_frames_stepwise(scene, view_layer, obj, frames, "animated object", 0.4)
-    scale = max(float(np.linalg.norm(V.max(0) - V.min(0))), 1e-12)
-    if len(frames) > 1 and np.abs(X - X[0]).max() <= 1e-9 * scale and np.abs(X[0] - V).max() <= 1e-9 * scale:
-        raise BlenderInputError(f"'{obj.name}' has no animation in frames {frames[0]}-{frames[-1]}")
+        pairs[f - frames[0]] = (orig, E)
+    yield Step(0.05, "Read the edited frames")
     t_read = time.perf_counter() - t0
     mode = _mode(s.mode)
 
-    def work(progress):
+    def setup(progress):
         t1 = time.perf_counter()
-        progress(0.45, "Factoring")
+        progress(0.06, "Factoring")
         try:
-            ep = EditPropagator(V, F, X, edited, mode=mode, tolerance=FLOAT32_TOLERANCE)
+            ep = EditPropagator(V, F, None, pairs, mode=mode, tolerance=FLOAT32_TOLERANCE)
         except ValueError as exc:  # the core counts frames from 0: say the scene frame
             raise BlenderInputError(scene_frame_message(str(exc), frames[0])) from None
-        t_setup = time.perf_counter() - t1
-        progress(0.5, "Solving")
-        out = ep.propagate(progress=lambda f, m="": progress(0.5 + 0.45 * f, m))
-        return out, t_setup, time.perf_counter() - t1 - t_setup, dict(ep.timings)
-    world, t_setup, t_solve, core = yield Work(work, "Propagating the edit")
-    if s.obj != obj or len(obj.data.vertices) != n:
-        raise BlenderInputError("The animated object changed during the propagation; run it again")
+        return ep, time.perf_counter() - t1
+    ep, t_setup = yield Work(setup, "Setting up the edit")
+    M = geometry.matrix_to_numpy((reuse or obj).matrix_world)
+    inv = np.linalg.inv(M)
+    scale = max(float(np.linalg.norm(V.max(0) - V.min(0))), 1e-12)
+    first, moved = None, 0.0
+    keep = [] if s.output != 'POINT_CACHE' else None
+    core, t_solve, t_write = {}, 0.0, 0.0
+    stream = pointcache.Pc2Stream(path, len(frames), n, frames[0]) if path is not None else None
+    if stream is not None:
+        stream.__enter__()
+    try:
+        for b0 in range(0, len(frames), BATCH_FRAMES):
+            batch = frames[b0:b0 + BATCH_FRAMES]
+            tr = time.perf_counter()
+            X = np.empty((len(batch), n, 3))
+            reader = geometry.iter_frames(scene, view_layer, obj, batch, "animated object")
+            try:
+                for i, Vi in reader:
+                    X[i] = Vi
+                    yield Step(0.1 + 0.85 * (b0 + i + 1) / len(frames), f"Reading animated object frame {batch[i]}")
+            finally:
+                reader.close()
+            t_read += time.perf_counter() - tr
+            if first is None:
+                first = X[0].copy()
+            moved = max(moved, float(np.abs(X - first).max()))
+
+            def work(progress, X=X, b0=b0, k=len(batch)):
+                t1 = time.perf_counter()
+                out = ep.propagate(X, offset=b0,
+                                   progress=lambda f, m="": progress(0.1 + 0.85 * (b0 + f * k) / len(frames), m))
+                return out, time.perf_counter() - t1, dict(ep.timings)
+            world, dt, core = yield Work(work, "Propagating the edit")
+            t_solve += dt
+            if s.obj != obj or len(obj.data.vertices) != n:
+                raise BlenderInputError("The animated object changed during the propagation; run it again")
+            local = geometry.apply_matrix(inv, world)
+            del world, X
+            if stream is not None:
+                tw = time.perf_counter()
+                stream.write(local)
+                t_write += time.perf_counter() - tw
+            else:
+                keep.append(local.astype(np.float32))
+        if len(frames) > 1 and moved <= 1e-9 * scale and np.abs(first - V).max() <= 1e-9 * scale:
+            raise BlenderInputError(f"'{obj.name}' has no animation in frames {frames[0]}-{frames[-1]}")
+        if stream is not None:
+            tw = time.perf_counter()
+            stream.__exit__(None, None, None)
+            t_write += time.perf_counter() - tw
+    except BaseException:
+        if stream is not None:
+            stream.__exit__(*__import__("sys").exc_info())
+        raise
     # ---- the scene changes only from here on
     t2 = time.perf_counter()
     res = _result_object(scene, obj, s)
-    local = geometry.to_local(res, world)
-    path = _cache_path(s, obj, blend_filepath) if s.output == 'POINT_CACHE' else None
+    local = np.concatenate(keep) if keep is not None else None
     warnings = []
-    pointcache.write_result(res, local, frames, s.output, path, warnings=warnings)
-    t_write = time.perf_counter() - t2
+    pointcache.write_result(res, local, frames, s.output, path, warnings=warnings, pc2_written=True)
+    t_write += time.perf_counter() - t2
     s.timings = (f"{len(frames)} frames, {len(edits)} edit(s): read {t_read:.2f} s, setup {t_setup:.2f} s, "
                  f"solve {t_solve:.2f} s, write {t_write:.2f} s")
-    return {"result": res, "frames": frames, "result_world": world, "path": path, "core_timings": core,
-            "warnings": warnings,
-            "timings": {"read_s": t_read, "setup_s": t_setup, "solve_s": t_solve, "write_s": t_write,
-                        "frames": len(frames)}}
+    out = {"result": res, "frames": frames, "path": path, "core_timings": core, "warnings": warnings,
+           "timings": {"read_s": t_read, "setup_s": t_setup, "solve_s": t_solve, "write_s": t_write,
+                       "frames": len(frames)}}
+    if local is not None:
+        out["result_world"] = geometry.apply_matrix(M, local)
+    return out
 
 
 # ------------------------------------------------------------------------------------ transfer

@@ -230,11 +230,14 @@ class EditPropagator:
         return w
 
     # ------------------------------------------------------------------ solving
-    def propagate(self, frames=None, progress=None):
+    def propagate(self, frames=None, progress=None, offset=None):
         """Edited frames (k, n, 3) for original frames (k, n, 3) (default: the constructor's).
 
         Frame index y of ``frames`` takes the edit of keyframe y (blended between keyframes in
         the folded formulation). ``progress(fraction, message)`` may raise to cancel.
+        ``offset``: ``frames`` is a batch of the animation starting at frame index ``offset``
+        (frame ``i`` of the batch takes the edit of index ``offset + i``), so a long animation can
+        be propagated batch by batch with bounded memory; None = ``frames`` is the whole animation.
         """
         X = self.frames if frames is None else np.asarray(frames, dtype=np.float64)
         if X is None:
@@ -244,14 +247,15 @@ class EditPropagator:
             raise EditError(f"frames must have shape (k, {n}, 3), got {np.shape(X)}")
         if X is not self.frames and not np.isfinite(X).all():
             raise EditError("frames contain non-finite coordinates")
-        if max(self.keys) >= len(X):
+        if offset is None and max(self.keys) >= len(X):
             raise EditError(f"edited frame {max(self.keys)} is outside the animation (frames 0..{len(X) - 1})")
+        off = int(offset or 0)
         t0 = time.perf_counter()
         ops = None
         if self.formulation == "folded" and len(self.subset):
             def ops(start, stop):
                 K = np.empty((stop - start, len(self.subset), 3, 3))
-                for i, y in enumerate(range(start, stop)):
+                for i, y in enumerate(range(start + off, stop + off)):
                     np.matmul(self._inv_sub, self.edit_at(y), out=K[i])
                 return K
         st = self.solver.timings
@@ -259,7 +263,7 @@ class EditPropagator:
         with small_pages():
             Y = self.solver.solve_framed(X, ops, progress=progress, check=False)
             t1 = time.perf_counter()
-            Y = self._place(Y, X)
+            Y = self._place(Y, X, off)
         self.timings["place"] = time.perf_counter() - t1 + st.get("place", 0.0) - before["place"]
         self.timings["rhs"] = st.get("rhs", 0.0) - before["rhs"]
         self.timings["solve"] = st.get("solve", 0.0) - before["solve"]
@@ -269,7 +273,7 @@ class EditPropagator:
             raise EditError("the edit produced non-finite coordinates")
         return Y
 
-    def _place(self, Y, X):
+    def _place(self, Y, X, offset=0):
         comp = self.components
         if self._w1 is not None:
             # One component, no loose vertex (the common case): a weighted mean per frame.
@@ -284,7 +288,7 @@ class EditPropagator:
             L = self._loose
             Y[:, L] = X[:, L]
             for y in range(k):
-                w = self._key_weights(y)
+                w = self._key_weights(y + offset)
                 Y[y, L] += sum(wj * d[L] for wj, d in zip(w, self._loose_disp) if wj)
         return Y
 

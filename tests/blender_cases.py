@@ -374,6 +374,48 @@ def case_05_long_shape_key_output_refused_and_point_cache_streams(env):
     assert bpy.context.scene == scene
 
 
+def case_05b_propagate_point_cache_streams(env):
+    """Propagate to a point cache: peak memory for 2000 frames exceeds 200 frames' by less than one
+    batch; shape-key output of a long range is refused up front."""
+    import tracemalloc
+
+    import bpy
+    scene, src, tgt = rig_pair(env, frames=(1, 10), around=20, along=25)
+    e = scene.deformation_editing
+    e.obj = src
+    scene.frame_set(5)
+    ok("edit_make_copy")
+    copy = bpy.context.view_layer.objects.active
+    co = np.empty(len(copy.data.vertices) * 3, np.float32)
+    copy.data.vertices.foreach_get("co", co)
+    co[2::3] += np.float32(0.05) * (co[2::3] > 3.0)
+    copy.data.vertices.foreach_set("co", co)
+    copy.data.update()
+    e.use_scene_range = False
+    e.frame_start, e.frame_end = 1, 100000
+    refused("edit_propagate", ["100000 frames", "Point cache"])
+    e.output, e.cache_path = 'POINT_CACHE', os.path.join(env.tmp, "prop.pc2")
+    n = len(src.data.vertices)
+    one_batch = env.mod("blender.editing").BATCH_FRAMES * n * 3 * 8
+    peaks = {}
+    for k in (200, 2000):
+        e.frame_end = k
+        tracemalloc.start()
+        try:
+            ok("edit_propagate")
+            peaks[k] = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert os.path.getsize(e.cache_path) == 32 + 12 * n * k
+    print(f"[blender_cases] propagate point cache peak traced memory: 200 frames {peaks[200] / 1e6:.2f} MB, "
+          f"2000 frames {peaks[2000] / 1e6:.2f} MB (one batch {one_batch / 1e6:.2f} MB)")
+    assert peaks[2000] - peaks[200] < one_batch, (peaks, one_batch)
+    # the edited frame is reproduced by the streamed cache
+    res = e.result
+    sculpt = S.evaluated_world(copy, 5)
+    np.testing.assert_allclose(world(res, 5), sculpt, atol=1e-4)
+
+
 # -------------------------------------------------------------------- case 8: output failures
 def case_08_point_cache_write_failures_are_one_line(env):
     """A folder whose parent is a file, bad names and a full disk: one clear line, nothing changed,

@@ -137,9 +137,20 @@ def test_cancel_and_undo_flags(anim_scene):
     _sculpt(bpy.context.view_layer.objects.active)
     n = len(bpy.data.objects)
     runner = jobs.ModalRunner(bed.propagate_job(scene, bpy.context.view_layer))
-    while not runner.busy_in_thread:
+    # the worker is held at its start until the cancel was requested (no race with it finishing)
+    import threading
+    gate, started = threading.Event(), []
+    real_run_work = runner._run_work
+
+    def gated(fn):
+        started.append(fn)
+        gate.wait(timeout=60)
+        real_run_work(fn)
+    runner._run_work = gated
+    while not started:
         assert runner.tick(budget_s=0.0) is None
     runner.cancel()
+    gate.set()
     res = None
     while res is None:
         res = runner.tick()

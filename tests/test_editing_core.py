@@ -238,3 +238,20 @@ def test_bad_input_raises_one_line_errors(walker):
         EditPropagator(P, F, X, {2: bad})
     for e in (EditError("x"),):
         assert isinstance(e, ValueError)
+
+
+@pytest.mark.parametrize("keys", [(3,), (3, 15)])
+def test_propagating_in_batches_equals_the_whole_animation(keys):
+    """propagate(batch, offset=b) over consecutive batches gives the whole-animation result
+    (issue 10: the Blender job streams long shots), one edit or several (blended), loose vertices
+    included; the edits are given as (original, edited) pairs, no frames held."""
+    from deformation_transfer.procedural.primitives import bend_frames, icosphere
+    V, F = icosphere(2, 1.0)
+    V = np.vstack([V, [[3.0, 0.0, 0.0]]])  # a loose vertex
+    X = bend_frames(V, 20, axis=2, bend_axis=0, max_angle=1.0)
+    edits = {k: X[k] + (0.05 * (k + 1)) * (X[k][:, 2:3] > 0.5) for k in keys}
+    full = EditPropagator(V, F, X, edits).propagate()
+    ep = EditPropagator(V, F, None, {k: (X[k], e) for k, e in edits.items()})
+    parts = np.concatenate([ep.propagate(X[b:b + 6], offset=b) for b in range(0, 20, 6)])
+    assert np.abs(parts - full).max() <= 1e-9
+    assert np.abs(full - X).max() > 0.01  # the edit did something
