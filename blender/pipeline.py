@@ -12,7 +12,7 @@ import numpy as np
 
 from . import geometry, pointcache, safety, storage
 from .errors import BlenderInputError
-from .jobs import Step, Work, read_frames_stepwise
+from .jobs import Step, Work
 
 
 # ------------------------------------------------------------------------------------ inputs
