@@ -241,7 +241,7 @@ def run_operator_checks(mod):
             raise RuntimeError(f"{kind}: evaluated target differs from the solver by {err:.3g}")
         return err
     keys = [kb.name for kb in tgt.data.shape_keys.key_blocks if kb.name.startswith("DT ")]
-    if keys != [f"DT {i:04d}" for i in range(1, n_frames + 1)]:
+    if keys != [f"DT {f:04d}" for f in frames]:  # named by scene frame
         raise RuntimeError(f"unexpected shape keys {keys}")
     err_keys = check_playback("shape keys")
     ops.transfer()
