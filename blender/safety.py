@@ -178,7 +178,8 @@ def _library_name(idb):
 
 
 def check_output_object(obj, output: str, role: str = "target"):
-    """Refuse writing ``output`` ('SHAPE_KEYS', 'POINT_CACHE', or 'ANY' for Fit) onto linked data.
+    """Refuse writing ``output`` ('SHAPE_KEYS', 'POINT_CACHE', 'MESH_DATA' for mesh attributes, or
+    'ANY' for Fit) onto linked data.
 
     A linked object is never written (its changes are not saved). A library override keeps added
     modifiers, but its mesh stays linked and shape keys added to it are lost on reload: shape-key
@@ -190,14 +191,16 @@ def check_output_object(obj, output: str, role: str = "target"):
         raise BlenderInputError(
             f"The {role} '{obj.name}' is linked from {_library_name(obj)} and cannot be changed: make it "
             "local (Object > Relations > Make Local) or use a library override")
-    if output == 'SHAPE_KEYS':
+    if output in ('SHAPE_KEYS', 'MESH_DATA'):
         mesh = obj.data
         if mesh.library is not None or getattr(mesh, "override_library", None) is not None:
             how = "library override" if obj.override_library is not None else "object"
+            what = ("shape keys on it are not saved; use Point cache output, or make" if output == 'SHAPE_KEYS'
+                    else "what is written on it (colours) is not saved; make")
             raise BlenderInputError(
                 f"The {role} '{obj.name}' is a {how} whose mesh '{mesh.name}' is linked from "
-                f"{_library_name(mesh)}: shape keys on it are not saved; use Point cache output, or make "
-                "the mesh local (Object > Relations > Make Local > Object and Data)")
+                f"{_library_name(mesh)}: {what} the mesh local (Object > Relations > Make Local > "
+                "Object and Data)")
 
 
 # ------------------------------------------------------------------------------------ transforms

@@ -87,6 +87,9 @@ class DT_OT_color_correspondence(bpy.types.Operator):
         s = context.scene.deformation_transfer
         try:
             src, tgt = pipeline.check_objects(s)
+            from ..blender import safety
+            for role, ob in (("source", src), ("target", tgt)):  # colours on linked data are lost
+                safety.check_output_object(ob, 'MESH_DATA', role)
             if self.remove:
                 colors.remove_colors(src)
                 colors.remove_colors(tgt)

@@ -302,6 +302,7 @@ def case_03_linked_target_refused_override_supported(env):
     ok("identity_correspondence")
     ok("transfer")
     assert len(key_names(ltgt)) == 1 + (bpy.context.scene.frame_end - bpy.context.scene.frame_start + 1)
+    refused("color_correspondence", ["source", "linked", "make"])  # colours on a linked mesh are lost
     # a library override: shape keys refused before any work, point cache supported
     scene, src, tgt = _scene_with_linked(env, path, override=True)
     assert tgt.override_library is not None and tgt.data.library is not None
