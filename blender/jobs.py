@@ -50,7 +50,7 @@ def read_frames_stepwise(scene, view_layer, obj, frames, role, share=1.0):
                 yield Step(share * (i + 1) / len(frames), f"Reading {role} frame {frames[i]}")
         finally:
             if (scene.frame_current, scene.frame_subframe) != old:
-            scene.frame_set(old[0], subframe=old[1])
+                scene.frame_set(old[0], subframe=old[1])
     return X
 
 

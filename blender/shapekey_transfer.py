@@ -420,6 +420,8 @@ def transfer_job(scene, view_layer=None, pattern=None):
     local = affine(np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world)), world)
     # ---- the scene changes only from here on
     t2 = time.perf_counter()
+    from . import live
+    live.stop(tgt)  # as a Bake: a live target is restored (Live off) before its keys are written
     res = write_keys(tgt, src, order, info, local, actions, owned)
     t_write = time.perf_counter() - t2
     timings = {"read_s": t_read, "solve_s": t_solve, "factor_s": t_factor, "factor_cached": cached,
