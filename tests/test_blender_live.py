@@ -613,8 +613,8 @@ def test_bake_to_a_point_cache_turns_live_off(scene, tmp_path):
 
 
 def test_renamed_target(scene):
-    """The correspondence is fitted for the objects' names: renamed and named back, Live goes on; a
-    lasting rename makes it stale, Live turns off and the renamed target is restored."""
+    """The correspondence follows the objects, not their names (issue 10): renamed, named back or
+    renamed for good, Live goes on showing the transferred pose; Live off then restores it."""
     sc, src, arm, tgt = scene
     solver = _expected_solver(sc, src, tgt)
     diag = _diag(tgt)
@@ -626,11 +626,14 @@ def test_renamed_target(scene):
     sc.frame_set(6)
     assert live.entry_for(tgt) is entry and entry.solves == 2
     assert np.abs(_evaluated(tgt) - solver.transfer(_evaluated(src)) - _own_offsets(tgt)).max() <= 1e-6 * diag
+    n_messages = len(live.messages)
     tgt.name = "Renamed"
     sc.frame_set(7)
-    assert live.messages[-1][0] == 'ERROR' and "Fitted for" in live.messages[-1][1]
-    before["props"] = before["props"]
+    assert live.is_live(tgt)
+    assert not [m for m in live.messages[n_messages:] if m[0] == 'ERROR'], live.messages[n_messages:]
+    assert np.abs(_evaluated(tgt) - solver.transfer(_evaluated(src)) - _own_offsets(tgt)).max() <= 1e-6 * diag
     tgt.name = "ATgt"
+    live.stop(tgt)
     _restored(before, tgt)
 
 
