@@ -148,3 +148,17 @@ def test_fit_writes_the_gap_map_on_both_objects(scene):
     assert colors.GAP_ATTRIBUTE not in tgt.data.color_attributes and s.fit_regions == ""
     assert colors.GAP_ATTRIBUTE in src.data.color_attributes                # the artist's own
     assert not colors.remove_gap_colors(src)
+
+
+def test_mirror_refuses_edit_mode_and_changes_nothing(scene):
+    scene, src, tgt, V, V2 = scene
+    s = scene.deformation_transfer
+    before = [(m.source_vertex, m.target_vertex) for m in s.markers]
+    bpy.context.view_layer.objects.active = src
+    bpy.ops.object.mode_set(mode='EDIT')
+    try:
+        with pytest.raises(RuntimeError, match="Edit Mode"):
+            bpy.ops.deformation_transfer.markers_mirror()
+    finally:
+        bpy.ops.object.mode_set(mode='OBJECT')
+    assert [(m.source_vertex, m.target_vertex) for m in s.markers] == before
