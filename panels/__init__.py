@@ -131,6 +131,9 @@ class DT_PT_correspondence(_Panel, bpy.types.Panel):
 def _draw_gap_legend(col, s):
     """Legend of the 'DT Fit Gaps' colour attribute and the worst regions (issue 12)."""
     from ..correspondence.quality import GAP_FULL_SCALE
+    tgt = s.target
+    if tgt is None or tgt.type != 'MESH' or tgt.data.color_attributes.get(colors.GAP_ATTRIBUTE) is None:
+        return  # no gap map (an identity correspondence, or removed)
     box = col.box()
     box.label(text=f"Colour attribute '{colors.GAP_ATTRIBUTE}':", icon='COLOR')
     box.label(text=f"green on the surface, yellow {50 * GAP_FULL_SCALE:g} %, "

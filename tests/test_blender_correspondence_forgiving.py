@@ -162,3 +162,25 @@ def test_mirror_refuses_edit_mode_and_changes_nothing(scene):
     finally:
         bpy.ops.object.mode_set(mode='OBJECT')
     assert [(m.source_vertex, m.target_vertex) for m in s.markers] == before
+
+
+def test_panel_shows_the_legend_and_the_worst_regions(scene):
+    from deformation_transfer import panels
+    from test_blender_ui import _Layout
+    scene, src, tgt, V, V2 = scene
+    s = scene.deformation_transfer
+    assert bpy.ops.deformation_transfer.fit() == {'FINISHED'}
+    s.fit_regions = "gap 0.65 % on the target near marker 3 (vertex 7)"   # as the Fit writes it
+    log = []
+    panels.DT_PT_correspondence.draw(type("P", (), {"layout": _Layout(log)})(), bpy.context)
+    texts = [kw.get("text", "") for kind, args, kw in log if kind == "label"]
+    assert any("magenta" in t for t in texts) and any("red 1 %" in t for t in texts)
+    assert "gap 0.65 % on the target near marker 3 (vertex 7)" in texts
+    assert any(t.startswith("target covered") for t in texts)
+    ops = [args[0] for kind, args, kw in log if kind == "operator"]
+    props = [args[1] for kind, args, kw in log if kind == "prop"]
+    assert "auto_orient" in props and "fit_settle" in props
+    log = []
+    panels.DT_PT_markers.draw(type("P", (), {"layout": _Layout(log)})(), bpy.context)
+    assert "deformation_transfer.markers_mirror" in [a[0] for k, a, kw in log if k == "operator"]
+    assert ops
