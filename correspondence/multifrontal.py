@@ -44,7 +44,7 @@ def single_threaded_blas():
 def nested_dissection(pos, rows, cols, leaf=64, axes="best"):
     """Geometric nested dissection of a graph whose nodes have positions.
 
-    pos: (N, 3); rows, cols: (E,) directed edges (both directions present).
+    pos: (N, 3); rows, cols: (E,) edges (either or both directions; self-loops ignored).
     Parts larger than ``leaf`` are split at a coordinate median (axes="best": of the x, y
     or z axis, whichever gives the smallest separator; "longest": the longest bounding-box
     axis); the nodes of one half adjacent to the other half form the separator (the
@@ -52,9 +52,16 @@ def nested_dissection(pos, rows, cols, leaf=64, axes="best"):
     Returns (order (N,) permutation, node_key (N,) int64 tree-node id in post-order rank).
     """
     N = pos.shape[0]
-    up = rows < cols                      # each undirected edge once
-    rows = rows[up].astype(np.int32)
-    cols = cols[up].astype(np.int32)
+    # each undirected edge once, whichever direction(s) the caller stored: a pattern that is
+    # symmetric in value but not in structure (scipy's sparse products drop entries that sum
+    # to exactly 0.0, which happens on one side of the diagonal only) must still be separated
+    rows = np.asarray(rows, np.int64)
+    cols = np.asarray(cols, np.int64)
+    lo, hi = np.minimum(rows, cols), np.maximum(rows, cols)
+    ekey = np.unique(lo[lo != hi] * N + hi[lo != hi])
+    rows = (ekey // N).astype(np.int32)
+    cols = (ekey % N).astype(np.int32)
+    del lo, hi, ekey
     label = np.zeros(N, np.int64)
     depth = np.zeros(N, np.int64)
     active = np.ones(N, bool)
@@ -158,23 +165,29 @@ class MultifrontalCholesky:
         N = A.shape[0]
         self.N = N
         self.nnz = A.nnz
-        C = A.tocoo()
-        off = C.row != C.col
-        order, node, depth, label = nested_dissection(pos, C.row[off], C.col[off], leaf)
+        arow = A.indices.astype(np.int64)
+        acol = np.repeat(np.arange(N, dtype=np.int64), np.diff(A.indptr))
+        order, node, depth, label = nested_dissection(pos, arow, acol, leaf)
         self.perm = order
         inv = np.empty(N, np.int64)
         inv[order] = np.arange(N)
-        # permuted matrix, remembering where each entry's value comes from
-        B = sp.csc_matrix((np.arange(A.nnz, dtype=np.float64) + 1.0, A.indices, A.indptr),
-                          shape=A.shape)
-        Bp = B[order][:, order].tocsc()
-        Bp.sort_indices()
-        src = Bp.data.astype(np.int64) - 1
-        prow = Bp.indices.astype(np.int64)
-        pcol = np.repeat(np.arange(N), np.diff(Bp.indptr))
-        lowmask = prow >= pcol
-        self._src = src[lowmask]
-        prow, pcol = prow[lowmask], pcol[lowmask]
+        # lower triangle of the permuted matrix over the union of the stored pattern and its
+        # transpose (an entry stored on one side only is mirrored), remembering where each
+        # entry's value comes from (an entry stored on both sides: the permuted-lower one)
+        pr, pc = inv[arow], inv[acol]
+        del arow, acol
+        upper = pr < pc
+        prow = np.where(upper, pc, pr)
+        pcol = np.where(upper, pr, pc)
+        del pr, pc
+        ekey = pcol * N + prow                      # column-major: by column, then row
+        o = np.lexsort((upper, ekey))
+        ekey = ekey[o]
+        first = np.r_[True, ekey[1:] != ekey[:-1]] if ekey.size else np.zeros(0, bool)
+        del ekey, upper
+        self._src = o[first]
+        prow, pcol = prow[self._src], pcol[self._src]
+        del o, first
         # tree nodes (contiguous ranges in the permuted order)
         nd_sorted = node[order]
         n_nodes = int(nd_sorted[-1]) + 1

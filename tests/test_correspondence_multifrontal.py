@@ -61,3 +61,70 @@ def test_threaded_factor_matches():
     x1 = mf.factor(A.data, threads=1).solve(b)
     x2 = mf.factor(A.data, threads=2).solve(b)
     np.testing.assert_allclose(x1, x2, rtol=0, atol=1e-12 * np.abs(x1).max())
+
+
+def _one_sided(A, keep_upper, seed):
+    """A copy of the symmetric A in which some off-diagonal pairs are stored on one side only
+    (the other entry is absent from the pattern), as scipy's sparse products leave them when
+    one side sums to exactly 0.0. keep_upper: fraction of pairs stored on both sides."""
+    C = sp.coo_matrix(A)
+    rng = np.random.default_rng(seed)
+    lower = C.row > C.col
+    drop_pair = rng.random(C.nnz) >= keep_upper       # decided on the lower entry of a pair
+    # drop the upper mirror of the chosen lower entries (or, for half of them, the lower one)
+    n = A.shape[0]
+    key = np.where(lower, C.row * n + C.col, C.col * n + C.row)
+    chosen = np.unique(key[lower & drop_pair])
+    side = rng.random(chosen.size) < 0.5              # True: keep the lower entry
+    is_chosen = np.isin(key, chosen)
+    pos_in = np.searchsorted(chosen, key)
+    pos_in[~is_chosen] = 0
+    keep_lower = side[pos_in]
+    drop = is_chosen & np.where(lower, ~keep_lower, keep_lower)
+    B = sp.csc_matrix((C.data[~drop], (C.row[~drop], C.col[~drop])), shape=A.shape)
+    B.sort_indices()
+    return B
+
+
+@pytest.mark.parametrize("small_update", [100, 0])
+@pytest.mark.parametrize("keep_upper", [0.0, 0.9])
+def test_pattern_stored_on_one_side_only(keep_upper, small_update, monkeypatch):
+    """Regression (issue 14): a matrix whose values are symmetric but whose pattern is not (an
+    entry stored below the diagonal only, or above only) crashed the factorization with
+    "operands could not be broadcast together" (the dissection saw the upper entries only, so
+    a child front's update had a row that its parent front lacks) or lost the one-sided
+    entries. small_update=0 scatters every child update by column runs (the path of the
+    large fronts that crashed; small ones silently wrote to the wrong entry).
+    Truth: scipy's sparse LU of the symmetric matrix."""
+    from deformation_transfer.correspondence import multifrontal
+    monkeypatch.setattr(multifrontal, "_SMALL_UPDATE", small_update)
+    A, pos = _mesh_spd(3, 1e-2, 4)
+    B = _one_sided(A, keep_upper, 5)
+    assert (sp.csc_matrix(B != 0) != sp.csc_matrix(B.T != 0)).nnz > 0   # really one-sided
+    b = np.random.default_rng(6).normal(size=(A.shape[0], 2))
+    ref = spla.spsolve(A.tocsc(), b)
+    x = MultifrontalCholesky(B, pos, leaf=16).factor(B.data).solve(b)
+    assert np.abs(x - ref).max() <= 1e-9 * np.abs(ref).max()
+
+
+def test_midpoint_subdivided_fitting_system_matches_splu():
+    """The fitting matrix of a midpoint-subdivided creature (the issue-14 crash: its sparse
+    products leave one-sided entries) factors and solves like SuperLU."""
+    import sys, os
+    sys.path.insert(0, os.path.dirname(__file__))
+    from solver_meshes import midpoint_subdivide
+    from deformation_transfer.procedural import make_creature
+    from deformation_transfer.correspondence.fitting import _FitSystem
+    c = make_creature("camel", target_triangles=1400, seed=1)
+    V, F = midpoint_subdivide(c.vertices, c.triangles)
+    V = V / np.linalg.norm(V.max(0) - V.min(0))
+    s = _FitSystem(V, F, np.arange(0, len(V), 97), 1.0, 0.001)
+    A = s.K_ff.copy()
+    A.data[s.diag_pos] += 1e-3
+    pat = sp.csc_matrix((np.ones(A.nnz), A.indices, A.indptr), shape=A.shape)
+    assert (pat != pat.T).nnz > 0                     # the case this test is about
+    pos = np.vstack([s.Vref, s.centroids])[s.free]
+    b = np.random.default_rng(0).normal(size=A.shape[0])
+    x = MultifrontalCholesky(A, pos, leaf=16).factor(A.data).solve(b)
+    ref = spla.splu(A).solve(b)
+    assert np.abs(x - ref).max() <= 1e-7 * np.abs(ref).max()
