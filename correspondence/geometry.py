@@ -216,6 +216,7 @@ class SurfaceIndex:
     _MAX_SUB = 32
     _QUANTILE = 0.5
     MAX_K = 2048
+    _BLOCK = 1 << 21          # (point, sample) entries per block of the exact completion
 
     def __init__(self, V, F):
         V = np.asarray(V, dtype=np.float64)
@@ -312,6 +313,9 @@ class SurfaceIndex:
             cap = min(ns, int(self.MAX_K if max_k is None else max_k))
             cap = max(cap, min(k, ns))
         doubt = []
+        # seen[i]: every sample closer than this to point i has had its triangle evaluated
+        # (later, larger-k queries skip them)
+        seen = np.zeros(p)
         if hint is not None:
             hint = np.asarray(hint, dtype=np.int64).reshape(p)
             has = pending[(hint[pending] >= 0) & (hint[pending] < self.F.shape[0])]
@@ -334,6 +338,7 @@ class SurfaceIndex:
                     cd = cd[:, None]
                     ci = ci[:, None]
                 self._update(rows, self.sample_owner[ci], P, Np, cos_min, Q, tri, dist)
+                seen[rows] = cd[:, -1]
                 if not full:
                     ok = dist[rows] <= cd[:, -1] - self.r_bound
                     found = np.isfinite(dist[rows])
@@ -347,54 +352,91 @@ class SurfaceIndex:
             kk = min(cap, kk * 4)
         doubt = np.concatenate(doubt) if doubt else pending[:0]
         # exact completion: every sample within dist + r_bound whose own triangle could
-        # still be closer (|p - sample| - rho_sample < dist); k grows until all are seen
-        kk = min(4 * k, ns)
+        # still be closer (|p - sample| - rho_sample < dist). Work queue of (points, k): a
+        # point whose k nearest samples all lie inside its radius goes back with a larger
+        # k, estimated from the sample density seen so far (samples within r grow like r^2
+        # on a surface), so k overshoots little; blocks hold at most _BLOCK (point, sample)
+        # entries, so memory is bounded whatever the number of points.
         doubt = doubt[np.argsort(dist[doubt], kind="stable")]
-        while doubt.size:
-            lim = dist[doubt] + self.r_bound
-            # chunks of similar radius, so that the tree's distance bound is tight
-            cds, cis = [], []
-            for s0 in range(0, doubt.size, 512):
-                sl = slice(s0, s0 + 512)
-                a_, b_ = self.tree.query(P[doubt[sl]], k=kk, workers=_WORKERS,
-                                         distance_upper_bound=float(lim[sl].max()))
-                self.n_tree_queries += 1
-                self.n_neighbours += a_.shape[0] * kk
-                cds.append(a_.reshape(-1, kk))
-                cis.append(b_.reshape(-1, kk))
-            cd, ci = np.concatenate(cds), np.concatenate(cis)
-            found = cd < lim[:, None]
-            cic = np.where(found, ci, 0)
-            keep = found & (cd - self.sample_rho[cic] < dist[doubt][:, None])
-            rr, cc = np.nonzero(keep)
-            if rr.size:
-                key = np.unique(rr * np.int64(self.F.shape[0]) + self.sample_owner[cic[rr, cc]])
-                rr, t_ = key // self.F.shape[0], key % self.F.shape[0]
-                rws = doubt[rr]
-                Qc = closest_points_on_triangles(P[rws], self.A[t_], self.B[t_], self.C[t_])
-                d = np.sqrt(((P[rws] - Qc) ** 2).sum(1))
-                if Np is not None:
-                    d[np.einsum("ij,ij->i", self.normals[t_], Np[rws]) <= cos_min] = np.inf
-                o = np.lexsort((d, rr))
-                first = o[np.r_[True, rr[o][1:] != rr[o][:-1]]]
-                better = d[first] < dist[rws[first]]
-                sel = first[better]
-                dist[rws[sel]] = d[sel]
-                tri[rws[sel]] = t_[sel]
-                Q[rws[sel]] = Qc[sel]
-            if kk >= ns:
-                break
-            doubt = doubt[found[:, -1]]          # more samples inside the radius: look further
-            kk = min(ns, kk * 4)
+        queue = [(doubt, min(4 * k, ns))]
+        while queue:
+            rows_all, kk = queue.pop()
+            step = max(1, self._BLOCK // kk)
+            more, k_next = [], kk
+            for b0 in range(0, rows_all.size, step):
+                rows = rows_all[b0:b0 + step]
+                lim = dist[rows] + self.r_bound
+                cds, cis = [], []
+                for s0 in range(0, rows.size, 512):   # chunks of similar radius: tight bound
+                    sl = slice(s0, s0 + 512)
+                    a_, b_ = self.tree.query(P[rows[sl]], k=kk, workers=_WORKERS,
+                                             distance_upper_bound=float(lim[sl].max()))
+                    self.n_tree_queries += 1
+                    self.n_neighbours += a_.shape[0] * kk
+                    cds.append(a_.reshape(-1, kk))
+                    cis.append(b_.reshape(-1, kk))
+                cd = np.concatenate(cds) if len(cds) > 1 else cds[0]
+                ci = np.concatenate(cis) if len(cis) > 1 else cis[0]
+                del cds, cis
+                found = cd < lim[:, None]
+                cic = np.where(found, ci, 0)
+                keep = (found & (cd >= seen[rows][:, None])
+                        & (cd - self.sample_rho[cic] < dist[rows][:, None]))
+                rr, cc = np.nonzero(keep)
+                if rr.size:
+                    self._update_pairs(rows, rr, self.sample_owner[cic[rr, cc]], P, Np,
+                                       cos_min, Q, tri, dist)
+                if kk < ns:
+                    out = found[:, -1]               # more samples inside the radius
+                    if out.any():
+                        r_k = cd[out, -1]
+                        lim_o = lim[out]
+                        grow = np.max((lim_o / np.maximum(r_k, 1e-300)) ** 2)
+                        k_next = max(k_next, int(min(ns, 16 * kk, max(2 * kk, 1.25 * kk * grow))))
+                        more.append(rows[out])
+                        seen[rows[out]] = r_k
+                del cd, ci, found, cic, keep
+            if more:
+                queue.append((np.concatenate(more), min(ns, k_next)))
         return Q, tri, dist
+
+    def _update_pairs(self, rows, rr, t_, P, Np, cos_min, Q, tri, dist):
+        """Evaluate candidate pairs (rows[rr], t_) (possibly repeated, rr sorted); keep
+        improvements (smaller distance, or the same distance and a smaller triangle id)."""
+        rws = rows[rr]
+        # a triangle whose plane is already as far as the best distance cannot be closer
+        near = (np.abs(np.einsum("ij,ij->i", self.normals[t_], P[rws] - self.A[t_]))
+                <= dist[rws])
+        rr, t_, rws = rr[near], t_[near], rws[near]
+        if rr.size == 0:
+            return
+        Qc = closest_points_on_triangles(P[rws], self.A[t_], self.B[t_], self.C[t_])
+        d = np.sqrt(((P[rws] - Qc) ** 2).sum(1))
+        if Np is not None:
+            d[np.einsum("ij,ij->i", self.normals[t_], Np[rws]) <= cos_min] = np.inf
+        o = np.lexsort((t_, d, rr))
+        first = o[np.r_[True, rr[o][1:] != rr[o][:-1]]]
+        df, tf = d[first], t_[first]
+        cur = dist[rws[first]]
+        better = (df < cur) | ((df == cur) & np.isfinite(df) & (tf < tri[rws[first]]))
+        sel = first[better]
+        dist[rws[sel]] = d[sel]
+        tri[rws[sel]] = t_[sel]
+        Q[rws[sel]] = Qc[sel]
 
     def _update(self, rows, tris, P, Np, cos_min, Q, tri, dist):
         """Evaluate candidate triangles tris (r, c) for points P[rows]; keep improvements."""
         d, q = self._eval(P[rows], tris, None if Np is None else Np[rows], cos_min)
-        j = d.argmin(axis=1)
         r = np.arange(rows.size)
+        dmin = d.min(axis=1)
+        # ties (a point nearest to a shared edge or vertex): the smallest triangle id wins,
+        # so the answer does not depend on the order in which candidates were seen
+        tie = np.where(d == dmin[:, None], tris, np.iinfo(np.int64).max)
+        tmin = tie.min(axis=1)
+        j = np.argmax(tie == tmin[:, None], axis=1)
         dj = d[r, j]
-        better = dj < dist[rows]
+        cur = dist[rows]
+        better = (dj < cur) | ((dj == cur) & np.isfinite(dj) & (tris[r, j] < tri[rows]))
         b_rows = rows[better]
         dist[b_rows] = dj[better]
         tri[b_rows] = tris[r, j][better]

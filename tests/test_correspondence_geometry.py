@@ -159,3 +159,27 @@ def test_k_growth_is_capped_when_no_triangle_is_compatible():
     # an upward normal finds the point below it
     Q, tri, d = idx.query(P, np.array([[0.0, 0.0, 1.0]]), max_k=128)
     assert tri[0] >= 0 and abs(d[0] - 0.1) < 1e-12
+
+
+def test_small_memory_blocks_and_far_points_stay_exact(monkeypatch):
+    """Memory is bounded by blocks of (point, sample) entries (issue 14): with tiny blocks,
+    points far from a fine surface (many samples inside their search radius, k grown
+    several times) still get the brute-force distance, and the triangle is canonical (ties:
+    the smallest id), so hints or block sizes never change the answer."""
+    D, F = icosphere(3)
+    V = blob(D)
+    rng = np.random.default_rng(7)
+    P = rng.normal(size=(120, 3))
+    P *= (rng.uniform(1.2, 3.0, size=120) / np.linalg.norm(P, axis=1))[:, None]
+    P[:3] = 0.0                                        # equidistant from many triangles
+    N = P + rng.normal(size=P.shape) * 0.3
+    idx = SurfaceIndex(V, F)
+    Q0, t0, d0 = idx.query(P, N)
+    monkeypatch.setattr(SurfaceIndex, "_BLOCK", 40)
+    idx2 = SurfaceIndex(V, F)
+    Q1, t1, d1 = idx2.query(P, N, hint=np.roll(t0, 5))
+    np.testing.assert_allclose(d0, _brute(P, V, F, N), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(d1, d0)
+    np.testing.assert_array_equal(t1, t0)
+    np.testing.assert_array_equal(Q1, Q0)
+    assert idx2.n_tree_queries > idx.n_tree_queries     # the blocks really were small
