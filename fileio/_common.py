@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import stat as _stat
 import tempfile
 import warnings
 
@@ -17,7 +18,18 @@ _UMASK = os.umask(0o022)
 os.umask(_UMASK)
 
 __all__ = ["FileFormatError", "MissingFileError", "atomic_write", "fromstring_checked",
-           "read_text"]
+           "read_text", "read_bytes", "MAX_TEXT_BYTES", "MAX_MARKER_BYTES"]
+
+# The largest text input (OBJ, marker file) read into memory: 2 GiB is ~30 million vertices
+# written with full precision, far above any character; anything larger (or an endless
+# device such as /dev/zero) is refused with one line instead of exhausting memory.
+MAX_TEXT_BYTES = 2 << 30
+MAX_MARKER_BYTES = 256 << 20        # ~15 million marker pairs
+_CHUNK = 1 << 24
+
+
+def _size_text(n: int) -> str:
+    return f"{n / (1 << 30):.1f} GiB" if n >= 1 << 30 else f"{n / (1 << 20):.0f} MiB"
 
 
 class FileFormatError(ValueError):
@@ -35,21 +47,64 @@ class MissingFileError(FileFormatError, FileNotFoundError):
         return str(self.args[0]) if self.args else ""
 
 
-def read_text(path, what: str = "file") -> str:
-    """Read a whole text file (UTF-8, BOM stripped, ``\\r\\n``/``\\r`` -> ``\\n``).
+def read_bytes(path, what: str = "file", limit: int | None = None, text: bool = True) -> bytes:
+    """Read a whole file, at most ``limit`` bytes (default ``MAX_TEXT_BYTES``).
 
-    Raises MissingFileError / FileFormatError with a clear message.
+    A regular file larger than the limit is refused before reading; a device or pipe
+    (e.g. /dev/zero) is read in chunks and refused as soon as it passes the limit, so
+    memory stays bounded. ``text``: a first chunk holding NUL bytes is refused at once
+    (a text format never contains them). Raises MissingFileError / FileFormatError.
     """
     path = os.fspath(path)
+    limit = MAX_TEXT_BYTES if limit is None else int(limit)
     if not os.path.exists(path):
         raise MissingFileError(f"{what} '{path}' does not exist")
     if os.path.isdir(path):
         raise FileFormatError(f"{what} '{path}' is a directory, not a file")
+    too_big = (f"{what} '{path}' is larger than {_size_text(limit)}, the most read from one "
+               "file (is it the right file?)")
     try:
         with open(path, "rb") as fh:
-            data = fh.read()
+            st = os.fstat(fh.fileno())
+            if _stat.S_ISREG(st.st_mode):
+                if st.st_size > limit:
+                    raise FileFormatError(too_big)
+                data = fh.read(limit + 1)
+                if len(data) > limit:
+                    raise FileFormatError(too_big)
+            else:
+                chunks, total = [], 0
+                while True:
+                    block = fh.read(min(_CHUNK, limit + 1 - total))
+                    if not block:
+                        break
+                    if text and not chunks and b"\0" in block:
+                        raise FileFormatError(f"{what} '{path}' is not a text file "
+                                              "(it contains NUL bytes)")
+                    chunks.append(block)
+                    total += len(block)
+                    if total > limit:
+                        raise FileFormatError(too_big)
+                data = b"".join(chunks)
+                del chunks
     except OSError as exc:
         raise FileFormatError(f"cannot read {what} '{path}': {exc.strerror or exc}") from None
+    if text and b"\0" in data[:_CHUNK]:
+        raise FileFormatError(f"{what} '{path}' is not a text file (it contains NUL bytes)")
+    return data
+
+
+def read_text(path, what: str = "file", limit: int | None = None) -> str:
+    """Read a whole text file (UTF-8, BOM stripped, ``\\r\\n``/``\\r`` -> ``\\n``), at most
+    ``limit`` bytes (see ``read_bytes``).
+
+    Raises MissingFileError / FileFormatError with a clear message.
+    """
+    return decode_text(read_bytes(path, what, limit))
+
+
+def decode_text(data: bytes) -> str:
+    """Bytes of a text file -> str (UTF-8 or Latin-1, BOM stripped, newlines normalised)."""
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError:
@@ -67,7 +122,7 @@ def fromstring_checked(text: str, dtype) -> np.ndarray | None:
     Returns the 1-D array, or None when some token is not a number of ``dtype``
     (the caller then locates the offending line with a slow path).
     """
-    if not text.strip():
+    if not (text[:1].strip() or text[-1:].strip() or text.strip()):
         return np.zeros(0, dtype=dtype)
     with warnings.catch_warnings():
         warnings.simplefilter("error", DeprecationWarning)

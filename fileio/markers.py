@@ -18,7 +18,8 @@ import re
 
 import numpy as np
 
-from ._common import FileFormatError, MissingFileError, atomic_write, read_text
+from ._common import (MAX_MARKER_BYTES, FileFormatError, MissingFileError, atomic_write,
+                      read_text)
 
 __all__ = ["read_markers", "parse_markers", "write_markers", "check_markers",
            "FileFormatError"]
@@ -96,7 +97,7 @@ def read_markers(path_or_text, n_source: int | None = None, n_target: int | None
     if _is_text(path_or_text):
         return parse_markers(path_or_text, "markers", n_source, n_target, allow_empty)
     path = os.fspath(path_or_text)
-    text = read_text(path, "markers file")
+    text = read_text(path, "markers file", limit=MAX_MARKER_BYTES)
     return parse_markers(text, f"markers file '{path}'", n_source, n_target, allow_empty)
 
 

@@ -29,7 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._common import FileFormatError, atomic_write, fromstring_checked, read_text
+from ._common import (FileFormatError, atomic_write, decode_text, fromstring_checked,
+                      read_bytes)
 
 __all__ = ["ObjMesh", "read_obj", "write_obj", "obj_faces_text", "triangulate_fan",
            "normalize_polygons",
@@ -247,6 +248,114 @@ def _looks_like_triangle_list(t) -> bool:
 
 # ----------------------------------------------------------------------------- reading
 
+def _lines_bytes(data, buf, starts, ends, lines):
+    """The given whole lines, each followed by one newline, in file order, with their first
+    byte (the keyword letter) replaced by a space, as a writable (k,) uint8 array.
+    data: the file's bytes; buf: the same as (n,) uint8; starts/ends: (L,) line start and
+    end offsets (end exclusive, at the newline); lines: (k,) increasing line ids."""
+    n = buf.size
+    lens = ends[lines] - starts[lines] + 1                   # with the newline
+    brk = np.flatnonzero(np.diff(lines) != 1) + 1
+    r0 = np.concatenate([[0], brk])
+    r1 = np.concatenate([brk, [lines.size]]) - 1
+    if r0.size <= 256:                                       # a few runs of lines: slices
+        mv = memoryview(data)
+        out = bytearray().join(mv[int(starts[lines[i]]):int(min(ends[lines[j]] + 1, n))]
+                               for i, j in zip(r0.tolist(), r1.tolist()))
+        if ends[lines[-1]] >= n:
+            out += b"\n"
+        arr = np.frombuffer(out, np.uint8)
+    else:                                                    # interleaved: one mask
+        mark = np.zeros(n + 1, np.int8)
+        mark[starts[lines]] += 1
+        mark[np.minimum(ends[lines] + 1, n)] -= 1
+        arr = buf[np.cumsum(mark[:n], dtype=np.int8).view(bool)]
+        if ends[lines[-1]] >= n:
+            arr = np.concatenate([arr, [10]]).astype(np.uint8)
+    first = np.cumsum(lens) - lens
+    return arr, first
+
+
+def _read_obj_fast(data: bytes):
+    """Vectorised reader for the common layout (no line continuations, no leading blanks,
+    face corners separated by single spaces and all of one form). Returns (V (n,3), counts
+    (P,), raw corner indices (L,) as written, v lines before each f line (P,)) or None: the
+    caller then uses the per-line reader, which also locates and words every error."""
+    if data.startswith(b"\xef\xbb\xbf"):
+        data = data[3:]
+    if b"\r" in data:
+        data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
+    if b"\\\n" in data or b"\n " in data or b"\n\t" in data or data[:1] in (b" ", b"\t"):
+        return None
+    buf = np.frombuffer(data, np.uint8)
+    n = buf.size
+    if n < 2:
+        return None
+    nl = np.flatnonzero(buf == 10)
+    starts = np.concatenate([[0], nl + 1])
+    ends = np.concatenate([nl, [n]])
+    long_ = (ends - starts) >= 2
+    s2 = np.where(long_, starts, 0)
+    c0 = buf[s2]
+    c1 = buf[np.minimum(s2 + 1, n - 1)]
+    sep = long_ & ((c1 == 32) | (c1 == 9))
+    isv = sep & (c0 == 118)                      # "v " / "v\t"
+    isf = sep & (c0 == 102)                      # "f " / "f\t"
+    vl = np.flatnonzero(isv)
+    fl = np.flatnonzero(isf)
+    del nl, long_, s2, c0, c1, sep
+    nv = vl.size
+    if nv == 0:
+        return None
+    va, vfirst = _lines_bytes(data, buf, starts, ends, vl)
+    va[vfirst] = 32
+    vals = fromstring_checked(va.tobytes(), np.float64)
+    del va
+    if vals is None or vals.size != 3 * nv:
+        return None
+    V = vals.reshape(nv, 3)
+    if not np.isfinite(V).all():
+        return None
+    if fl.size == 0:
+        z = np.zeros(0, np.int64)
+        return V, z, z, z
+    fa, ffirst = _lines_bytes(data, buf, starts, ends, fl)
+    nv_before = np.cumsum(isv)[fl]               # v lines before each f line
+    del buf, starts, ends, isv, isf
+    # "f" + single-space separated corners: spaces per line = corners; anything else
+    # (tabs, double or trailing spaces, an empty face) goes to the per-line reader
+    sp_ = fa == 32
+    nl_ = fa == 10
+    if 9 in fa or (sp_[1:] & (sp_[:-1] | nl_[:-1])).any() or (sp_[:-1] & nl_[1:]).any():
+        return None
+    counts = np.add.reduceat(sp_, ffirst, dtype=np.int64)
+    del sp_, nl_
+    fa[ffirst] = 32
+    n_corners = int(counts.sum())
+    stride = 1
+    slash = fa == 47
+    if slash.any():
+        fb = fa.tobytes()
+        if b"//" in fb:
+            fb = fb.replace(b"//", b"/")
+            fa = np.frombuffer(fb, np.uint8)
+            ffirst = np.concatenate([[0], np.flatnonzero(fa == 10)[:-1] + 1])
+            slash = fa == 47
+        n_slash = int(np.count_nonzero(slash))
+        if n_corners == 0 or n_slash % n_corners:
+            return None
+        stride = n_slash // n_corners + 1
+        per_line = np.add.reduceat(slash, ffirst, dtype=np.int64)
+        if stride not in (2, 3) or not np.array_equal(per_line, (stride - 1) * counts):
+            return None
+        fa = fa.copy()
+        fa[slash] = 32
+    raw = fromstring_checked(fa.tobytes(), np.int64)
+    if raw is None or raw.size != stride * n_corners:
+        return None
+    return V, counts, (raw[::stride] if stride > 1 else raw), nv_before
+
+
 def read_obj(path, what: str = "OBJ file") -> ObjMesh:
     """Read an OBJ file; vertex order is preserved exactly (see module docstring).
 
@@ -257,7 +366,26 @@ def read_obj(path, what: str = "OBJ file") -> ObjMesh:
     """
     path = os.fspath(path)
     where = f"{what} '{path}'"
-    text = read_text(path, what)
+    data = read_bytes(path, what)
+    fast = _read_obj_fast(data)
+    if fast is not None:
+        V, counts, raw, nv_before = fast
+        idx = raw - 1
+        neg = raw < 0
+        if neg.any():
+            face_of_corner = np.repeat(np.arange(counts.size, dtype=np.int64), counts)
+            idx = np.where(neg, nv_before[face_of_corner] + raw, idx)
+        nv = V.shape[0]
+        if not ((counts.size and counts.min() < 3)
+                or ((raw == 0) | (idx < 0) | (idx >= nv)).any()):
+            loop_start = np.cumsum(counts) - counts
+            F, tri_to_poly = triangulate_fan(loop_start, counts, idx)
+            return ObjMesh(vertices=np.ascontiguousarray(V), loop_start=loop_start,
+                           loop_total=counts, corner_verts=idx, triangles=F,
+                           tri_to_poly=tri_to_poly, path=path)
+        # an error: the per-line reader below finds its line and words it
+    text = decode_text(data)
+    del data
     if "\\\n" in text:                      # line continuations
         text = text.replace("\\\n", " ")
     lines = text.split("\n")

@@ -17,6 +17,7 @@ Coordinates are stored as float32 (about 7 significant digits).
 from __future__ import annotations
 
 import os
+import stat
 import struct
 from typing import NamedTuple
 
@@ -48,7 +49,9 @@ def _open_check(path):
     return path
 
 
-def _parse_header(path, raw: bytes, size: int) -> Pc2Header:
+def _parse_header(path, raw: bytes, size: int | None) -> Pc2Header:
+    """Validate a header; ``size``: the file's size in bytes (None: not a regular file,
+    whose length is checked while reading)."""
     if len(raw) < HEADER_SIZE:
         raise FileFormatError(f"point cache '{path}' is too short to be a PC2 file")
     sig, version, n, start, rate, k = _HEADER.unpack(raw[:HEADER_SIZE])
@@ -62,10 +65,15 @@ def _parse_header(path, raw: bytes, size: int) -> Pc2Header:
         raise FileFormatError(f"point cache '{path}': bad start frame / sample rate "
                               f"({start}, {rate})")
     expected = HEADER_SIZE + 12 * n * k
-    if size != expected:
+    if size is not None and size != expected:
         raise FileFormatError(f"point cache '{path}' has {size} bytes but its header "
                               f"({k} samples x {n} points) needs {expected}")
     return Pc2Header(int(n), float(start), float(rate), int(k))
+
+
+def _regular_size(fh):
+    st = os.fstat(fh.fileno())
+    return st.st_size if stat.S_ISREG(st.st_mode) else None
 
 
 def read_pc2_header(path) -> Pc2Header:
@@ -73,22 +81,30 @@ def read_pc2_header(path) -> Pc2Header:
     path = _open_check(path)
     with open(path, "rb") as fh:
         raw = fh.read(HEADER_SIZE)
-    return _parse_header(path, raw, os.path.getsize(path))
+        size = _regular_size(fh)
+    return _parse_header(path, raw, size)
 
 
 def read_pc2(path):
     """Read a PC2 file.
 
     Returns ``(frames, start, sample_rate)``: frames ``(num_samples, num_points, 3)``
-    float32 exactly as stored; start and sample_rate as Python floats.
+    float32 exactly as stored; start and sample_rate as Python floats. Reads exactly what
+    the header announces (a regular file's size is checked first; a device or pipe is
+    read no further than that), so memory is bounded by the data itself.
     """
     path = _open_check(path)
     with open(path, "rb") as fh:
-        data = fh.read()
-    h = _parse_header(path, data, len(data))
-    frames = np.frombuffer(data, dtype="<f4", offset=HEADER_SIZE).reshape(
-        h.num_samples, h.num_points, 3).astype(np.float32)
-    return frames, h.start, h.sample_rate
+        size = _regular_size(fh)
+        h = _parse_header(path, fh.read(HEADER_SIZE), size)
+        count = 3 * h.num_points * h.num_samples
+        frames = np.empty(count, dtype="<f4")
+        got = fh.readinto(memoryview(frames).cast("B")) if count else 0
+        if got != 4 * count or (size is None and fh.read(1)):
+            raise FileFormatError(f"point cache '{path}': its length does not match its "
+                                  f"header ({h.num_samples} samples x {h.num_points} points)")
+    return frames.reshape(h.num_samples, h.num_points, 3).astype(np.float32, copy=False), \
+        h.start, h.sample_rate
 
 
 def _as_frames(frames) -> np.ndarray:
