@@ -515,8 +515,14 @@ def _run_transfer(args) -> int:
 
     k = len(frames)
     st = dict(getattr(solver, "timings", {}))
-    timings = {"factor": st.get("factor"), "build": st.get("build"),
-               "solve_per_frame": rep.timings["solve"] / k}
+    # "solve" holds the one-off source operators ("prepare", first call) and k frames
+    prepare = float(st.get("prepare") or 0.0)
+    per_frame = max(rep.timings["solve"] - prepare, 0.0) / k
+    timings = {"factor": st.get("factor"), "build": st.get("build"), "prepare": prepare,
+               "precompute": rep.timings["setup"] + prepare, "solve_per_frame": per_frame,
+               "rhs_per_frame": st.get("rhs", 0.0) / k,
+               "backsolve_per_frame": st.get("solve", 0.0) / k,
+               "place_per_frame": st.get("place", 0.0) / k}
     out = {
         "source": {"path": args.source, "vertices": src.n_vertices,
                    "triangles": int(src.triangles.shape[0])},
@@ -536,7 +542,7 @@ def _run_transfer(args) -> int:
     where = f" to {args.out}" if args.out else ""
     pc2 = f" and {args.pc2}" if args.pc2 else ""
     return rep.finish(out, f"wrote {len(outs)} pose(s){where}{pc2} "
-                           f"({rep.timings['solve'] / k * 1000:.1f} ms per frame)")
+                           f"({per_frame * 1000:.1f} ms per frame)")
 
 
 # ============================================================================ join-pc2

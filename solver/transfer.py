@@ -336,6 +336,7 @@ class _TransferSystem:
             return
         if self.source_vertices is None:
             raise MeshError("this solver was built without a source mesh; pass gradients to solve()")
+        t_prepare = time.perf_counter()
         Vs, Fs = self.source_vertices, self.source_triangles
         ps, pt = self.pairs[:, 0], self.pairs[:, 1]
         nj, m = self._nj, self.m
@@ -354,6 +355,8 @@ class _TransferSystem:
         self._B2 = (self._At_f @ C2).tocsr()
         self._setup_source_displacements()
         self._source_rhs_ready = True
+        # one-off (first transfer() call), reported apart from the per-frame cost
+        self.timings["prepare"] = time.perf_counter() - t_prepare
 
     def _setup_source_displacements(self):
         """Operator D (components, n_s): centroid of paired source triangles (reference areas)."""

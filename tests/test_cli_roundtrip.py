@@ -101,8 +101,13 @@ def test_correspond_then_transfer_matches_library_bit_for_bit(files, capsys):
     assert code == 0, err
     info = json.loads(out)
     assert info["poses"] == 3 and len(info["outputs"]) == 3
-    for key in ("read", "setup", "factor", "solve", "solve_per_frame", "write", "total"):
+    for key in ("read", "setup", "factor", "solve", "solve_per_frame", "write", "total",
+                "prepare", "precompute", "rhs_per_frame", "backsolve_per_frame"):
         assert info["timings"][key] >= 0.0
+    t = info["timings"]      # the one-off source operators are not part of the per-frame cost
+    assert info["solver_timings"]["prepare"] == t["prepare"] > 0.0
+    assert abs(t["solve_per_frame"] * 3 + t["prepare"] - t["solve"]) <= 1e-9 + 1e-9 * t["solve"]
+    assert t["precompute"] == t["setup"] + t["prepare"]
     frames = np.stack([read_obj(p).vertices for p in poses])
     expected = TransferSolver(tgt.vertices, tgt.triangles, lib.pairs,
                               source_vertices=src.vertices, source_triangles=src.triangles,
