@@ -325,7 +325,7 @@ def _resolve_markers(M, fitted):
     return fv, ov
 
 
-def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None):
+def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None, coarse=None):
     """Fit one reference mesh onto the other and pair their triangles.
 
     Vs: (ns, 3), Fs: (ms, 3) source reference mesh; Vt: (nt, 3), Ft: (mt, 3) target
@@ -333,6 +333,9 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None):
     degenerate triangles allowed). markers: (K, 2) (source_vertex, target_vertex).
     settings: FitSettings or None (defaults). progress: optional callable
     ``progress(fraction in [0, 1], message)``; exceptions it raises propagate.
+    coarse: None = coarse-to-fine above ``multiresolution.COARSE_ABOVE`` fitted triangles
+    (through a proxy, see multiresolution.py), False = always the direct fit, an int = the
+    proxy's triangle count (coarse-to-fine whenever the fitted mesh is larger).
 
     Returns a ``Correspondence`` (pairs, fitted vertices in the other mesh's frame and
     units, which mesh was fitted, coverage statistics, phase timings in seconds).
@@ -383,6 +386,12 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None):
     if not bbox_diagonal(Vf) > 0:
         raise CorrespondenceError(f"the {fitted} mesh has zero size (all vertices coincide)")
     timings["validate"] = time.perf_counter() - t_start
+
+    from . import multiresolution                    # issue 14: production-size meshes
+    proxy = multiresolution.proxy_size(Ff.shape[0], coarse)
+    if proxy:
+        return multiresolution.fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy,
+                                                  progress, t_start)
 
     # ---- alignment and normalisation
     t0 = time.perf_counter()

@@ -1,0 +1,381 @@
+"""Coarse-to-fine fitting for production-size meshes (issue 14). No bpy.
+
+A fit does not need every vertex of a million-triangle sculpt to place correspondences that a
+proxy of a few ten thousand triangles already pins down. Above ``COARSE_ABOVE`` fitted
+triangles, ``fit_correspondence`` hands the work to :func:`fit_coarse_to_fine`:
+
+1. **Proxy** (:func:`cluster_decimate`): vertex clustering on a uniform grid, split by the
+   octant of the vertex normal (so the two sides of a thin part -- lips, eyelids, a tail
+   against a leg -- never merge); each cluster is represented by one of its own vertices
+   (the one nearest the cluster's mean, or its marker vertex: a marker is always a proxy
+   vertex, so markers stay hard constraints). Triangles whose corners fall in three
+   different clusters survive (orientation kept, duplicates dropped). The grid is sized by
+   the surface area for about ``proxy_triangles`` triangles (two refinements of the cell).
+2. **Coarse fit**: the proxy is fitted with the existing method (thesis chapter 3, the same
+   settings and schedule) onto the *full-resolution* other surface.
+3. **Interpolation** (a linear operator plus a per-triangle affine map): every fitted-mesh
+   vertex is projected onto the proxy's reference surface (normal-compatible closest point);
+   its fitted position is the barycentric combination of the proxy triangle's fitted corners
+   plus its offset from the proxy surface mapped by that triangle's deformation gradient
+   (the Sumner frame with the scaled normal as third column), so surface detail finer than
+   the proxy rides along.
+4. **Refinement at full resolution** (``REFINE_PASSES`` passes): closest points on the other
+   surface, then the cheap vertex-only solve ``(H + lambda L + eps I) u = H (c - x)`` for the
+   displacement u (H: 1 where a closest point exists, L: the graph Laplacian of the fitted
+   mesh), by Jacobi-preconditioned conjugate gradients; marker vertices are held exactly at
+   their partners (u = 0 there).
+5. **Pairing** runs at full resolution, as in the direct fit.
+
+Memory and time grow with the mesh (the proxy fit is of fixed size); the direct fit's
+fourth-vertex system is never formed at full resolution.
+
+Units: as in ``fitting.py``: the other mesh's coordinates divided by its bounding-box
+diagonal ("normalised") during refinement; results in the other mesh's frame and units.
+"""
+
+import math
+import time
+from dataclasses import replace
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .errors import CorrespondenceError
+from .geometry import SurfaceIndex, bbox_diagonal, degenerate_triangles, vertex_normals
+from .pairing import pair_triangles
+
+__all__ = ["COARSE_ABOVE", "PROXY_TRIANGLES", "proxy_size", "cluster_decimate",
+           "interpolation", "fit_coarse_to_fine"]
+
+# fitted triangles above which the fit goes through a proxy, and the proxy's size
+COARSE_ABOVE = 60_000
+PROXY_TRIANGLES = 30_000
+REFINE_PASSES = 3
+REFINE_SMOOTH = 1.0        # lambda: weight of the Laplacian of the refinement displacement
+_CG_ITERATIONS = 60
+
+
+def proxy_size(fitted_triangles, coarse=None):
+    """Proxy triangle count for a fit of ``fitted_triangles``, or 0 for a direct fit.
+
+    coarse: None = automatic (``PROXY_TRIANGLES`` above ``COARSE_ABOVE``), False/0 = never,
+    an int = always, with that many proxy triangles (when smaller than the mesh).
+    """
+    if coarse is None:
+        return PROXY_TRIANGLES if fitted_triangles > COARSE_ABOVE else 0
+    if coarse is False or coarse is True:
+        return PROXY_TRIANGLES if coarse and fitted_triangles > PROXY_TRIANGLES else 0
+    try:
+        c = int(coarse)
+    except (TypeError, ValueError):
+        raise CorrespondenceError(f"coarse must be None, False or a triangle count, got {coarse!r}") from None
+    if c < 0:
+        raise CorrespondenceError(f"coarse proxy size must be >= 0, got {c}")
+    return c if 0 < c < fitted_triangles else 0
+
+
+def _clusters(V, octant, h):
+    """Cluster id (n,) of each vertex for grid cell size h (cell x normal octant), count."""
+    lo = V.min(axis=0)
+    cell = np.floor((V - lo) / h).astype(np.int64)
+    dims = cell.max(axis=0) + 1
+    key = ((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]) * 9 + octant
+    _, cid = np.unique(key, return_inverse=True)
+    cid = cid.reshape(-1)
+    return cid, int(cid.max()) + 1
+
+
+def cluster_decimate(V, F, proxy_triangles, keep=None):
+    """Vertex-clustering proxy of (V (n,3), F (m,3)) with about ``proxy_triangles`` triangles.
+
+    keep: (q,) vertex ids that must be proxy vertices (markers); each is the representative
+    of its own cluster. Returns (rep (c,) int64 vertex id representing each cluster, cluster
+    (n,) int64 cluster of each vertex, Fc (mc,3) int64 proxy triangles in cluster ids).
+    The proxy's reference vertices are V[rep] (a subset of the mesh's vertices).
+    """
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    n = V.shape[0]
+    nrm = vertex_normals(V, F)
+    octant = ((nrm[:, 0] > 0) * 1 + (nrm[:, 1] > 0) * 2 + (nrm[:, 2] > 0) * 4).astype(np.int64)
+    octant[~np.any(nrm != 0, axis=1)] = 8
+    used = np.zeros(n, bool)
+    used[F.ravel()] = True
+    c = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    area = 0.5 * float(np.linalg.norm(c, axis=1).sum())
+    want = max(int(proxy_triangles) // 2, 4)          # proxy vertices (closed surface: T/2)
+    h = math.sqrt(max(area, 1e-300) / want)
+    if not h > 0:
+        h = bbox_diagonal(V) / max(want, 1) ** 0.5 or 1.0
+    for _ in range(3):                                 # the count depends on h ~ 1/h^2
+        cid, count = _clusters(V, octant, h)
+        got = max(int(np.unique(cid[used]).size), 1)
+        if abs(got - want) < 0.05 * want:
+            break
+        h *= math.sqrt(got / want)
+    cid, count = _clusters(V, octant, h)
+    # markers: the representative of their cluster; several in one cluster split it (each
+    # member joins its nearest marker)
+    keep = np.unique(np.asarray([] if keep is None else keep, dtype=np.int64))
+    if keep.size:
+        kc = cid[keep]
+        order = np.argsort(kc, kind="stable")
+        kc_s, keep_s = kc[order], keep[order]
+        multi = np.unique(kc_s[np.r_[False, kc_s[1:] == kc_s[:-1]]])
+        for cl in multi.tolist():                       # rare: a few clusters at most
+            ks = keep_s[kc_s == cl]
+            members = np.flatnonzero(cid == cl)
+            d = ((V[members, None, :] - V[None, ks, :]) ** 2).sum(-1)
+            nearest = np.argmin(d, axis=1)
+            new_ids = np.r_[cl, count + np.arange(ks.size - 1)]
+            cid[members] = new_ids[nearest]
+            count += ks.size - 1
+    # representative: a marker vertex, else the member nearest the cluster mean
+    cnt = np.bincount(cid, minlength=count).astype(np.float64)
+    mean = np.stack([np.bincount(cid, weights=V[:, a], minlength=count) for a in range(3)], 1)
+    mean /= np.maximum(cnt, 1.0)[:, None]
+    d2 = ((V - mean[cid]) ** 2).sum(1)
+    if keep.size:
+        d2[keep] = -1.0
+    o = np.lexsort((d2, cid))
+    first = o[np.r_[True, cid[o][1:] != cid[o][:-1]]]
+    rep = np.full(count, -1, np.int64)
+    rep[cid[first]] = first
+    # renumber to the clusters that exist (all do: every id came from a vertex)
+    Fc = cid[F]
+    ok = (Fc[:, 0] != Fc[:, 1]) & (Fc[:, 1] != Fc[:, 2]) & (Fc[:, 0] != Fc[:, 2])
+    Fc = Fc[ok]
+    if Fc.shape[0] == 0:
+        raise CorrespondenceError("the coarse proxy of the fitted mesh has no triangle "
+                                  "(the mesh is too small for coarse-to-fine fitting)")
+    s = np.sort(Fc, axis=1)
+    key = (s[:, 0] * count + s[:, 1]) * count + s[:, 2]
+    _, idx = np.unique(key, return_index=True)
+    Fc = Fc[np.sort(idx)]
+    return rep, cid, Fc
+
+
+def _frames(V, F):
+    """Sumner frames (m, 3, 3): columns e1, e2, c / sqrt(|c|)."""
+    a = V[F[:, 0]]
+    e1 = V[F[:, 1]] - a
+    e2 = V[F[:, 2]] - a
+    c = np.cross(e1, e2)
+    cn = np.linalg.norm(c, axis=1)
+    e3 = c / np.sqrt(np.where(cn > 0, cn, 1.0))[:, None]
+    return np.stack([e1, e2, e3], axis=2)
+
+
+def interpolation(V, F, Vc, Fc, fallback_linear):
+    """Operator taking proxy positions to full-resolution positions.
+
+    V (n,3), F (m,3): the full mesh (reference); Vc (c,3), Fc (mc,3): the proxy (reference).
+    fallback_linear (3,3): deformation used for a degenerate proxy triangle.
+    Returns a function ``apply(Xc (c,3)) -> (n,3)`` (barycentric combination of the proxy
+    triangle's corners plus the offset from the proxy surface mapped by that triangle's
+    deformation gradient) and the (n,) proxy triangle of each vertex.
+    """
+    surf = SurfaceIndex(Vc, Fc)
+    nrm = vertex_normals(V, F)
+    Q, tri, _ = surf.query(V, nrm, 90.0)
+    miss = tri < 0
+    if miss.any():
+        Q[miss], tri[miss], _ = surf.query(V[miss], None)
+    A, B, C = Vc[Fc[tri, 0]], Vc[Fc[tri, 1]], Vc[Fc[tri, 2]]
+    e1, e2, q = B - A, C - A, Q - A
+    d11 = (e1 * e1).sum(1)
+    d12 = (e1 * e2).sum(1)
+    d22 = (e2 * e2).sum(1)
+    q1 = (q * e1).sum(1)
+    q2 = (q * e2).sum(1)
+    den = d11 * d22 - d12 * d12
+    good = den > 1e-300
+    den = np.where(good, den, 1.0)
+    l1 = np.where(good, (d22 * q1 - d12 * q2) / den, 0.0)
+    l2 = np.where(good, (d11 * q2 - d12 * q1) / den, 0.0)
+    W = np.stack([1.0 - l1 - l2, l1, l2], axis=1)            # (n, 3) barycentric
+    offset = V - Q                                            # (n, 3)
+    Rf = _frames(Vc, Fc)
+    deg = np.abs(np.linalg.det(Rf)) <= 1e-30 * np.maximum(
+        (np.linalg.norm(Rf, axis=(1, 2)) ** 3), 1e-300)
+    Rf[deg] = np.eye(3)
+    Rinv = np.linalg.inv(Rf)
+    corners = Fc[tri]                                         # (n, 3) proxy vertex ids
+    lin = np.asarray(fallback_linear, dtype=np.float64)
+
+    def apply(Xc):
+        Xc = np.asarray(Xc, dtype=np.float64)
+        T = _frames(Xc, Fc) @ Rinv                            # (mc, 3, 3)
+        T[deg] = lin
+        X = np.einsum("nk,nkd->nd", W, Xc[corners])
+        X += np.einsum("nij,nj->ni", T[tri], offset)
+        return X
+
+    return apply, tri
+
+
+def _laplacian(F, n):
+    """Uniform graph Laplacian (n, n) CSR of the mesh edges."""
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    e = np.sort(e, axis=1)
+    key = np.unique(e[:, 0] * np.int64(n) + e[:, 1])
+    i, j = key // n, key % n
+    A = sp.csr_matrix((np.ones(2 * i.size), (np.r_[i, j], np.r_[j, i])), shape=(n, n))
+    deg = np.asarray(A.sum(axis=1)).ravel()
+    return (sp.diags(deg) - A).tocsr()
+
+
+def _refine(x, Ff, fixed, fixed_pos, surface, max_angle, passes, report):
+    """Full-resolution closest-point passes with the cheap vertex solve (normalised units).
+
+    x: (n,3) start positions (changed in place and returned); fixed: (q,) marker vertex ids
+    held at fixed_pos (q,3). Returns (x, tri of the last closest points, seconds per pass).
+    """
+    n = x.shape[0]
+    x[fixed] = fixed_pos
+    free = np.ones(n, bool)
+    free[fixed] = False
+    fidx = np.flatnonzero(free)
+    Lap = _laplacian(Ff, n)[fidx][:, fidx].tocsr()
+    tri = None
+    times = []
+    for p in range(passes):
+        report(p, passes)
+        t0 = time.perf_counter()
+        nrm = vertex_normals(x, Ff)
+        c, tri, _ = surface.query(x, nrm, max_angle, hint=tri)
+        has = (tri >= 0)[fidx].astype(np.float64)
+        A = (sp.diags(has + 1e-6) + REFINE_SMOOTH * Lap).tocsr()
+        Minv = 1.0 / A.diagonal()
+        pre = spla.LinearOperator(A.shape, matvec=lambda r: Minv * r.ravel(), dtype=np.float64)
+        rhs = has[:, None] * np.where(np.isfinite(c[fidx]), c[fidx] - x[fidx], 0.0)
+        for d in range(3):
+            try:
+                u, _ = spla.cg(A, rhs[:, d], M=pre, maxiter=_CG_ITERATIONS, rtol=1e-6)
+            except TypeError:  # scipy < 1.12 spells it tol
+                u, _ = spla.cg(A, rhs[:, d], M=pre, maxiter=_CG_ITERATIONS, tol=1e-6)
+            x[fidx, d] += u
+        times.append(time.perf_counter() - t0)
+    return x, tri, times
+
+
+def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, progress=None,
+                       t_start=None):
+    """The coarse-to-fine fit (module docstring). Arguments as ``fit_correspondence`` after
+    its validation: meshes checked (float64 / int64), M (q,2) deduplicated markers, settings
+    validated, fitted "source" | "target", proxy_triangles > 0. Returns a Correspondence.
+    """
+    from .fitting import fit_correspondence, similarity_from_markers, _resolve_markers
+    from .store import Correspondence, mesh_fingerprint
+
+    t_start = time.perf_counter() if t_start is None else t_start
+    timings = {}
+
+    def report(frac, msg):
+        if progress is not None:
+            progress(float(frac), msg)
+
+    if fitted == "source":
+        Vf, Ff, Vo, Fo = Vs, Fs, Vt, Ft
+    else:
+        Vf, Ff, Vo, Fo = Vt, Ft, Vs, Fs
+    fv, ov = _resolve_markers(M, fitted)
+    keepv = np.r_[True, fv[1:] != fv[:-1]] if fv.size else np.zeros(0, bool)
+    fv, ov = fv[keepv], ov[keepv]
+
+    report(0.0, "coarse-to-fine: building the proxy")
+    t0 = time.perf_counter()
+    rep, cid, Fc = cluster_decimate(Vf, Ff, proxy_triangles, keep=fv)
+    Vc = Vf[rep]
+    Mc = M.copy()
+    col = 0 if fitted == "source" else 1
+    Mc[:, col] = cid[M[:, col]]
+    timings["proxy"] = time.perf_counter() - t0
+
+    def coarse_progress(frac, msg):
+        report(0.05 + 0.55 * frac, f"coarse-to-fine: proxy fit: {msg}")
+
+    t0 = time.perf_counter()
+    cset = replace(settings, fitted=fitted)
+    if fitted == "source":
+        cc = fit_correspondence(Vc, Fc, Vt, Ft, Mc, cset, coarse_progress, coarse=False)
+    else:
+        cc = fit_correspondence(Vs, Fs, Vc, Fc, Mc, cset, coarse_progress, coarse=False)
+    timings["coarse_fit"] = time.perf_counter() - t0
+    for k, v in cc.timings.items():
+        timings[f"coarse_{k}"] = v
+
+    report(0.62, "coarse-to-fine: interpolating to full resolution")
+    t0 = time.perf_counter()
+    s_, R_, _ = similarity_from_markers(Vf[fv], Vo[ov])
+    apply, _ = interpolation(Vf, Ff, Vc, Fc, s_ * R_)
+    X = apply(cc.fitted_vertices)                      # other mesh's frame and units
+    timings["interpolate"] = time.perf_counter() - t0
+
+    # refinement and pairing in the normalised frame (as in the direct fit)
+    t0 = time.perf_counter()
+    center = 0.5 * (Vo.max(0) + Vo.min(0))
+    L = bbox_diagonal(Vo)
+    Vo_n = (Vo - center) / L
+    surface = SurfaceIndex(Vo_n, Fo)
+    timings["surface_index"] = time.perf_counter() - t0
+    x = (X - center) / L
+    x, tri, ptimes = _refine(
+        x, Ff, fv, Vo_n[ov], surface, settings.max_normal_angle_deg, REFINE_PASSES,
+        lambda p, P: report(0.65 + 0.2 * p / P, f"coarse-to-fine: full-resolution pass {p + 1}/{P}"))
+    for i, t in enumerate(ptimes):
+        timings[f"refine_{i}"] = t
+    n_without = int((tri < 0).sum()) if tri is not None else 0
+    if not np.all(np.isfinite(x)):
+        raise CorrespondenceError("coarse-to-fine fitting produced non-finite positions")
+
+    report(0.87, "pairing triangles")
+    t0 = time.perf_counter()
+    if fitted == "source":
+        Sp, Tp = x, Vo_n
+    else:
+        Sp, Tp = Vo_n, x
+    src_ok = ~degenerate_triangles(Vs, Fs)
+    tgt_ok = ~degenerate_triangles(Vt, Ft)
+    pairs = pair_triangles(Sp, Fs, Tp, Ft, threshold=settings.pair_threshold,
+                           max_normal_angle_deg=settings.max_normal_angle_deg,
+                           source_mask=src_ok, target_mask=tgt_ok)
+    timings["pairing"] = time.perf_counter() - t0
+
+    report(0.95, "measuring the fit")
+    t0 = time.perf_counter()
+    deg_f = degenerate_triangles(Vf, Ff)
+    on_surface = np.zeros(Vf.shape[0], dtype=bool)
+    on_surface[Ff[~deg_f].ravel()] = True
+    dist = surface.query(x[on_surface], None, hint=tri[on_surface])[2]
+    motion_scale = float(similarity_from_markers(Vs[M[:, 0]], Vt[M[:, 1]])[0])
+    if not (math.isfinite(motion_scale) and motion_scale > 0):
+        motion_scale = 1.0
+    stats = {
+        "target_paired_fraction": float(np.unique(pairs[:, 1]).size / Ft.shape[0]) if pairs.size else 0.0,
+        "source_paired_fraction": float(np.unique(pairs[:, 0]).size / Fs.shape[0]) if pairs.size else 0.0,
+        "mean_distance": float(dist.mean() * L),
+        "max_distance": float(dist.max() * L),
+        "mean_distance_relative": float(dist.mean()),
+        "max_distance_relative": float(dist.max()),
+        "other_diagonal": float(L),
+        "n_pairs": int(pairs.shape[0]),
+        "n_markers": int(fv.size),
+        "n_degenerate_fitted": int(deg_f.sum()),
+        "n_without_closest_point": n_without,
+        "n_unknowns": int(cc.stats.get("n_unknowns", 0)),
+        "n_measured_vertices": int(on_surface.sum()),
+        "motion_scale": motion_scale,
+        "coarse_proxy_vertices": int(Vc.shape[0]),
+        "coarse_proxy_triangles": int(Fc.shape[0]),
+        "coarse_proxy_mean_distance_relative": float(cc.stats.get("mean_distance_relative", 0.0)),
+    }
+    timings["stats"] = time.perf_counter() - t0
+    timings["total"] = time.perf_counter() - t_start
+    report(1.0, "done")
+    return Correspondence(
+        pairs=pairs, fitted_vertices=x * L + center, fitted=fitted, stats=stats,
+        timings=timings, source_fingerprint=mesh_fingerprint(Vs, Fs),
+        target_fingerprint=mesh_fingerprint(Vt, Ft), settings=settings.to_dict(),
+        markers=M)

@@ -1,0 +1,82 @@
+"""Coarse-to-fine fitting (issue 14): a proxy of the fitted mesh is fitted, the full
+resolution follows by interpolation and closest-point passes; transfers match the direct
+full-resolution fit."""
+import numpy as np
+import pytest
+
+from deformation_transfer.correspondence import FitSettings, fit_correspondence
+from deformation_transfer.correspondence import multiresolution as mr
+from deformation_transfer.correspondence._shapes import icosphere
+from deformation_transfer.procedural import make_creature, marker_pairs, skin, walk_cycle
+from deformation_transfer.solver import TransferSolver
+
+
+@pytest.fixture(scope="module")
+def creatures():
+    a = make_creature("horse", target_triangles=3000, seed=0)
+    b = make_creature("camel", target_triangles=6000, seed=1, triangulation="random",
+                      scale=1.3, rotation_z=20.0, location=(0.5, 0.2, 0.0))
+    return a, b, marker_pairs(a, b)
+
+
+def test_transfers_match_the_full_resolution_fit(creatures):
+    """Quality (the issue's criterion at a suite size): transfers through the coarse-to-fine
+    correspondence are within 0.1 % of the target's diagonal (mean RMS over the poses) of
+    those through the direct fit; markers stay hard constraints; pairing is at full res."""
+    a, b, M = creatures
+    s = FitSettings(fitted="target")
+    direct = fit_correspondence(a.vertices, a.triangles, b.vertices, b.triangles, M, s,
+                                coarse=False)
+    c2f = fit_correspondence(a.vertices, a.triangles, b.vertices, b.triangles, M, s,
+                             coarse=1500)
+    assert "coarse_fit" in c2f.timings and "coarse_fit" not in direct.timings
+    assert c2f.stats["coarse_proxy_triangles"] < 0.5 * len(b.triangles)
+    assert c2f.fitted == "target" and c2f.fitted_vertices.shape == b.vertices.shape
+    # markers: the fitted target vertex sits exactly on its source partner
+    np.testing.assert_allclose(c2f.fitted_vertices[M[:, 1]], a.vertices[M[:, 0]],
+                               rtol=0, atol=1e-12 * np.abs(a.vertices).max())
+    assert c2f.stats["target_paired_fraction"] == 1.0
+    assert c2f.stats["mean_distance_relative"] < 2e-3
+    X = skin(a, walk_cycle(a, 6))
+    diag = np.linalg.norm(b.vertices.max(0) - b.vertices.min(0))
+    out = []
+    for c in (direct, c2f):
+        out.append(TransferSolver(b.vertices, b.triangles, c.pairs, source_vertices=a.vertices,
+                                  source_triangles=a.triangles,
+                                  motion_scale=c.stats["motion_scale"]).transfer(X))
+    rms = np.sqrt(((out[0] - out[1]) ** 2).sum(-1).mean(-1)) / diag
+    assert rms.mean() < 1e-3, rms
+    # and the transfer really moved the target (the comparison is not trivially small)
+    moved = np.sqrt(((out[0] - b.vertices) ** 2).sum(-1).mean(-1)) / diag
+    assert moved.mean() > 20 * rms.mean()
+
+
+def test_automatic_threshold_and_explicit_sizes():
+    assert mr.proxy_size(mr.COARSE_ABOVE) == 0
+    assert mr.proxy_size(mr.COARSE_ABOVE + 1) == mr.PROXY_TRIANGLES
+    assert mr.proxy_size(10 ** 6, False) == 0
+    assert mr.proxy_size(5000, 2000) == 2000
+    assert mr.proxy_size(5000, 6000) == 0            # a proxy larger than the mesh: direct
+
+
+def test_decimation_keeps_markers_and_thin_gaps():
+    """Two spheres' worth of surface facing each other across a gap narrower than a cell
+    never share a cluster (normal octants differ), every kept vertex represents its own
+    cluster, and the proxy has about the asked-for size."""
+    V, F = icosphere(5)                                 # 20480 triangles
+    V2 = V.copy()
+    V2[:, 0] += 2.0 + 1e-3                              # a second sphere, 1e-3 away
+    Vb = np.vstack([V, V2])
+    Fb = np.vstack([F, F + len(V)])
+    keep = np.array([0, 5, 17, len(V) + 3])
+    rep, cid, Fc = mr.cluster_decimate(Vb, Fb, 4000, keep=keep)
+    assert 0.6 * 4000 < len(Fc) < 1.6 * 4000, len(Fc)
+    np.testing.assert_array_equal(rep[cid[keep]], keep)
+    assert np.all(rep[cid] >= 0) and np.all(cid[rep] == np.arange(len(rep)))
+    left = np.arange(len(Vb)) < len(V)
+    mixed = np.bincount(cid, weights=left, minlength=len(rep)) * \
+        np.bincount(cid, weights=~left, minlength=len(rep))
+    assert not mixed.any()                              # no cluster spans both spheres
+    s = np.sort(Fc, axis=1)
+    assert np.all((s[:, 0] != s[:, 1]) & (s[:, 1] != s[:, 2]))
+    assert len(np.unique(s, axis=0)) == len(Fc)
