@@ -1,0 +1,212 @@
+"""Production-size benchmark (issue 14): correspondence and transfer on 175k..2.8M triangles.
+
+Targets are procedural camels of about 175,000, 700,000, 1,400,000 and 2,800,000 triangles
+(subdivided creatures, made by code), each with a horse source of the same size ("both
+dense": the fitted mesh is dense, coarse-to-fine applies) and with a 17,000-triangle horse
+("one dense"); all ~70 named landmarks as markers. Every case runs in child processes (one
+for the correspondence, one for the transfer), so each peak memory (``ru_maxrss``) is the
+case's own; a guard (``RLIMIT_AS``, default 7.5 GiB) turns a runaway into a reported failure.
+
+Per case it prints: correspondence time and peak memory; transfer setup (build + factor +
+one-off source operators) and factor time; per-frame time over 48 frames streamed in
+batches (split into right-hand sides, back-substitution and placement) and peak memory; the
+memory-bandwidth floor of the back-substitution (factor nonzeros of a geometric nested
+dissection of the same matrix, bytes streamed per frame = 2 sweeps x 12 bytes per nonzero /
+frames per right-hand-side block, measured copy bandwidth) and the ratio to it.
+
+    .venv/bin/python bench/bench_scale.py [--sizes 175000,700000] [--modes both,one]
+        [--frames 48] [--guard-gib 7.5] [--no-floor]
+
+Targets (2-core machine): both-dense correspondence <= 10 s at 175k, <= 30 s at 700k,
+<= 60 s at 1.4M triangles, peak <= 4 GB; one-dense correspondence <= 30 s at 2.8M; per frame
+<= 0.25 s at 1.4M target vertices (2.8M triangles); transfer peak <= 3 GB.
+"""
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+SOURCE_SMALL = 17_000
+TARGETS = {"corr_both": {175_000: 10.0, 700_000: 30.0, 1_400_000: 60.0},
+           "corr_one": {2_800_000: 30.0}, "per_frame": {2_800_000: 0.25}}
+
+
+def _peak_bytes():
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return r if sys.platform == "darwin" else r * 1024
+
+
+def _creatures(size, mode):
+    from deformation_transfer.procedural import make_creature, marker_pairs
+    tgt = make_creature("camel", target_triangles=size, seed=1, triangulation="random",
+                        scale=1.3, rotation_z=20.0, location=(0.5, 0.2, 0.0))
+    src = make_creature("horse", target_triangles=size if mode == "both" else SOURCE_SMALL,
+                        seed=0)
+    return src, tgt, marker_pairs(src, tgt)
+
+
+def child_correspond(size, mode, out):
+    from deformation_transfer.correspondence import fit_correspondence
+    src, tgt, M = _creatures(size, mode)
+    t0 = time.perf_counter()
+    corr = fit_correspondence(src.vertices, src.triangles, tgt.vertices, tgt.triangles, M)
+    wall = time.perf_counter() - t0
+    corr.save(out)
+    return {"corr_s": wall, "corr_peak": _peak_bytes(), "fitted": corr.fitted,
+            "coarse": int(corr.stats.get("coarse_proxy_triangles", 0)),
+            "n_markers": int(len(M)), "src_t": int(len(src.triangles)),
+            "tgt_t": int(len(tgt.triangles)), "tgt_v": int(len(tgt.vertices)),
+            "coverage_t": corr.stats["target_paired_fraction"],
+            "coverage_s": corr.stats["source_paired_fraction"],
+            "mean_dist": corr.stats["mean_distance_relative"]}
+
+
+def _copy_bandwidth(nbytes=256 << 20):
+    """Bytes per second of a large array copy (read + write counted)."""
+    a = np.ones(nbytes // 8)
+    b = np.empty_like(a)
+    best = np.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        np.copyto(b, a)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * nbytes / best
+
+
+def child_transfer(size, mode, corr_path, frames, floor):
+    from deformation_transfer.correspondence import Correspondence
+    from deformation_transfer.procedural import linear_blend_skin, walk_cycle
+    from deformation_transfer.solver import TransferSolver
+    from deformation_transfer.solver.backends import RHS_BLOCK
+    src, tgt, _ = _creatures(size, mode)
+    corr = Correspondence.load(corr_path)
+    anim = walk_cycle(src, frames)
+    t0 = time.perf_counter()
+    solver = TransferSolver(tgt.vertices, tgt.triangles, corr.pairs,
+                            source_vertices=src.vertices, source_triangles=src.triangles,
+                            motion_scale=corr.motion_scale)
+    solver._prepare_source_rhs()
+    setup = time.perf_counter() - t0
+    for k in ("rhs", "solve", "place"):
+        solver.timings.pop(k, None)
+    batch = 8                         # frames stream: memory does not grow with their number
+    t_frames = 0.0
+    for s0 in range(0, frames, batch):
+        X = linear_blend_skin(src.vertices, src.weights, anim.deform_matrices[s0:s0 + batch])
+        t1 = time.perf_counter()
+        Y = solver.transfer(X)
+        t_frames += time.perf_counter() - t1
+        assert np.isfinite(Y).all()
+        del X, Y
+    res = {"setup_s": setup, "factor_s": solver.timings["factor"], "backend": solver.backend,
+           "per_frame": t_frames / frames,
+           "rhs": solver.timings.get("rhs", 0.0) / frames,
+           "solve": solver.timings.get("solve", 0.0) / frames,
+           "place": solver.timings.get("place", 0.0) / frames,
+           "transfer_peak": _peak_bytes(), "unknowns": int(solver.system_size)}
+    if floor:
+        from deformation_transfer.correspondence.multifrontal import MultifrontalCholesky
+        L = solver._L_ff
+        mf = MultifrontalCholesky(L, tgt.vertices[solver._free])
+        nnz = sum((p1 - p0) * (p1 - p0 + 1) // 2 + (p1 - p0) * st.size
+                  for (p0, p1, *_), st in zip(mf.nodes, mf.structs))
+        del mf
+        bw = _copy_bandwidth()
+        per_block = RHS_BLOCK // 3                       # frames per right-hand-side block
+        bytes_frame = 2 * 12 * nnz / per_block
+        res.update({"factor_nnz": int(nnz), "bytes_frame": bytes_frame, "bandwidth": bw,
+                    "floor": bytes_frame / bw})
+    return res
+
+
+def _run_child(args, guard):
+    env = dict(os.environ)
+    cmd = [sys.executable, os.path.abspath(__file__), "--child", json.dumps(args),
+           "--guard-gib", str(guard)]
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    if p.returncode != 0:
+        tail = (p.stderr.strip().splitlines() or ["?"])[-1]
+        return {"error": tail[:200]}
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def _gib(b):
+    return f"{b / (1 << 30):.2f} GiB"
+
+
+def _mark(value, limit):
+    return "" if limit is None else (" OK" if value <= limit else " MISSED")
+
+
+def run_case(size, mode, frames, guard, floor):
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "corr.npz")
+        c = _run_child({"what": "corr", "size": size, "mode": mode, "out": path}, guard)
+        if "error" in c:
+            print(f"{size:>9,} t target, {mode}-dense: correspondence FAILED: {c['error']}",
+                  flush=True)
+            return
+        lim = TARGETS["corr_both" if mode == "both" else "corr_one"].get(size)
+        how = f"coarse-to-fine, proxy {c['coarse']:,} t" if c["coarse"] else "direct"
+        print(f"{c['tgt_v']:>9,} v / {c['tgt_t']:>9,} t target, source {c['src_t']:,} t "
+              f"({mode} dense), {c['n_markers']} markers, fitted {c['fitted']} ({how}): "
+              f"correspondence {c['corr_s']:.1f} s"
+              f"{'' if lim is None else f' (target {lim:g} s' + _mark(c['corr_s'], lim) + ')'}, "
+              f"peak {_gib(c['corr_peak'])}{_mark(c['corr_peak'], 4e9)}; coverage "
+              f"{c['coverage_t']:.1%} / {c['coverage_s']:.1%}, mean distance "
+              f"{c['mean_dist']:.2e} of the diagonal", flush=True)
+        t = _run_child({"what": "transfer", "size": size, "mode": mode, "corr": path,
+                        "frames": frames, "floor": floor}, guard)
+        if "error" in t:
+            print(f"    transfer FAILED: {t['error']}", flush=True)
+            return
+        plim = TARGETS["per_frame"].get(size)
+        line = (f"    transfer ({t['backend']}, {t['unknowns']:,} unknowns): setup "
+                f"{t['setup_s']:.2f} s (factor {t['factor_s']:.2f} s), per frame "
+                f"{t['per_frame'] * 1e3:.1f} ms{_mark(t['per_frame'], plim)} over {frames} frames "
+                f"(rhs {t['rhs'] * 1e3:.1f}, back-substitution {t['solve'] * 1e3:.1f}, placement "
+                f"{t['place'] * 1e3:.1f} ms), peak {_gib(t['transfer_peak'])}"
+                f"{_mark(t['transfer_peak'], 3e9)}")
+        if "floor" in t:
+            line += (f"; floor: factor {t['factor_nnz'] / 1e6:.1f} M nonzeros, "
+                     f"{t['bytes_frame'] / 1e6:.1f} MB streamed per frame, copy "
+                     f"{t['bandwidth'] / 1e9:.1f} GB/s -> {t['floor'] * 1e3:.2f} ms "
+                     f"(back-substitution {t['solve'] / t['floor']:.1f}x, whole frame "
+                     f"{t['per_frame'] / t['floor']:.1f}x the floor)")
+        print(line, flush=True)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="175000,700000,1400000,2800000")
+    ap.add_argument("--modes", default="both,one")
+    ap.add_argument("--frames", type=int, default=48)
+    ap.add_argument("--guard-gib", type=float, default=7.5)
+    ap.add_argument("--no-floor", action="store_true")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.child:
+        guard = int(a.guard_gib * (1 << 30))
+        resource.setrlimit(resource.RLIMIT_AS, (guard, guard))
+        job = json.loads(a.child)
+        if job["what"] == "corr":
+            res = child_correspond(job["size"], job["mode"], job["out"])
+        else:
+            res = child_transfer(job["size"], job["mode"], job["corr"], job["frames"],
+                                 job["floor"])
+        print(json.dumps(res))
+        return 0
+    for size in [int(s) for s in a.sizes.split(",")]:
+        for mode in a.modes.split(","):
+            run_case(size, mode, a.frames, a.guard_gib, not a.no_floor)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
