@@ -12,7 +12,10 @@ triangles, ``fit_correspondence`` hands the work to :func:`fit_coarse_to_fine`:
    different clusters survive (orientation kept, duplicates dropped). The grid is sized by
    the surface area for about ``proxy_triangles`` triangles (two refinements of the cell).
 2. **Coarse fit**: the proxy is fitted with the existing method (thesis chapter 3, the same
-   settings and schedule) onto the *full-resolution* other surface.
+   settings and schedule) onto the other surface -- itself through a proxy of
+   ``OTHER_PROXY_TRIANGLES`` when it has more than ``OTHER_PROXY_ABOVE`` triangles (marker
+   partners kept as proxy vertices), since far from a surface a closest-point query costs
+   in proportion to the surface's density.
 3. **Interpolation** (a linear operator plus a per-triangle affine map): every fitted-mesh
    vertex is projected onto the proxy's reference surface (normal-compatible closest point);
    its fitted position is the barycentric combination of the proxy triangle's fitted corners
@@ -51,6 +54,9 @@ __all__ = ["COARSE_ABOVE", "PROXY_TRIANGLES", "proxy_size", "cluster_decimate",
 # fitted triangles above which the fit goes through a proxy, and the proxy's size
 COARSE_ABOVE = 60_000
 PROXY_TRIANGLES = 30_000
+# the other mesh's proxy for the proxy fit (when it is larger than OTHER_PROXY_ABOVE)
+OTHER_PROXY_ABOVE = 120_000
+OTHER_PROXY_TRIANGLES = 60_000
 REFINE_PASSES = 3
 REFINE_SMOOTH = 1.0        # lambda: weight of the Laplacian of the refinement displacement
 _CG_ITERATIONS = 60
@@ -296,12 +302,23 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
     def coarse_progress(frac, msg):
         report(0.05 + 0.55 * frac, f"coarse-to-fine: proxy fit: {msg}")
 
+    # a dense other mesh gets a proxy too: the proxy fit's closest points then cost what a
+    # proxy-size fit costs (far from the surface a query's work grows with the surface's
+    # density); the full-resolution passes below use the full other surface
+    ocol = 1 - col
+    if Fo.shape[0] > OTHER_PROXY_ABOVE:
+        orep, ocid, Foc = cluster_decimate(Vo, Fo, OTHER_PROXY_TRIANGLES, keep=ov)
+        Voc = Vo[orep]
+        Mc[:, ocol] = ocid[M[:, ocol]]
+        timings["proxy_other"] = time.perf_counter() - t0
+    else:
+        Voc, Foc = Vo, Fo
     t0 = time.perf_counter()
     cset = replace(settings, fitted=fitted)
     if fitted == "source":
-        cc = fit_correspondence(Vc, Fc, Vt, Ft, Mc, cset, coarse_progress, coarse=False)
+        cc = fit_correspondence(Vc, Fc, Voc, Foc, Mc, cset, coarse_progress, coarse=False)
     else:
-        cc = fit_correspondence(Vs, Fs, Vc, Fc, Mc, cset, coarse_progress, coarse=False)
+        cc = fit_correspondence(Voc, Foc, Vc, Fc, Mc, cset, coarse_progress, coarse=False)
     timings["coarse_fit"] = time.perf_counter() - t0
     for k, v in cc.timings.items():
         timings[f"coarse_{k}"] = v

@@ -19,17 +19,23 @@ def creatures():
     return a, b, marker_pairs(a, b)
 
 
-def test_transfers_match_the_full_resolution_fit(creatures):
+@pytest.mark.parametrize("other_proxy", [False, True])
+def test_transfers_match_the_full_resolution_fit(creatures, other_proxy, monkeypatch):
     """Quality (the issue's criterion at a suite size): transfers through the coarse-to-fine
     correspondence are within 0.1 % of the target's diagonal (mean RMS over the poses) of
-    those through the direct fit; markers stay hard constraints; pairing is at full res."""
+    those through the direct fit; markers stay hard constraints; pairing is at full res.
+    other_proxy: the other (source) mesh is decimated too for the proxy fit."""
     a, b, M = creatures
+    if other_proxy:
+        monkeypatch.setattr(mr, "OTHER_PROXY_ABOVE", 2000)
+        monkeypatch.setattr(mr, "OTHER_PROXY_TRIANGLES", 1500)
     s = FitSettings(fitted="target")
     direct = fit_correspondence(a.vertices, a.triangles, b.vertices, b.triangles, M, s,
                                 coarse=False)
     c2f = fit_correspondence(a.vertices, a.triangles, b.vertices, b.triangles, M, s,
                              coarse=1500)
     assert "coarse_fit" in c2f.timings and "coarse_fit" not in direct.timings
+    assert ("proxy_other" in c2f.timings) == other_proxy
     assert c2f.stats["coarse_proxy_triangles"] < 0.5 * len(b.triangles)
     assert c2f.fitted == "target" and c2f.fitted_vertices.shape == b.vertices.shape
     # markers: the fitted target vertex sits exactly on its source partner
