@@ -328,6 +328,22 @@ def _add_correspond_arguments(p: argparse.ArgumentParser) -> None:
                    help="do not pre-align the fitted mesh by the markers' similarity")
     p.add_argument("--backend", choices=("auto", "multifrontal", "superlu", "cholespy"), default=None,
                    help="sparse Cholesky for the fitting (default auto = multifrontal)")
+    p.add_argument("--coarse", default="auto", metavar="auto|off|N",
+                   help="coarse-to-fine fitting through a proxy of N triangles (default auto: "
+                        "a 30,000-triangle proxy when the fitted mesh has more than 60,000)")
+
+
+def _coarse_option(value):
+    from .fileio import FileFormatError
+    v = str(value).strip().lower()
+    if v == "auto":
+        return None
+    if v in ("off", "0", "no", "none"):
+        return False
+    if v.isdigit() and int(v) >= 100:
+        return int(v)
+    raise FileFormatError(f"--coarse expects auto, off or a proxy triangle count >= 100, "
+                          f"got '{value}'")
 
 
 def _fit_settings(args):
@@ -365,6 +381,7 @@ def _run_correspond(args) -> int:
     rep: Reporter = args.reporter
     from .fileio import read_markers
     check_output_path(args.out, [args.source, args.target, args.markers])
+    coarse = _coarse_option(getattr(args, "coarse", "auto"))
     with rep.phase("read"):
         rep.progress(f"reading '{args.source}' and '{args.target}'")
         src = read_mesh(args.source, "source reference")
@@ -376,7 +393,7 @@ def _run_correspond(args) -> int:
     with rep.phase("fit"):
         corr = fit_correspondence(src.vertices, src.triangles, tgt.vertices, tgt.triangles,
                                   markers, settings=settings,
-                                  progress=rep.callback("correspond"))
+                                  progress=rep.callback("correspond"), coarse=coarse)
     with rep.phase("write"):
         write_outputs([(args.out, corr.save, ".npz")])
     stats = dict(getattr(corr, "stats", {}) or {})

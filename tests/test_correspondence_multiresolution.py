@@ -86,3 +86,26 @@ def test_decimation_keeps_markers_and_thin_gaps():
     s = np.sort(Fc, axis=1)
     assert np.all((s[:, 0] != s[:, 1]) & (s[:, 1] != s[:, 2]))
     assert len(np.unique(s, axis=0)) == len(Fc)
+
+
+def test_command_line_coarse_option(tmp_path, capsys):
+    import json
+    from deformation_transfer import cli
+    from deformation_transfer.fileio import write_markers, write_obj
+    a = make_creature("horse", target_triangles=1400, seed=0)
+    b = make_creature("camel", target_triangles=2000, seed=1)
+    write_obj(tmp_path / "s.obj", a.vertices, a.quads)
+    write_obj(tmp_path / "t.obj", b.vertices, b.quads)
+    write_markers(tmp_path / "m.txt", marker_pairs(a, b))
+    base = ["correspond", "--source", str(tmp_path / "s.obj"), "--target",
+            str(tmp_path / "t.obj"), "--markers", str(tmp_path / "m.txt"), "--json", "-q"]
+    for opt, proxy in (("700", True), ("off", False), ("auto", False)):
+        out = tmp_path / f"c_{opt}.npz"
+        assert cli.main(base + ["--out", str(out), "--coarse", opt]) == 0
+        info = json.loads(capsys.readouterr().out)
+        assert ("coarse_proxy_triangles" in info["coverage"]) == proxy
+        assert info["coverage"]["target_paired_fraction"] > 0.99
+    code = cli.main(base + ["--out", str(tmp_path / "bad.npz"), "--coarse", "lots"])
+    out, err = capsys.readouterr()
+    assert code == 2 and out == "" and err.count("\n") == 1 and "--coarse" in err
+    assert not (tmp_path / "bad.npz").exists()
