@@ -17,6 +17,8 @@ from .geometry import as_mesh, bbox_diagonal, triangle_normals
 
 __all__ = ["pair_triangles", "nearest_compatible"]
 
+_BLOCK = 1 << 21      # (point, neighbour) entries per query block
+
 
 def nearest_compatible(P, NP, Q, NQ, radius, cos_min, tree=None, k=4):
     """For each point P[i] (normal NP[i]) the index of the nearest Q[j] with
@@ -36,20 +38,27 @@ def nearest_compatible(P, NP, Q, NQ, radius, cos_min, tree=None, k=4):
     pending = np.arange(p)
     kk = min(k, q)
     while pending.size:
-        d, j = tree.query(P[pending], k=kk, distance_upper_bound=radius)
-        if kk == 1:
-            d, j = d[:, None], j[:, None]
-        found = j < q
-        jc = np.where(found, j, 0)
-        dots = np.einsum("ikc,ic->ik", NQ[jc], NP[pending])
-        ok = found & ((dots > cos_min) | zq[jc] | zp[pending][:, None])
-        has = ok.any(axis=1)
-        first = ok.argmax(axis=1)
-        out[pending[has]] = jc[has, first[has]]
+        more = []
+        # blocks of at most _BLOCK (point, neighbour) entries: memory stays bounded however
+        # many points need a large k (issue 14)
+        step = max(1, _BLOCK // kk)
+        for s0 in range(0, pending.size, step):
+            rows = pending[s0:s0 + step]
+            d, j = tree.query(P[rows], k=kk, distance_upper_bound=radius)
+            if kk == 1:
+                d, j = d[:, None], j[:, None]
+            found = j < q
+            jc = np.where(found, j, 0)
+            dots = np.einsum("ikc,ic->ik", NQ[jc], NP[rows])
+            ok = found & ((dots > cos_min) | zq[jc] | zp[rows][:, None])
+            has = ok.any(axis=1)
+            first = ok.argmax(axis=1)
+            out[rows[has]] = jc[has, first[has]]
+            more.append(rows[(~has) & found[:, -1]])  # all k within the radius, none compatible
+            del d, j, found, jc, dots, ok
         if kk >= q:
             break
-        more = (~has) & found[:, -1]          # all k within the radius, none compatible
-        pending = pending[more]
+        pending = np.concatenate(more)
         kk = min(q, kk * 4)
     return out
 

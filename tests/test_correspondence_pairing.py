@@ -61,3 +61,25 @@ def test_masks_exclude_triangles():
     P = pair_triangles(V, F, V, F, threshold=0.3, source_mask=sm)
     assert not np.isin(P[:, 0], np.arange(5)).any()
     assert np.isin(np.arange(len(F)), P[:, 1]).all()  # all targets still find a partner
+
+
+def test_nearest_compatible_in_small_blocks_is_unchanged(monkeypatch):
+    """Memory bound (issue 14): points that need a large k are queried in blocks; tiny
+    blocks give exactly the one-block answer, which is the brute-force nearest compatible."""
+    from deformation_transfer.correspondence import pairing
+    rng = np.random.default_rng(3)
+    Q = rng.normal(size=(600, 3))
+    NQ = rng.normal(size=(600, 3))
+    NQ[:, 2] = -np.abs(NQ[:, 2])                       # mostly facing down
+    NQ[::97, 2] = 1.0                                  # a few compatible ones
+    P = rng.normal(size=(200, 3))
+    NP = np.tile([0.0, 0.0, 1.0], (200, 1))
+    ref = pairing.nearest_compatible(P, NP, Q, NQ, 1.5, 0.0)
+    monkeypatch.setattr(pairing, "_BLOCK", 16)
+    got = pairing.nearest_compatible(P, NP, Q, NQ, 1.5, 0.0)
+    np.testing.assert_array_equal(got, ref)
+    d = np.linalg.norm(P[:, None] - Q[None], axis=2)
+    ok = (d < 1.5) & ((NQ @ NP.T).T > 0)
+    d[~ok] = np.inf
+    truth = np.where(np.isfinite(d.min(1)), d.argmin(1), -1)
+    np.testing.assert_array_equal(got, truth)
