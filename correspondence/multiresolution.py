@@ -4,9 +4,10 @@ A fit does not need every vertex of a million-triangle sculpt to place correspon
 proxy of a few ten thousand triangles already pins down. Above ``COARSE_ABOVE`` fitted
 triangles, ``fit_correspondence`` hands the work to :func:`fit_coarse_to_fine`:
 
-1. **Proxy** (:func:`cluster_decimate`): vertex clustering on a uniform grid, split by the
-   octant of the vertex normal (so the two sides of a thin part -- lips, eyelids, a tail
-   against a leg -- never merge); each cluster is represented by one of its own vertices
+1. **Proxy** (:func:`cluster_decimate`): vertex clustering on a uniform grid; a cell never
+   spans two connected components, and a cell whose normals spread widely is split in two
+   across the direction of largest spread (so the two sides of a thin part -- lips,
+   eyelids, a tail against a leg -- never merge); each cluster is represented by one of its own vertices
    (the one nearest the cluster's mean, or its marker vertex: a marker is always a proxy
    vertex, so markers stay hard constraints). Triangles whose corners fall in three
    different clusters survive (orientation kept, duplicates dropped). The grid is sized by
@@ -43,6 +44,7 @@ from dataclasses import replace
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import connected_components
 
 from .errors import CorrespondenceError
 from .geometry import SurfaceIndex, bbox_diagonal, degenerate_triangles, vertex_normals
@@ -81,15 +83,37 @@ def proxy_size(fitted_triangles, coarse=None):
     return c if 0 < c < fitted_triangles else 0
 
 
-def _clusters(V, octant, h):
-    """Cluster id (n,) of each vertex for grid cell size h (cell x normal octant), count."""
+def _clusters(V, nrm, comp, h):
+    """Cluster id (n,) of each vertex for grid cell size h, and the count.
+
+    Cells never span two connected components (comp (n,)); a cell whose vertex normals
+    spread widely (the two sides of a thin part, a sharp crease) is split in two across the
+    direction of largest spread (principal axis of the normals' covariance)."""
     lo = V.min(axis=0)
     cell = np.floor((V - lo) / h).astype(np.int64)
     dims = cell.max(axis=0) + 1
-    key = ((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]) * 9 + octant
-    _, cid = np.unique(key, return_inverse=True)
+    key = ((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]) * (int(comp.max()) + 1) + comp
+    _, c0 = np.unique(key, return_inverse=True)
+    c0 = c0.reshape(-1)
+    k0 = int(c0.max()) + 1
+    cnt = np.maximum(np.bincount(c0, minlength=k0), 1).astype(np.float64)
+    mean = np.stack([np.bincount(c0, weights=nrm[:, a], minlength=k0) for a in range(3)], 1)
+    mean /= cnt[:, None]
+    dev = nrm - mean[c0]
+    cov = np.empty((k0, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            cov[:, a, b] = cov[:, b, a] = np.bincount(c0, weights=dev[:, a] * dev[:, b],
+                                                      minlength=k0) / cnt
+    w, v = np.linalg.eigh(cov)
+    spread = w[:, -1] > _NORMAL_SPREAD
+    side = spread[c0] & (np.einsum("ij,ij->i", dev, v[c0, :, -1]) > 0)
+    _, cid = np.unique(c0 * 2 + side, return_inverse=True)
     cid = cid.reshape(-1)
     return cid, int(cid.max()) + 1
+
+
+_NORMAL_SPREAD = 0.1      # largest normal variance in a cell before it is split
 
 
 def cluster_decimate(V, F, proxy_triangles, keep=None):
@@ -104,8 +128,9 @@ def cluster_decimate(V, F, proxy_triangles, keep=None):
     F = np.asarray(F, dtype=np.int64)
     n = V.shape[0]
     nrm = vertex_normals(V, F)
-    octant = ((nrm[:, 0] > 0) * 1 + (nrm[:, 1] > 0) * 2 + (nrm[:, 2] > 0) * 4).astype(np.int64)
-    octant[~np.any(nrm != 0, axis=1)] = 8
+    adj = sp.csr_matrix((np.ones(2 * F.shape[0]), (np.r_[F[:, 0], F[:, 1]], np.r_[F[:, 1], F[:, 2]])),
+                        shape=(n, n))
+    comp = connected_components(adj, directed=False)[1].astype(np.int64)
     used = np.zeros(n, bool)
     used[F.ravel()] = True
     c = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
@@ -115,12 +140,12 @@ def cluster_decimate(V, F, proxy_triangles, keep=None):
     if not h > 0:
         h = bbox_diagonal(V) / max(want, 1) ** 0.5 or 1.0
     for _ in range(3):                                 # the count depends on h ~ 1/h^2
-        cid, count = _clusters(V, octant, h)
+        cid, count = _clusters(V, nrm, comp, h)
         got = max(int(np.unique(cid[used]).size), 1)
         if abs(got - want) < 0.05 * want:
             break
         h *= math.sqrt(got / want)
-    cid, count = _clusters(V, octant, h)
+    cid, count = _clusters(V, nrm, comp, h)
     # markers: the representative of their cluster; several in one cluster split it (each
     # member joins its nearest marker)
     keep = np.unique(np.asarray([] if keep is None else keep, dtype=np.int64))
@@ -162,6 +187,18 @@ def cluster_decimate(V, F, proxy_triangles, keep=None):
     return rep, cid, Fc
 
 
+_MIN_QUALITY = 0.1
+
+
+def _quality(V, F):
+    """Triangle shape quality (m,): 4 sqrt(3) area / sum of squared edges (1 = equilateral,
+    0 = degenerate)."""
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    den = ((b - a) ** 2).sum(1) + ((c - b) ** 2).sum(1) + ((a - c) ** 2).sum(1)
+    return 2.0 * math.sqrt(3.0) * area2 / np.maximum(den, 1e-300)
+
+
 def _frames(V, F):
     """Sumner frames (m, 3, 3): columns e1, e2, c / sqrt(|c|)."""
     a = V[F[:, 0]]
@@ -182,12 +219,14 @@ def interpolation(V, F, Vc, Fc, fallback_linear):
     triangle's corners plus the offset from the proxy surface mapped by that triangle's
     deformation gradient) and the (n,) proxy triangle of each vertex.
     """
-    surf = SurfaceIndex(Vc, Fc)
+    usable = np.flatnonzero(~degenerate_triangles(Vc, Fc))   # barycentrics need an area
+    surf = SurfaceIndex(Vc, Fc[usable])
     nrm = vertex_normals(V, F)
     Q, tri, _ = surf.query(V, nrm, 90.0)
     miss = tri < 0
     if miss.any():
         Q[miss], tri[miss], _ = surf.query(V[miss], None)
+    tri = usable[tri]
     A, B, C = Vc[Fc[tri, 0]], Vc[Fc[tri, 1]], Vc[Fc[tri, 2]]
     e1, e2, q = B - A, C - A, Q - A
     d11 = (e1 * e1).sum(1)
@@ -203,17 +242,21 @@ def interpolation(V, F, Vc, Fc, fallback_linear):
     W = np.stack([1.0 - l1 - l2, l1, l2], axis=1)            # (n, 3) barycentric
     offset = V - Q                                            # (n, 3)
     Rf = _frames(Vc, Fc)
-    deg = np.abs(np.linalg.det(Rf)) <= 1e-30 * np.maximum(
-        (np.linalg.norm(Rf, axis=(1, 2)) ** 3), 1e-300)
-    Rf[deg] = np.eye(3)
+    poor = _quality(Vc, Fc) < _MIN_QUALITY       # slivers: an ill-conditioned gradient
+    Rf[poor] = np.eye(3)
     Rinv = np.linalg.inv(Rf)
     corners = Fc[tri]                                         # (n, 3) proxy vertex ids
     lin = np.asarray(fallback_linear, dtype=np.float64)
+    lin_norm = float(np.linalg.norm(lin))
 
     def apply(Xc):
         Xc = np.asarray(Xc, dtype=np.float64)
         T = _frames(Xc, Fc) @ Rinv                            # (mc, 3, 3)
-        T[deg] = lin
+        # proxy triangles poorly shaped before or after the fit, or stretched far beyond
+        # the markers' similarity, carry their offsets by that similarity instead
+        bad = poor | (_quality(Xc, Fc) < _MIN_QUALITY) | ~np.isfinite(T).all(axis=(1, 2))
+        bad |= np.linalg.norm(np.where(np.isfinite(T), T, 0.0), axis=(1, 2)) > 4.0 * lin_norm
+        T[bad] = lin
         X = np.einsum("nk,nkd->nd", W, Xc[corners])
         X += np.einsum("nij,nj->ni", T[tri], offset)
         return X

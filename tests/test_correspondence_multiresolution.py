@@ -109,3 +109,17 @@ def test_command_line_coarse_option(tmp_path, capsys):
     out, err = capsys.readouterr()
     assert code == 2 and out == "" and err.count("\n") == 1 and "--coarse" in err
     assert not (tmp_path / "bad.npz").exists()
+
+
+def test_interpolation_reproduces_the_mesh_when_the_proxy_does_not_move():
+    """Independent truth: with the proxy at its reference, the operator gives back every
+    vertex (barycentric point + offset, identity gradients)."""
+    a = make_creature("horse", target_triangles=6000, seed=0)
+    rep, cid, Fc = mr.cluster_decimate(a.vertices, a.triangles, 1500)
+    apply, tri = mr.interpolation(a.vertices, a.triangles, a.vertices[rep], Fc, np.eye(3))
+    np.testing.assert_allclose(apply(a.vertices[rep]), a.vertices, rtol=0, atol=1e-12)
+    # a rigid motion of the proxy moves every vertex rigidly
+    c, s_ = np.cos(0.3), np.sin(0.3)
+    R = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1.0]])
+    np.testing.assert_allclose(apply(a.vertices[rep] @ R.T + 1.0), a.vertices @ R.T + 1.0,
+                               rtol=0, atol=1e-9)
