@@ -59,9 +59,9 @@ PROXY_TRIANGLES = 30_000
 # the other mesh's proxy for the proxy fit (when it is larger than OTHER_PROXY_ABOVE)
 OTHER_PROXY_ABOVE = 120_000
 OTHER_PROXY_TRIANGLES = 60_000
-REFINE_PASSES = 3
+REFINE_PASSES = 2
 REFINE_SMOOTH = 1.0        # lambda: weight of the Laplacian of the refinement displacement
-_CG_ITERATIONS = 60
+_CG_ITERATIONS = 30
 
 
 def proxy_size(fitted_triangles, coarse=None):
