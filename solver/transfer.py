@@ -29,6 +29,7 @@ from .mesh import as_triangles, as_vertices, triangle_areas, triangle_quality, v
 
 # Frames per right-hand-side batch: bounds memory on long shots (k x K x 3 x 3 doubles per batch).
 FRAME_BATCH = 16
+_OFFSET_CHUNK = 1 << 14      # (triangle, frame) entries per chunk of fourth-vertex offsets
 
 
 def _frame_quality(frames):
@@ -84,31 +85,37 @@ def _fourth_vertex_offsets_columns(X, F, work=None):
     m = len(F)
     P = work.get("planes", (3, n, k))
     P[...] = X.transpose(2, 1, 0)
-    e1, e2 = work.get("e1", (3, m, k)), work.get("e2", (3, m, k))
-    v1 = work.get("v1", (m, k))
-    for a in range(3):
-        np.take(P[a], F[:, 0], axis=0, out=v1)
-        np.take(P[a], F[:, 1], axis=0, out=e1[a])
-        np.take(P[a], F[:, 2], axis=0, out=e2[a])
-        e1[a] -= v1
-        e2[a] -= v1
-    c = work.get("c", (3, m, k))
-    for a in range(3):
-        i, j = (a + 1) % 3, (a + 2) % 3
-        np.multiply(e1[i], e2[j], out=c[a])
-        np.multiply(e1[j], e2[i], out=v1)
-        c[a] -= v1
-    root = work.get("root", (m, k))
-    np.multiply(c[0], c[0], out=root)
-    for a in (1, 2):
-        np.multiply(c[a], c[a], out=v1)
-        root += v1
-    np.sqrt(root, out=root)
-    np.sqrt(root, out=root)
-    root[root == 0] = np.inf  # zero-area posed triangles: zero offset, never NaN
     out = work.get("offsets", (m, k, 3))
-    for a in range(3):
-        np.divide(c[a], root, out=out[:, :, a])
+    # triangles in chunks whose temporaries stay in cache (the passes below are memory-bound
+    # on whole-mesh arrays: ~3x slower on a 1.4M-triangle source)
+    step = max(1, _OFFSET_CHUNK // max(k, 1))
+    cs = min(step, m)
+    e1b, e2b = work.get("e1", (3, cs, k)), work.get("e2", (3, cs, k))
+    v1b, cb, rootb = work.get("v1", (cs, k)), work.get("c", (3, cs, k)), work.get("root", (cs, k))
+    for t0 in range(0, m, step):
+        Fc = F[t0:t0 + step]
+        q = len(Fc)
+        e1, e2, v1, c, root = e1b[:, :q], e2b[:, :q], v1b[:q], cb[:, :q], rootb[:q]
+        for a in range(3):
+            np.take(P[a], Fc[:, 0], axis=0, out=v1)
+            np.take(P[a], Fc[:, 1], axis=0, out=e1[a])
+            np.take(P[a], Fc[:, 2], axis=0, out=e2[a])
+            e1[a] -= v1
+            e2[a] -= v1
+        for a in range(3):
+            i, j = (a + 1) % 3, (a + 2) % 3
+            np.multiply(e1[i], e2[j], out=c[a])
+            np.multiply(e1[j], e2[i], out=v1)
+            c[a] -= v1
+        np.multiply(c[0], c[0], out=root)
+        for a in (1, 2):
+            np.multiply(c[a], c[a], out=v1)
+            root += v1
+        np.sqrt(root, out=root)
+        np.sqrt(root, out=root)
+        root[root == 0] = np.inf  # zero-area posed triangles: zero offset, never NaN
+        for a in range(3):
+            np.divide(c[a], root, out=out[t0:t0 + q, :, a])
     return out.reshape(m, 3 * k)
 
 

@@ -264,3 +264,26 @@ def test_editing_frames_are_exact_next_to_a_sliver_triangle():
     for formulation in ("frames", "folded"):
         Y = EditPropagator(P, FF, X, {2: Xe}, formulation=formulation).propagate()
         assert np.abs(Y[2, :n] - Xe[:n]).max() < 1e-8, formulation
+
+
+def test_fourth_vertex_offsets_in_cache_sized_chunks(monkeypatch):
+    """The right-hand side's fourth-vertex offsets, computed in triangle chunks (issue 14),
+    equal c / sqrt(|c|) from np.cross for every frame (independent formula), including a
+    zero-area posed triangle (offset 0, never NaN) and chunk edges."""
+    from deformation_transfer.solver import transfer as tr
+    V, F = icosphere(2)
+    rng = np.random.default_rng(8)
+    X = V[None] + 0.05 * rng.normal(size=(5, len(V), 3))
+    X[2, F[7, 1]] = X[2, F[7, 0]]                      # triangle 7 collapses in frame 2
+    X[2, F[7, 2]] = X[2, F[7, 0]]
+    e1 = X[:, F[:, 1]] - X[:, F[:, 0]]
+    e2 = X[:, F[:, 2]] - X[:, F[:, 0]]
+    c = np.cross(e1, e2)
+    n = np.linalg.norm(c, axis=-1, keepdims=True)
+    want = np.where(n > 0, c / np.sqrt(np.where(n > 0, n, 1.0)), 0.0)   # (k, m, 3)
+    want = want.transpose(1, 0, 2).reshape(len(F), -1)
+    for chunk in (1 << 14, 7 * 5, 1):
+        monkeypatch.setattr(tr, "_OFFSET_CHUNK", chunk)
+        got = tr._fourth_vertex_offsets_columns(X, F, tr._Workspace())
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+        assert np.isfinite(got).all()
