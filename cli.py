@@ -509,6 +509,22 @@ def _add_correspond_arguments(p: argparse.ArgumentParser) -> None:
                         "default its last weight repeats until the closest points stop moving")
     p.add_argument("--backend", choices=("auto", "multifrontal", "superlu", "cholespy"), default=None,
                    help="sparse Cholesky for the fitting (default auto = multifrontal)")
+    p.add_argument("--coarse", default="auto", metavar="auto|off|N",
+                   help="coarse-to-fine fitting through a proxy of N triangles (default auto: "
+                        "a 30,000-triangle proxy when the fitted mesh has more than 60,000)")
+
+
+def _coarse_option(value):
+    from .fileio import FileFormatError
+    v = str(value).strip().lower()
+    if v == "auto":
+        return None
+    if v in ("off", "0", "no", "none"):
+        return False
+    if v.isdigit() and int(v) >= 100:
+        return int(v)
+    raise FileFormatError(f"--coarse expects auto, off or a proxy triangle count >= 100, "
+                          f"got '{value}'")
 
 
 def _fit_settings(args):
@@ -550,6 +566,7 @@ def _run_correspond(args) -> int:
     rep: Reporter = args.reporter
     from .fileio import read_markers
     check_output_path(args.out, [args.source, args.target, args.markers])
+    coarse = _coarse_option(getattr(args, "coarse", "auto"))
     with rep.phase("read"):
         rep.progress(f"reading '{args.source}' and '{args.target}'")
         src = read_mesh(args.source, "source reference")
@@ -565,7 +582,7 @@ def _run_correspond(args) -> int:
             try:
                 corr = fit_correspondence(src.vertices, src.triangles, tgt.vertices, tgt.triangles,
                                           markers, settings=settings,
-                                          progress=rep.callback("correspond"))
+                                          progress=rep.callback("correspond"), coarse=coarse)
             except MarkerError as exc:
                 if "automatic orientation off" in str(exc):  # name the flag that does it
                     raise MarkerError(f"{exc} (--no-orient)") from None
@@ -772,8 +789,14 @@ def _run_transfer(args) -> int:
             written = staged.commit()
 
     st = dict(getattr(solver, "timings", {}))
-    timings = {"factor": st.get("factor"), "build": st.get("build"),
-               "solve_per_frame": rep.timings["solve"] / k}
+    # "solve" holds the one-off source operators ("prepare", first call) and k frames
+    prepare = float(st.get("prepare") or 0.0)
+    per_frame = max(rep.timings["solve"] - prepare, 0.0) / k
+    timings = {"factor": st.get("factor"), "build": st.get("build"), "prepare": prepare,
+               "precompute": rep.timings["setup"] + prepare, "solve_per_frame": per_frame,
+               "rhs_per_frame": st.get("rhs", 0.0) / k,
+               "backsolve_per_frame": st.get("solve", 0.0) / k,
+               "place_per_frame": st.get("place", 0.0) / k}
     out = {
         "source": {"path": args.source, "vertices": src.n_vertices,
                    "triangles": int(src.triangles.shape[0])},
@@ -793,7 +816,7 @@ def _run_transfer(args) -> int:
     where = f" to {args.out}" if args.out else ""
     pc2 = f" and {args.pc2}" if args.pc2 else ""
     return rep.finish(out, f"wrote {len(outs)} pose(s){where}{pc2} "
-                           f"({rep.timings['solve'] / k * 1000:.1f} ms per frame)")
+                           f"({per_frame * 1000:.1f} ms per frame)")
 
 
 # ============================================================================ join-pc2

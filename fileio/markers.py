@@ -18,7 +18,8 @@ import re
 
 import numpy as np
 
-from ._common import FileFormatError, MissingFileError, atomic_write, read_text
+from ._common import (MAX_MARKER_BYTES, FileFormatError, MissingFileError, atomic_write,
+                      read_text)
 
 __all__ = ["read_markers", "parse_markers", "write_markers", "check_markers",
            "FileFormatError"]
@@ -86,7 +87,7 @@ def read_markers(path, n_source: int | None = None, n_target: int | None = None,
     if not isinstance(path, (str, bytes, os.PathLike)):
         raise TypeError(f"read_markers expects a file path, got {type(path).__name__}")
     path = os.fsdecode(os.fspath(path))
-    text = read_text(path, "markers file")
+    text = read_text(path, "markers file", limit=MAX_MARKER_BYTES)
     return parse_markers(text, f"markers file '{path}'", n_source, n_target, allow_empty)
 
 
