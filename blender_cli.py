@@ -32,6 +32,7 @@ own lines on stdout after ``--json``'s. ``main(argv)`` runs the same thing from 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 
@@ -421,8 +422,8 @@ def _run_edit(args):
     rep = args.reporter
     import numpy as np
 
-    from .blender import geometry, pointcache, shapekeys
-    from .blender.editing import FLOAT32_TOLERANCE
+    from .blender import geometry, pointcache, safety, shapekeys
+    from .blender.editing import BATCH_FRAMES, FLOAT32_TOLERANCE
     from .editing import EditPropagator
     s = _Session(args)
     try:
@@ -430,38 +431,49 @@ def _run_edit(args):
         edits = _parse_edits(args.edit, s)
         if not args.save and not args.pc2:
             raise cli.UsageError("nothing would be written: give --save and/or --pc2 FILE")
+        frames = list(range(start, end + 1))
+        n = len(s.source.data.vertices)
+        if not args.pc2:  # shape keys hold every frame at once: refused up front above the limit
+            safety.check_shape_key_size(len(frames), n)
+        keys = sorted(edits)
         with rep.phase("read"):
             P, F = geometry.read_rest(s.source)
-            frames = list(range(start, end + 1))
-            keys = sorted(edits)
-            if len(keys) == 1:      # one edit: chunks need only the edited frame besides their own
-                span = frames
-                Px = geometry.read_frames(s.scene, s.source, [keys[0]], view_layer=s.view_layer)[0]
-                pairs = {0: (Px, geometry.read_rest(edits[keys[0]])[0])}
-                X = geometry.read_frames(s.scene, s.source, span, _report(rep, "reading frames"),
-                                         s.view_layer)
-                offset = 0
-            else:                   # several: blending needs the frames between the keys
-                lo, hi = min(start, keys[0]), max(end, keys[-1])
-                span = list(range(lo, hi + 1))
-                X = geometry.read_frames(s.scene, s.source, span, _report(rep, "reading frames"),
-                                         s.view_layer)
-                pairs = {f - lo: (X[f - lo], geometry.read_rest(edits[f])[0]) for f in keys}
-                offset = start - lo
+            # the edited frames' original poses: all the propagator needs besides the batches
+            originals = geometry.read_frames(s.scene, s.source, keys, view_layer=s.view_layer)
+            pairs = {f - start: (originals[i], geometry.read_rest(edits[f])[0]) for i, f in enumerate(keys)}
         rep.progress(f"propagating {len(keys)} edit(s) over frames {start}..{end}")
         with rep.phase("edit"):
             # Blender stores float32: differences below that rounding are not an artist's edit
             prop = EditPropagator(P, F, None, pairs, mode=args.mode, tolerance=FLOAT32_TOLERANCE)
-            Y = prop.propagate(X, progress=_report(rep, "edit"))[offset:offset + len(frames)]
-        with rep.phase("write"):
-            tgt = _output_object(s, args.target)
-            local = geometry.to_local(tgt, Y)
-            written = []
+        tgt = _output_object(s, args.target)
+        inv = np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world))
+        keep, written = [], []
+        report = _report(rep, "edit")
+        # read, propagate and write in batches: a point cache's memory does not grow with the shot
+        with contextlib.ExitStack() as stack:
+            stream = None
             if args.pc2:
-                pointcache.write_pc2(os.path.abspath(args.pc2), local, start_frame=start)
+                stream = stack.enter_context(pointcache.Pc2Stream(os.path.abspath(args.pc2), len(frames),
+                                                                  n, start))
+            for b0 in range(0, len(frames), BATCH_FRAMES):
+                batch = frames[b0:b0 + BATCH_FRAMES]
+                with rep.phase("read"):
+                    X = geometry.read_frames(s.scene, s.source, batch, view_layer=s.view_layer)
+                with rep.phase("edit"):
+                    Y = prop.propagate(X, offset=b0, progress=lambda f, m="", b0=b0, k=len(batch):
+                                       report((b0 + f * k) / len(frames), m))
+                with rep.phase("write"):
+                    local = geometry.apply_matrix(inv, Y)
+                    if stream is not None:
+                        stream.write(local)
+                    else:
+                        keep.append(local.astype(np.float32))
+                del X, Y
+        with rep.phase("write"):
+            if args.pc2:
                 written.append(args.pc2)
             else:
-                shapekeys.write_shape_keys(tgt, local, frames)
+                shapekeys.write_shape_keys(tgt, np.concatenate(keep), frames)
         if args.save:
             with rep.phase("save"):
                 s.save(rep)

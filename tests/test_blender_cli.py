@@ -124,3 +124,27 @@ def test_bad_input_exits_2_with_one_line(argv, blend, tmp_path):
     lines = err.strip().splitlines()
     assert code == 2 and len(lines) == 1 and "error:" in lines[0], (code, err)
     assert open(blend, "rb").read() == before
+
+
+def test_edit_streams_in_batches(demo, blend, tmp_path, monkeypatch):
+    """Headless edit reads, propagates and writes the point cache batch by batch (issue 10 case 5):
+    batches of 3 frames give the same cache as one batch, and shape-key output above the frame
+    limit is refused before any frame is read."""
+    from deformation_transfer.blender import editing as bed
+    from deformation_transfer.blender import safety
+    x = demo.edit_frame + 1
+    args = ["edit", "--blend", blend, "--source", "Camel", "--target", "Camel Edit B",
+            "--edit", f"{x}=Camel Sculpt (frame {x})", "-q"]
+    whole, small = str(tmp_path / "whole.pc2"), str(tmp_path / "small.pc2")
+    code, _, err = _run(args + ["--pc2", whole])
+    assert code == 0, err
+    monkeypatch.setattr(bed, "BATCH_FRAMES", 3)
+    code, _, err = _run(args + ["--pc2", small])
+    assert code == 0, err
+    a, b = np.asarray(read_pc2(whole)[0]), np.asarray(read_pc2(small)[0])
+    assert a.shape == b.shape and a.shape[0] > 3
+    assert np.abs(a - b).max() <= 1e-6 * float(np.ptp(a, axis=(0, 1)).max())
+    monkeypatch.setattr(safety, "MAX_SHAPE_KEY_FRAMES", 2)
+    code, _, err = _run(args + ["--save"])
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert code == 2 and len(lines) == 1 and "point cache" in lines[0].lower(), err
