@@ -396,6 +396,17 @@ def _settle(system, surface, x, partner, Ff, n, settings, backend, targets, has_
         "settle_passes": passes, "settle_movement": movement}
 
 
+def pair_fitted(X, Vo_n, fitted, Vs, Fs, Vt, Ft, settings):
+    """Triangle pairs (K, 2) of the fitted mesh's positions X (n_f, 3) against the other mesh
+    Vo_n (n_o, 3), both in the fit's normalised units; ``fitted`` says which of source/target X
+    is. Triangles degenerate in their own reference mesh are never paired."""
+    Sp, Tp = (X, Vo_n) if fitted == "source" else (Vo_n, X)
+    return pair_triangles(Sp, Fs, Tp, Ft, threshold=settings.pair_threshold,
+                          max_normal_angle_deg=settings.max_normal_angle_deg,
+                          source_mask=~degenerate_triangles(Vs, Fs),
+                          target_mask=~degenerate_triangles(Vt, Ft))
+
+
 def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None, coarse=None):
     """Fit one reference mesh onto the other and pair their triangles.
 
@@ -542,16 +553,7 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None, co
     report(0.87, "pairing triangles")
     t0 = time.perf_counter()
     Xn = x[:n]
-    if fitted == "source":
-        Sp, Tp = Xn, Vo_n
-    else:
-        Sp, Tp = Vo_n, Xn
-    # triangles degenerate in their reference are never paired
-    src_ok = ~degenerate_triangles(Vs, Fs)
-    tgt_ok = ~degenerate_triangles(Vt, Ft)
-    pairs = pair_triangles(Sp, Fs, Tp, Ft, threshold=settings.pair_threshold,
-                           max_normal_angle_deg=settings.max_normal_angle_deg,
-                           source_mask=src_ok, target_mask=tgt_ok)
+    pairs = pair_fitted(Xn, Vo_n, fitted, Vs, Fs, Vt, Ft, settings)
     timings["pairing"] = time.perf_counter() - t0
 
     report(0.95, "measuring the fit")

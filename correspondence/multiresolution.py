@@ -48,7 +48,6 @@ from scipy.sparse.csgraph import connected_components
 
 from .errors import CorrespondenceError
 from .geometry import SurfaceIndex, bbox_diagonal, degenerate_triangles, vertex_normals
-from .pairing import pair_triangles
 
 __all__ = ["COARSE_ABOVE", "PROXY_TRIANGLES", "proxy_size", "cluster_decimate",
            "interpolation", "fit_coarse_to_fine"]
@@ -315,7 +314,7 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
     its validation: meshes checked (float64 / int64), M (q,2) deduplicated markers, settings
     validated, fitted "source" | "target", proxy_triangles > 0. Returns a Correspondence.
     """
-    from .fitting import fit_correspondence, similarity_from_markers, _resolve_markers
+    from .fitting import fit_correspondence, pair_fitted, similarity_from_markers, _resolve_markers
     from .store import Correspondence, mesh_fingerprint
 
     t_start = time.perf_counter() if t_start is None else t_start
@@ -392,15 +391,7 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
 
     report(0.87, "pairing triangles")
     t0 = time.perf_counter()
-    if fitted == "source":
-        Sp, Tp = x, Vo_n
-    else:
-        Sp, Tp = Vo_n, x
-    src_ok = ~degenerate_triangles(Vs, Fs)
-    tgt_ok = ~degenerate_triangles(Vt, Ft)
-    pairs = pair_triangles(Sp, Fs, Tp, Ft, threshold=settings.pair_threshold,
-                           max_normal_angle_deg=settings.max_normal_angle_deg,
-                           source_mask=src_ok, target_mask=tgt_ok)
+    pairs = pair_fitted(x, Vo_n, fitted, Vs, Fs, Vt, Ft, settings)
     timings["pairing"] = time.perf_counter() - t0
 
     report(0.95, "measuring the fit")

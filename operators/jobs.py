@@ -98,9 +98,16 @@ class _JobOperator:
         status, level, message, value = out
         if level is None:
             self._report_done(context, value)
+        elif status == {'CANCELLED'} and level == 'WARNING':
+            return self._cancelled(message)
         else:
             self.report({level}, message)
         return status
+
+    def _cancelled(self, message):
+        """Esc while the job ran: by default nothing was changed (a job writes only at its end)."""
+        self.report({'WARNING'}, message)
+        return {'CANCELLED'}
 
     def _end(self, context):
         wm = context.window_manager

@@ -6,7 +6,7 @@ import bpy
 from bpy.props import BoolProperty
 
 from ..blender import setups, shapekey_transfer
-from .jobs import _JobOperator, tick_outcome
+from .jobs import _JobOperator
 
 
 def _settings(context):
@@ -121,7 +121,7 @@ class DT_OT_transfer_all(_JobOperator, bpy.types.Operator):
                 out += [f"Setup '{name}': {w}" for w in shapekey_transfer.warnings(res)]
         return out
 
-    def _cancelled(self):
+    def _cancelled(self, message):
         done = getattr(self, "_done", [])
         if done:  # keep one undo step for what was written
             self.report({'WARNING'}, f"Cancelled after {len(done)} setup(s) ({', '.join(done)}): "
@@ -129,24 +129,6 @@ class DT_OT_transfer_all(_JobOperator, bpy.types.Operator):
             return {'FINISHED'}
         self.report({'WARNING'}, "Cancelled: nothing was changed")
         return {'CANCELLED'}
-
-    def _step(self, context):
-        try:
-            out = tick_outcome(self._runner)
-        except Exception:
-            self._end(context)
-            raise
-        if out is None:
-            return None
-        self._end(context)
-        status, level, message, value = out
-        if level is None:
-            self._report_done(context, value)
-        elif status == {'CANCELLED'} and level == 'WARNING':
-            return self._cancelled()
-        else:
-            self.report({level}, message)
-        return status
 
 
 classes = (DT_OT_shape_keys_refresh, DT_OT_shape_keys_select, DT_OT_setup_add, DT_OT_setup_remove,
