@@ -407,6 +407,31 @@ def pair_fitted(X, Vo_n, fitted, Vs, Fs, Vt, Ft, settings):
                           target_mask=~degenerate_triangles(Vt, Ft))
 
 
+def fit_stats(pairs, Vs, Fs, Vt, Ft, M, dist, L, **counts):
+    """Coverage and distance statistics of a fit (the ``stats`` of a Correspondence).
+
+    pairs (K, 2); Vs/Fs, Vt/Ft the reference meshes; M (q, 2) markers; dist (p,) distances of the
+    fitted surface's vertices to the other surface in units of L, the other mesh's diagonal
+    (world units); ``counts``: further integer statistics (n_markers, n_unknowns, ...)."""
+    # world-unit size ratio target / source from the markers (whichever mesh is fitted)
+    motion_scale = float(similarity_from_markers(Vs[M[:, 0]], Vt[M[:, 1]])[0])
+    if not (math.isfinite(motion_scale) and motion_scale > 0):
+        motion_scale = 1.0
+    stats = {
+        "target_paired_fraction": float(np.unique(pairs[:, 1]).size / Ft.shape[0]) if pairs.size else 0.0,
+        "source_paired_fraction": float(np.unique(pairs[:, 0]).size / Fs.shape[0]) if pairs.size else 0.0,
+        "mean_distance": float(dist.mean() * L),
+        "max_distance": float(dist.max() * L),
+        "mean_distance_relative": float(dist.mean()),
+        "max_distance_relative": float(dist.max()),
+        "other_diagonal": float(L),
+        "n_pairs": int(pairs.shape[0]),
+    }
+    stats.update({k: int(v) for k, v in counts.items()})
+    stats["motion_scale"] = motion_scale
+    return stats
+
+
 def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None, coarse=None):
     """Fit one reference mesh onto the other and pair their triangles.
 
@@ -565,27 +590,10 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None, co
     dist = surface.query(Xn[on_surface], None,
                          hint=None if last_tri is None else last_tri[on_surface])[2]
     fitted_vertices = Xn * L + center
-    # world-unit size ratio target / source from the markers (whichever mesh is fitted)
-    motion_scale = float(similarity_from_markers(Vs[M[:, 0]], Vt[M[:, 1]])[0])
-    if not (math.isfinite(motion_scale) and motion_scale > 0):
-        motion_scale = 1.0
-    stats = {
-        "target_paired_fraction": float(np.unique(pairs[:, 1]).size / Ft.shape[0]) if pairs.size else 0.0,
-        "source_paired_fraction": float(np.unique(pairs[:, 0]).size / Fs.shape[0]) if pairs.size else 0.0,
-        "mean_distance": float(dist.mean() * L),
-        "max_distance": float(dist.max() * L),
-        "mean_distance_relative": float(dist.mean()),
-        "max_distance_relative": float(dist.max()),
-        "other_diagonal": float(L),
-        "n_pairs": int(pairs.shape[0]),
-        "n_markers": int(fv.size),
-        "n_degenerate_fitted": int(system.n_degenerate),
-        "n_without_closest_point": int(n_without),
-        "n_unknowns": int(system.free.size),
-        "n_measured_vertices": int(on_surface.sum()),
-        "motion_scale": motion_scale,
-        "settle_passes": int(settle_info["settle_passes"]),
-    }
+    stats = fit_stats(pairs, Vs, Fs, Vt, Ft, M, dist, L, n_markers=fv.size,
+                      n_degenerate_fitted=system.n_degenerate, n_without_closest_point=n_without,
+                      n_unknowns=system.free.size, n_measured_vertices=on_surface.sum())
+    stats["settle_passes"] = int(settle_info["settle_passes"])
     from .orientation import orientation_record
     orientation_stats, orientation = orientation_record(similarity, Vs, M, settings.orient)
     stats.update(orientation_stats)

@@ -314,7 +314,7 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
     its validation: meshes checked (float64 / int64), M (q,2) deduplicated markers, settings
     validated, fitted "source" | "target", proxy_triangles > 0. Returns a Correspondence.
     """
-    from .fitting import fit_correspondence, pair_fitted, similarity_from_markers, _resolve_markers
+    from .fitting import fit_correspondence, fit_stats, pair_fitted, similarity_from_markers, _resolve_markers
     from .store import Correspondence, mesh_fingerprint
 
     t_start = time.perf_counter() if t_start is None else t_start
@@ -400,28 +400,14 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
     on_surface = np.zeros(Vf.shape[0], dtype=bool)
     on_surface[Ff[~deg_f].ravel()] = True
     dist = surface.query(x[on_surface], None, hint=tri[on_surface])[2]
-    motion_scale = float(similarity_from_markers(Vs[M[:, 0]], Vt[M[:, 1]])[0])
-    if not (math.isfinite(motion_scale) and motion_scale > 0):
-        motion_scale = 1.0
-    stats = {
-        "target_paired_fraction": float(np.unique(pairs[:, 1]).size / Ft.shape[0]) if pairs.size else 0.0,
-        "source_paired_fraction": float(np.unique(pairs[:, 0]).size / Fs.shape[0]) if pairs.size else 0.0,
-        "mean_distance": float(dist.mean() * L),
-        "max_distance": float(dist.max() * L),
-        "mean_distance_relative": float(dist.mean()),
-        "max_distance_relative": float(dist.max()),
-        "other_diagonal": float(L),
-        "n_pairs": int(pairs.shape[0]),
-        "n_markers": int(fv.size),
-        "n_degenerate_fitted": int(deg_f.sum()),
-        "n_without_closest_point": n_without,
-        "n_unknowns": int(cc.stats.get("n_unknowns", 0)),
-        "n_measured_vertices": int(on_surface.sum()),
-        "motion_scale": motion_scale,
+    stats = fit_stats(pairs, Vs, Fs, Vt, Ft, M, dist, L, n_markers=fv.size,
+                      n_degenerate_fitted=deg_f.sum(), n_without_closest_point=n_without,
+                      n_unknowns=cc.stats.get("n_unknowns", 0), n_measured_vertices=on_surface.sum())
+    stats.update({
         "coarse_proxy_vertices": int(Vc.shape[0]),
         "coarse_proxy_triangles": int(Fc.shape[0]),
         "coarse_proxy_mean_distance_relative": float(cc.stats.get("mean_distance_relative", 0.0)),
-    }
+    })
     timings["stats"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     report(1.0, "done")
