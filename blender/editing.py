@@ -14,7 +14,7 @@ import numpy as np
 
 from . import geometry, pointcache, safety
 from .errors import BlenderInputError
-from .jobs import Work
+from .jobs import Work, read_frames_stepwise
 
 try:
     import bpy
@@ -302,14 +302,9 @@ def propagate_job(scene, view_layer=None, blend_filepath=""):
         for b0 in range(0, len(frames), BATCH_FRAMES):
             batch = frames[b0:b0 + BATCH_FRAMES]
             tr = time.perf_counter()
-            X = np.empty((len(batch), n, 3))
-            reader = geometry.iter_frames(scene, view_layer, obj, batch, "animated object")
-            try:
-                for i, Vi in reader:
-                    X[i] = Vi
-                    yield Step(0.1 + 0.85 * (b0 + i + 1) / len(frames), f"Reading animated object frame {batch[i]}")
-            finally:
-                reader.close()
+            X = yield from read_frames_stepwise(scene, view_layer, obj, batch, "animated object",
+                                                share=0.85 * len(batch) / len(frames),
+                                                start=0.1 + 0.85 * b0 / len(frames))
             t_read += time.perf_counter() - tr
             if first is None:
                 first = X[0].copy()

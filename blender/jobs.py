@@ -34,21 +34,24 @@ class Work:
         self.fn, self.label = fn, label
 
 
-def read_frames_stepwise(scene, view_layer, obj, frames, role, share=1.0):
+def read_frames_stepwise(scene, view_layer, obj, frames, role, share=1.0, start=0.0):
     """Generator for the jobs: read ``obj``'s world-space vertices at every frame, one
-    :class:`Step` per frame (``share`` of the job's progress), and return them ``(k, n, 3)``
-    (``X = yield from read_frames_stepwise(...)``). The scene's frame is always restored."""
+    :class:`Step` per frame (progress from ``start`` to ``start + share`` of the job), and return
+    them ``(k, n, 3)`` (``X = yield from read_frames_stepwise(...)``). The reader is closed at
+    once, also on cancel (its temporary scene is removed), and the scene's frame is restored."""
     import numpy as np
 
     from . import geometry, live
     X = np.empty((len(frames), len(obj.data.vertices), 3))
     old = (scene.frame_current, scene.frame_subframe)
     with live.paused():  # no live-preview solve for the frames a job steps through
+        reader = geometry.iter_frames(scene, view_layer, obj, frames, role)
         try:
-            for i, V in geometry.iter_frames(scene, view_layer, obj, frames, role):
+            for i, V in reader:
                 X[i] = V
-                yield Step(share * (i + 1) / len(frames), f"Reading {role} frame {frames[i]}")
+                yield Step(start + share * (i + 1) / len(frames), f"Reading {role} frame {frames[i]}")
         finally:
+            reader.close()
             if (scene.frame_current, scene.frame_subframe) != old:
                 scene.frame_set(old[0], subframe=old[1])
     return X

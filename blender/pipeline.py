@@ -12,7 +12,7 @@ import numpy as np
 
 from . import geometry, pointcache, safety, storage
 from .errors import BlenderInputError
-from .jobs import Step, Work
+from .jobs import Step, Work, read_frames_stepwise
 
 
 # ------------------------------------------------------------------------------------ inputs
@@ -456,14 +456,9 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
             batch = frames[b0:b0 + BATCH_FRAMES]
             share = (b0, len(batch), len(frames))
             tr = time.perf_counter()
-            X = np.empty((len(batch), n, 3))
-            reader = geometry.iter_frames(scene, view_layer, src, batch, "source")
-            try:
-                for i, V in reader:
-                    X[i] = V
-                    yield Step(0.1 + 0.8 * (share[0] + i + 1) / share[2], f"Reading source frame {batch[i]}")
-            finally:
-                reader.close()  # removes the reader's temporary scene at once (also on cancel)
+            X = yield from read_frames_stepwise(scene, view_layer, src, batch, "source",
+                                                share=0.8 * len(batch) / len(frames),
+                                                start=0.1 + 0.8 * b0 / len(frames))
             X -= origin
             t_read += time.perf_counter() - tr
             if solver is None:  # factor once, after the first batch was read
