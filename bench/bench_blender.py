@@ -25,7 +25,7 @@ def main():
 
     import bpy
     import deformation_transfer as ext
-    from deformation_transfer import procedural as P
+    from deformation_transfer.tooling import procedural as P
     from deformation_transfer.blender import build, geometry, jobs, pipeline
 
     ext.register()

@@ -40,7 +40,7 @@ def main():
 
     import bpy
     import deformation_transfer as ext
-    from deformation_transfer import cli
+    from deformation_transfer.frontends import cli
     from deformation_transfer.blender import build, jobs, pipeline
     from deformation_transfer.fileio import write_markers, write_obj
 

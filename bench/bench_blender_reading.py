@@ -35,7 +35,7 @@ def main(argv):
         pkg = "deformation_transfer"
         importlib.import_module(pkg).register()
         bpy.ops.wm.read_factory_settings(use_empty=True)
-    P = importlib.import_module(pkg + ".procedural")
+    P = importlib.import_module(pkg + ".tooling.procedural")
     build = importlib.import_module(pkg + ".blender.build")
     geometry = importlib.import_module(pkg + ".blender.geometry")
     for ob in list(bpy.data.objects):

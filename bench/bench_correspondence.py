@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from deformation_transfer.correspondence import FitSettings, fit_correspondence
-from deformation_transfer.procedural import make_creature, marker_pairs
+from deformation_transfer.tooling.procedural import make_creature, marker_pairs
 
 CASES = [
     ("horse->camel", ("horse", 16800, 8431), ("camel", 44000, 21887), 3.0),
@@ -35,7 +35,7 @@ PLACEMENT = dict(scale=1.3, rotation_z=20.0, location=(0.5, 0.2, 0.0))
 def case_meshes(src, tgt, meshes="scanlike"):
     """((Vs, Fs), (Vt, Ft), markers) of a benchmark case (also used by bench_blender_fit.py)."""
     if meshes == "scanlike":
-        from deformation_transfer.procedural.scanlike import scanlike_creature
+        from deformation_transfer.tooling.procedural.scanlike import scanlike_creature
         a, Vs, Fs = scanlike_creature(src[0], src[2], seed=0)
         b, Vt, Ft = scanlike_creature(tgt[0], tgt[2], seed=1, **PLACEMENT)
     else:

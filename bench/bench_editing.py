@@ -12,8 +12,8 @@ import time
 import numpy as np
 
 from deformation_transfer.editing import EditPropagator
-from deformation_transfer.procedural import bump, make_creature, vertex_normals
-from deformation_transfer.procedural.animation import skin, walk_cycle
+from deformation_transfer.tooling.procedural import bump, make_creature, vertex_normals
+from deformation_transfer.tooling.procedural.animation import skin, walk_cycle
 
 
 def _line(name, ep, k, wall_setup, wall_prop):

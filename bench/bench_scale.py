@@ -43,7 +43,7 @@ def _peak_bytes():
 
 
 def _creatures(size, mode):
-    from deformation_transfer.procedural import make_creature, marker_pairs
+    from deformation_transfer.tooling.procedural import make_creature, marker_pairs
     tgt = make_creature("camel", target_triangles=size, seed=1, triangulation="random",
                         scale=1.3, rotation_z=20.0, location=(0.5, 0.2, 0.0))
     src = make_creature("horse", target_triangles=size if mode == "both" else SOURCE_SMALL,
@@ -81,7 +81,7 @@ def _copy_bandwidth(nbytes=256 << 20):
 
 def child_transfer(size, mode, corr_path, frames, floor):
     from deformation_transfer.correspondence import Correspondence
-    from deformation_transfer.procedural import linear_blend_skin, walk_cycle
+    from deformation_transfer.tooling.procedural import linear_blend_skin, walk_cycle
     from deformation_transfer.solver import TransferSolver
     from deformation_transfer.solver.backends import RHS_BLOCK
     src, tgt, _ = _creatures(size, mode)

@@ -56,7 +56,7 @@ def pairs_by_nearest(Vs, Fs, Vt, Ft, rng):
 
 
 def creature_case(target_kind, target_tris, source_kind, source_tris, frames):
-    from deformation_transfer.procedural import make_creature, skin, walk_cycle
+    from deformation_transfer.tooling.procedural import make_creature, skin, walk_cycle
     tgt = make_creature(target_kind, target_triangles=target_tris, seed=1, triangulation="random")
     src = make_creature(source_kind, target_triangles=source_tris, seed=2)
     return tgt.vertices, tgt.triangles, src.vertices, src.triangles, skin(src, walk_cycle(src, frames))

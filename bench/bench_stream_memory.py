@@ -46,9 +46,9 @@ def main():
     ap.add_argument("--batch-frames", type=int, default=None)
     args = ap.parse_args()
 
-    from deformation_transfer import cli
+    from deformation_transfer.frontends import cli
     from deformation_transfer.fileio import write_markers, write_obj
-    from deformation_transfer.procedural import make_creature, marker_pairs, skin, walk_cycle
+    from deformation_transfer.tooling.procedural import make_creature, marker_pairs, skin, walk_cycle
 
     with tempfile.TemporaryDirectory() as d:
         src = make_creature("horse", args.src_tris)

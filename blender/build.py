@@ -2,7 +2,7 @@
 
 ``mesh_object`` makes a mesh object from vertices and polygons; ``rig_creature`` gives a
 procedural creature an armature with its bones, keyframes a procedural
-:class:`~deformation_transfer.procedural.Animation` on it (bulk F-curves, slotted or legacy
+:class:`~deformation_transfer.tooling.procedural.Animation` on it (bulk F-curves, slotted or legacy
 actions) and skins the mesh with automatic (bone heat) weights or the creature's own weights.
 """
 from __future__ import annotations

@@ -16,8 +16,8 @@ import numpy as np
 
 from deformation_transfer.correspondence import fit_correspondence
 from deformation_transfer.correspondence.colors import source_triangle_colors, target_triangle_colors
-from deformation_transfer.demo.pipeline import SIZES, build_data, run_demo
-from deformation_transfer.render import contact_sheet, render_mesh, view_rotation, write_png
+from deformation_transfer.frontends.demo.pipeline import SIZES, build_data, run_demo
+from deformation_transfer.tooling.render import contact_sheet, render_mesh, view_rotation, write_png
 
 
 def correspondence_image(path):

@@ -81,7 +81,7 @@ def host_main(argv=None):
     if not os.path.exists(args.blender):
         sys.exit(f"Blender not found at {args.blender} (run ../shared/real-blender/setup.sh or pass --blender)")
 
-    from deformation_transfer.render import write_png
+    from deformation_transfer.tooling.render import write_png
 
     # /tmp is visible inside the chroot at the same path
     work = tempfile.mkdtemp(prefix="dt_ui_", dir="/tmp")
@@ -197,7 +197,7 @@ def blender_main(work, zip_path):
     bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
     import importlib
     dt = importlib.import_module("bl_ext.user_default.deformation_transfer")
-    from bl_ext.user_default.deformation_transfer.demo import blendfile, pipeline as demo_pipeline
+    from bl_ext.user_default.deformation_transfer.frontends.demo import blendfile, pipeline as demo_pipeline
 
     demo_dir = os.path.join(work, "demo")
     demo_pipeline.run_demo(demo_dir, png=False, blend=True)   # builds the scene in this very file

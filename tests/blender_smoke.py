@@ -173,7 +173,7 @@ def run_operator_checks(mod):
 
     import numpy as np
 
-    procedural = importlib.import_module(mod.__name__ + ".procedural")
+    procedural = importlib.import_module(mod.__name__ + ".tooling.procedural")
     build = importlib.import_module(mod.__name__ + ".blender.build")
     solver_mod = importlib.import_module(mod.__name__ + ".solver")
     Correspondence = importlib.import_module(mod.__name__ + ".correspondence").Correspondence

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import deformation_transfer
-from deformation_transfer import blender_cli
-from deformation_transfer.demo.pipeline import run_demo, world_to_target
+from deformation_transfer.frontends.headless import commands as blender_cli
+from deformation_transfer.frontends.demo.pipeline import run_demo, world_to_target
 from deformation_transfer.fileio import read_pc2
 
 K = 6

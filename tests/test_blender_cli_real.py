@@ -16,7 +16,7 @@ import pytest
 import _real_blender
 
 from deformation_transfer.fileio import read_pc2
-from deformation_transfer.render import read_png
+from deformation_transfer.tooling.render import read_png
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

@@ -11,7 +11,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(__file__))
 from test_blender_cli_real import REPO, installed  # noqa: E402,F401  (the installed-zip fixture)
 
-from deformation_transfer.render import read_png  # noqa: E402
+from deformation_transfer.tooling.render import read_png  # noqa: E402
 
 
 _LIVE_SCENE = r'''

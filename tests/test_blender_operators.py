@@ -430,7 +430,7 @@ def test_register_unregister_register():
     assert not hasattr(bpy.types.Scene, "deformation_transfer")
     assert not hasattr(bpy.types, "DT_PT_transfer") and not hasattr(bpy.types, "DT_Settings")
     assert not overlay.is_registered()
-    from deformation_transfer import blender_addon
+    from deformation_transfer.blender import addon as blender_addon
     from deformation_transfer.blender import properties
     all_classes = blender_addon._classes + properties.classes
     assert len(all_classes) > 10 and not any(c.is_registered for c in all_classes)
@@ -447,7 +447,7 @@ def test_procedural_creatures_armature_auto_weights(tmp_path):
     """The issue's scene: a horse skinned to its armature with automatic weights and a
     keyframed walk; a camel of another resolution, triangulation and object transform with a
     shape key of its own; markers through the same operator the UI button calls."""
-    from deformation_transfer import procedural as P
+    from deformation_transfer.tooling import procedural as P
     from deformation_transfer.blender import build
     S.reset()
     cs = P.make_creature("horse", target_triangles=1400)

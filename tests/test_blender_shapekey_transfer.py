@@ -439,7 +439,7 @@ def test_old_layout_file_opens_with_its_setup_and_save_reload_rerun_is_identical
 def _cli(argv):
     import io
 
-    from deformation_transfer import blender_cli
+    from deformation_transfer.frontends.headless import commands as blender_cli
     out, err = io.StringIO(), io.StringIO()
     code = blender_cli.main(argv, stdout=out, stderr=err)
     return code, out.getvalue(), err.getvalue()
@@ -731,7 +731,7 @@ def test_driver_on_a_unicode_63_byte_key_driven_by_a_dotted_name():
 def test_headless_json_out(tmp_path):
     import json
 
-    from deformation_transfer import cli
+    from deformation_transfer.frontends import cli
     if not hasattr(cli, "check_json_out"):
         pytest.skip("this cli has no --json-out")
     scene, src, tgt = _identity_scene()

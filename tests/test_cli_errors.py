@@ -5,7 +5,7 @@ import shutil
 import numpy as np
 import pytest
 
-from deformation_transfer import cli
+from deformation_transfer.frontends import cli
 from deformation_transfer.fileio import write_markers, write_obj, write_pc2
 
 

@@ -9,7 +9,8 @@ import os
 import numpy as np
 import pytest
 
-from deformation_transfer import blender_cli, cli
+from deformation_transfer.frontends import cli
+from deformation_transfer.frontends.headless import commands as blender_cli
 from deformation_transfer.fileio import write_markers, write_obj, write_pc2
 
 

@@ -4,10 +4,10 @@ import json
 
 import numpy as np
 
-from deformation_transfer import cli
+from deformation_transfer.frontends import cli
 from deformation_transfer.correspondence import Correspondence
 from deformation_transfer.fileio import read_obj, write_markers, write_obj
-from deformation_transfer.procedural import make_creature, marker_pairs
+from deformation_transfer.tooling.procedural import make_creature, marker_pairs
 
 
 def _inputs(tmp_path, n_markers=None, turn=False):

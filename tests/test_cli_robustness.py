@@ -17,7 +17,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from deformation_transfer import cli
+from deformation_transfer.frontends import cli
 from deformation_transfer.correspondence import Correspondence, CorrespondenceFileError
 from deformation_transfer.fileio import read_pc2, write_markers, write_obj
 
@@ -386,7 +386,7 @@ _DISK_FULL_DRIVER = textwrap.dedent("""
         return Full(fh) if any(c in str(mode) for c in "wax") else fh
     builtins.open = lambda file, mode="r", *a, **k: wrap(real_open(file, mode, *a, **k), mode)
     os.fdopen = lambda fd, mode="r", *a, **k: wrap(real_fdopen(fd, mode, *a, **k), mode)
-    from deformation_transfer import cli
+    from deformation_transfer.frontends import cli
     sys.exit(cli.main(sys.argv[2:]))
 """)
 
@@ -457,7 +457,7 @@ def test_huge_finite_coordinates_give_one_line_with_the_right_reason(case, capsy
 _PEAK_DRIVER = textwrap.dedent("""
     import json, sys, tracemalloc
     argv = json.load(open(sys.argv[1]))
-    from deformation_transfer import cli
+    from deformation_transfer.frontends import cli
     import deformation_transfer.solver, deformation_transfer.fileio  # imports are not the job
     tracemalloc.start()
     code = cli.main(argv)
@@ -591,8 +591,8 @@ def test_transfer_with_edit_streams_too(tmp_path):
     """``transfer --edit`` in batches (the hooks get the lazy pose sequence) = the library."""
     from deformation_transfer.editing import transfer_with_edit
     from deformation_transfer.fileio import read_obj
-    from deformation_transfer.procedural import bump, make_creature
-    from deformation_transfer.procedural.animation import skin, walk_cycle
+    from deformation_transfer.tooling.procedural import bump, make_creature
+    from deformation_transfer.tooling.procedural.animation import skin, walk_cycle
     c = make_creature("horse", 1500)
     X = skin(c, walk_cycle(c, 5))
     write_obj(tmp_path / "ref.obj", c.vertices, c.quads)

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from deformation_transfer import cli
+from deformation_transfer.frontends import cli
 from deformation_transfer.correspondence import Correspondence, FitSettings, fit_correspondence
 from deformation_transfer.fileio import read_obj, read_pc2, write_markers, write_obj
 from deformation_transfer.solver import TransferSolver
@@ -177,14 +177,14 @@ def test_plugin_registry_lazy_import(capsys):
 def test_subprocess_module_entry_point(files, tmp_path):
     d, poses, _ = files
     env = dict(os.environ)
-    ok = subprocess.run([sys.executable, "-m", "deformation_transfer.cli", "transfer",
+    ok = subprocess.run([sys.executable, "-m", "deformation_transfer.frontends.cli", "transfer",
                          "--source", str(d / "src.obj"), "--target", str(d / "src.obj"),
                          "--correspondence", "identity", "--out", str(tmp_path / "o"),
                          "--json", poses[0]], capture_output=True, text=True, env=env,
                         timeout=120)
     assert ok.returncode == 0, ok.stderr
     assert json.loads(ok.stdout)["outputs"] == [str(tmp_path / "o" / "pose_000.obj")]
-    bad = subprocess.run([sys.executable, "-m", "deformation_transfer.cli", "transfer",
+    bad = subprocess.run([sys.executable, "-m", "deformation_transfer.frontends.cli", "transfer",
                           "--source", str(d / "src.obj"), "--target", str(d / "tgt.obj"),
                           "--correspondence", "identity", "--out", str(tmp_path / "p"),
                           "--quiet", poses[0]], capture_output=True, text=True, env=env,

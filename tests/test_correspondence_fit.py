@@ -9,7 +9,7 @@ from deformation_transfer.correspondence import (
 from deformation_transfer.correspondence.fitting import similarity_from_markers
 from deformation_transfer.correspondence.geometry import vertex_normals
 from deformation_transfer.correspondence._shapes import blob_pair, icosphere, blob
-from deformation_transfer.procedural import make_creature, marker_pairs
+from deformation_transfer.tooling.procedural import make_creature, marker_pairs
 
 
 def _diag(V):

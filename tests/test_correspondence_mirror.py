@@ -6,8 +6,8 @@ import pytest
 from deformation_transfer.correspondence import MarkerError
 from deformation_transfer.correspondence.mirror import mirror_markers
 from deformation_transfer.fileio import read_markers, write_markers
-from deformation_transfer.procedural import make_creature, marker_pairs
-from deformation_transfer.procedural.primitives import grid
+from deformation_transfer.tooling.procedural import make_creature, marker_pairs
+from deformation_transfer.tooling.procedural.primitives import grid
 
 
 def _meshes():

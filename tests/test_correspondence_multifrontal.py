@@ -113,7 +113,7 @@ def test_midpoint_subdivided_fitting_system_matches_splu():
     import sys, os
     sys.path.insert(0, os.path.dirname(__file__))
     from solver_meshes import midpoint_subdivide
-    from deformation_transfer.procedural import make_creature
+    from deformation_transfer.tooling.procedural import make_creature
     from deformation_transfer.correspondence.fitting import _FitSystem
     c = make_creature("camel", target_triangles=1400, seed=1)
     V, F = midpoint_subdivide(c.vertices, c.triangles)

@@ -7,7 +7,7 @@ import pytest
 from deformation_transfer.correspondence import FitSettings, fit_correspondence
 from deformation_transfer.correspondence import multiresolution as mr
 from deformation_transfer.correspondence._shapes import icosphere
-from deformation_transfer.procedural import make_creature, marker_pairs, skin, walk_cycle
+from deformation_transfer.tooling.procedural import make_creature, marker_pairs, skin, walk_cycle
 from deformation_transfer.solver import TransferSolver
 
 
@@ -90,7 +90,7 @@ def test_decimation_keeps_markers_and_thin_gaps():
 
 def test_command_line_coarse_option(tmp_path, capsys):
     import json
-    from deformation_transfer import cli
+    from deformation_transfer.frontends import cli
     from deformation_transfer.fileio import write_markers, write_obj
     a = make_creature("horse", target_triangles=1400, seed=0)
     b = make_creature("camel", target_triangles=2000, seed=1)

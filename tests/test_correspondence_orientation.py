@@ -10,8 +10,8 @@ from deformation_transfer.correspondence import (FitSettings, MarkerError, fit_c
 from deformation_transfer.correspondence.orientation import (RESIDUAL_WARNING, rotation_angle,
                                                              snap_rotation)
 from deformation_transfer.correspondence.quality import coverage_sentence
-from deformation_transfer.procedural import make_creature, marker_pairs
-from deformation_transfer.procedural.animation import skin, walk_cycle
+from deformation_transfer.tooling.procedural import make_creature, marker_pairs
+from deformation_transfer.tooling.procedural.animation import skin, walk_cycle
 from deformation_transfer.solver import TransferSolver
 
 

@@ -6,7 +6,7 @@ from deformation_transfer.correspondence import Correspondence, mesh_fingerprint
 from deformation_transfer.correspondence.quality import (GAP_COLORS, GAP_FULL_SCALE, UNPAIRED_COLOR,
                                                          coverage_sentence, describe_regions,
                                                          fit_quality, gap_colors)
-from deformation_transfer.procedural.primitives import grid
+from deformation_transfer.tooling.procedural.primitives import grid
 
 
 def _case(h=0.05):
@@ -72,7 +72,7 @@ def test_coverage_in_words():
 def test_near_surface_distance_is_the_exact_distance_near_the_surface():
     from deformation_transfer.correspondence import closest_points
     from deformation_transfer.correspondence.quality import near_surface_distance
-    from deformation_transfer.procedural.scanlike import scanlike_creature
+    from deformation_transfer.tooling.procedural.scanlike import scanlike_creature
     c, V, F = scanlike_creature("horse", 1500, seed=4)
     rng = np.random.default_rng(1)
     d = np.linalg.norm(V.max(0) - V.min(0))
@@ -88,7 +88,7 @@ def test_near_surface_distance_is_the_exact_distance_near_the_surface():
 
 def test_fit_quality_reuses_the_fits_own_distances():
     from deformation_transfer.correspondence import FitSettings, closest_points, fit_correspondence
-    from deformation_transfer.procedural import make_creature, marker_pairs
+    from deformation_transfer.tooling.procedural import make_creature, marker_pairs
     a = make_creature("horse", target_triangles=1400, seed=1)
     b = make_creature("horse", target_triangles=2400, seed=2, triangulation="random")
     corr = fit_correspondence(a.vertices, a.triangles, b.vertices, b.triangles, marker_pairs(a, b),

@@ -5,7 +5,7 @@ import pytest
 
 from deformation_transfer.correspondence import (CorrespondenceError, FitSettings, closest_points,
                                                  fit_correspondence)
-from deformation_transfer.procedural import make_creature, marker_pairs
+from deformation_transfer.tooling.procedural import make_creature, marker_pairs
 
 
 @pytest.fixture(scope="module")

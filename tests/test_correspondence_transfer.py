@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from deformation_transfer.correspondence import FitSettings, fit_correspondence
-from deformation_transfer.procedural import make_creature, marker_pairs
-from deformation_transfer.procedural.animation import skin, walk_cycle
+from deformation_transfer.tooling.procedural import make_creature, marker_pairs
+from deformation_transfer.tooling.procedural.animation import skin, walk_cycle
 from deformation_transfer.solver import TransferSolver
 
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import deformation_transfer
-from deformation_transfer import cli
-from deformation_transfer.demo.pipeline import run_demo, world_to_target
+from deformation_transfer.frontends import cli
+from deformation_transfer.frontends.demo.pipeline import run_demo, world_to_target
 
 K = 6
 

@@ -5,11 +5,11 @@ import os
 import numpy as np
 import pytest
 
-from deformation_transfer import cli
+from deformation_transfer.frontends import cli
 from deformation_transfer.editing import EditPropagator, transfer_with_edit
 from deformation_transfer.fileio import read_obj, write_obj
-from deformation_transfer.procedural import bump, make_creature
-from deformation_transfer.procedural.animation import skin, walk_cycle
+from deformation_transfer.tooling.procedural import bump, make_creature
+from deformation_transfer.tooling.procedural.animation import skin, walk_cycle
 from deformation_transfer.solver import TransferSolver
 
 

@@ -5,8 +5,8 @@ import pytest
 
 from deformation_transfer.editing import (EditError, EditPropagator, PolarPair, keyframe_weights, polar,
                                           regularised_inverse)
-from deformation_transfer.procedural import bump, make_creature, vertex_normals
-from deformation_transfer.procedural.animation import skin, walk_cycle
+from deformation_transfer.tooling.procedural import bump, make_creature, vertex_normals
+from deformation_transfer.tooling.procedural.animation import skin, walk_cycle
 from deformation_transfer.solver import TransferSolver, deformation_gradients
 from deformation_transfer.solver.framed import FramedTransferSolver
 from deformation_transfer.solver.mesh import bounding_box_diagonal
@@ -245,7 +245,7 @@ def test_propagating_in_batches_equals_the_whole_animation(keys):
     """propagate(batch, offset=b) over consecutive batches gives the whole-animation result
     (issue 10: the Blender job streams long shots), one edit or several (blended), loose vertices
     included; the edits are given as (original, edited) pairs, no frames held."""
-    from deformation_transfer.procedural.primitives import bend_frames, icosphere
+    from deformation_transfer.tooling.procedural.primitives import bend_frames, icosphere
     V, F = icosphere(2, 1.0)
     V = np.vstack([V, [[3.0, 0.0, 0.0]]])  # a loose vertex
     X = bend_frames(V, 20, axis=2, bend_axis=0, max_angle=1.0)

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from deformation_transfer.editing import EditError, transfer_edit_frames, transfer_with_edit
-from deformation_transfer.procedural import bump, make_creature, vertex_normals
-from deformation_transfer.procedural.animation import skin, walk_cycle
+from deformation_transfer.tooling.procedural import bump, make_creature, vertex_normals
+from deformation_transfer.tooling.procedural.animation import skin, walk_cycle
 from deformation_transfer.solver import TransferSolver, triangle_frames
 
 

@@ -5,7 +5,7 @@ import os
 import numpy as np
 import pytest
 
-from deformation_transfer import cli
+from deformation_transfer.frontends import cli
 from deformation_transfer.fileio import (FileFormatError, read_markers, read_obj, read_pc2,
                                          read_pc2_header, write_obj, write_pc2)
 from deformation_transfer.fileio import _common, obj

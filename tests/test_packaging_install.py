@@ -15,8 +15,8 @@ try:
 finally:
     sys.path.pop(0)
 
-if not os.path.isfile(os.path.join(REPO, "blender_addon.py")):
-    pytest.skip("blender_addon.py (the add-on module called by __init__.register) does not "
+if not os.path.isfile(os.path.join(REPO, "blender", "addon.py")):
+    pytest.skip("blender/addon.py (the add-on module called by __init__.register) does not "
                 "exist yet", allow_module_level=True)
 pytest.importorskip("bpy")
 

@@ -6,8 +6,8 @@ import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-if not os.path.isfile(os.path.join(REPO, "blender_addon.py")):
-    pytest.skip("blender_addon.py (the add-on module called by __init__.register) does not "
+if not os.path.isfile(os.path.join(REPO, "blender", "addon.py")):
+    pytest.skip("blender/addon.py (the add-on module called by __init__.register) does not "
                 "exist yet", allow_module_level=True)
 
 bpy = pytest.importorskip("bpy")

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from deformation_transfer.procedural import (
+from deformation_transfer.tooling.procedural import (
     ProceduralError, axis_angle_to_quat, bone_rest_matrices, forward_kinematics, local_to_object_rotation,
     make_creature, matrix_to_quat, object_to_local_rotation, quat_multiply, quat_to_matrix, rest_animation,
     skin, walk_cycle,
@@ -129,7 +129,7 @@ def test_bad_input(horse):
 def test_walk_of_remeshed_placed_copy_is_the_placed_walk():
     """Ground truth for transfer tests: the same kind at another resolution / triangulation /
     placement walks exactly like the placed source at the shared (level-1) vertices."""
-    from deformation_transfer.procedural import place
+    from deformation_transfer.tooling.procedural import place
     src = make_creature("horse", 4000)
     tgt = make_creature("horse", 9000, seed=2, triangulation="random", scale=1.7, rotation_z=40.0,
                         location=(0.5, -1.0, 0.2))

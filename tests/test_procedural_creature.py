@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from deformation_transfer.procedural import (
+from deformation_transfer.tooling.procedural import (
     KINDS, ProceduralError, bump, make_creature, marker_pairs, vertex_normals,
 )
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from deformation_transfer.procedural import (
+from deformation_transfer.tooling.procedural import (
     ProceduralError, bend_frames, catmull_clark, cube, cylinder, grid, icosphere, limit_positions,
     subdivided_cube, twist_frames, uv_sphere,
 )

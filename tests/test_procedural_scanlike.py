@@ -3,8 +3,8 @@ duplicate faces, thin parts), keeping the landmark vertices and the surface."""
 import numpy as np
 import pytest
 
-from deformation_transfer.procedural import ProceduralError, make_creature, marker_pairs
-from deformation_transfer.procedural.scanlike import scanlike, scanlike_creature
+from deformation_transfer.tooling.procedural import ProceduralError, make_creature, marker_pairs
+from deformation_transfer.tooling.procedural.scanlike import scanlike, scanlike_creature
 from deformation_transfer.solver.mesh import triangle_areas, triangle_quality
 
 

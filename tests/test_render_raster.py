@@ -6,10 +6,10 @@ import zlib
 import numpy as np
 import pytest
 
-from deformation_transfer.render import (PNGError, RenderError, contact_sheet, decode_png,
+from deformation_transfer.tooling.render import (PNGError, RenderError, contact_sheet, decode_png,
                                          encode_png, frame_points, read_png, render_mesh,
                                          text_mask, text_width, view_rotation, write_png)
-from deformation_transfer.render.raster import Framing
+from deformation_transfer.tooling.render.raster import Framing
 
 
 def _png_with_filters(img, filters):

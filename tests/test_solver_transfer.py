@@ -193,7 +193,7 @@ def test_pinned_vertices_are_held_with_unsorted_repeated_indices():
 
 def test_a_few_hundred_thousand_triangles():
     """Production-sized input: a 300k-triangle creature walking, transferred onto itself."""
-    from deformation_transfer.procedural import make_creature, skin, walk_cycle
+    from deformation_transfer.tooling.procedural import make_creature, skin, walk_cycle
     c = make_creature("horse", target_triangles=300_000, seed=3)
     assert len(c.triangles) > 280_000
     frames = skin(c, walk_cycle(c, 3))

@@ -1,8 +1,9 @@
 """Registration of the Blender side (called by the package's register()/unregister())."""
 import bpy
 
-from .blender import editing as editing_properties, live, overlay, properties
-from . import blender_cli, operators, panels
+from . import editing as editing_properties, live, overlay, properties
+from .. import operators, panels
+from ..frontends.headless import commands as headless_commands
 
 _classes = operators.classes + panels.classes
 
@@ -14,11 +15,11 @@ def register():
         bpy.utils.register_class(cls)
     overlay.register()  # no-op in background mode
     live.register()  # live preview handlers (blender/live.py)
-    blender_cli.register()  # blender --command deformation_transfer ...
+    headless_commands.register()  # blender --command deformation_transfer ...
 
 
 def unregister():
-    blender_cli.unregister()
+    headless_commands.unregister()
     live.unregister()
     overlay.unregister()
     for cls in reversed(_classes):

@@ -11,14 +11,14 @@ setup is added, the others are left as they are; the file's active setup stays a
 as it is set up (its source kind: shape keys or animation), ``--all`` every stored setup in turn:
 a setup that cannot run (its target deleted ...) is reported by name on stderr (``warning:``)
 and in the JSON's ``failed``, the others are done, and the exit status stays 0.  Other bad
-input: exit 2 with one ``error:`` line and nothing saved.  ``blender_cli.main`` routes here when
+input: exit 2 with one ``error:`` line and nothing saved.  ``headless.commands.main`` routes here when
 ``--shape-keys``, ``--setup`` or ``--all`` is given.
 """
 from __future__ import annotations
 
 import os
 
-from . import cli
+from .. import cli
 
 FLAGS = ("--shape-keys", "--setup", "--all")
 
@@ -28,7 +28,7 @@ def wants(argv) -> bool:
 
 
 def _parser():
-    from .blender_cli import PROG
+    from .commands import PROG
     p = cli._Parser(prog=f"{PROG} transfer",
                     description="Transfer named shape keys, or run the setups stored in a .blend")
     p.add_argument("command", choices=("transfer",))
@@ -56,7 +56,7 @@ def _parser():
 
 
 def main(argv, stdout=None, stderr=None) -> int:
-    """Parse and run; exceptions are left to ``blender_cli._main_blend``'s handlers."""
+    """Parse and run; exceptions are left to ``commands._main_blend``'s handlers."""
     try:
         args = _parser().parse_args(argv)
     except SystemExit as exc:  # --help
@@ -82,8 +82,8 @@ def main(argv, stdout=None, stderr=None) -> int:
     rep = cli.Reporter("transfer", args.json, args.quiet, stdout=stdout, stderr=stderr, **extra)
     import bpy
 
-    from .blender import geometry, jobs, pipeline, setups, shapekey_transfer
-    from .demo.blendfile import ensure_registered
+    from ...blender import geometry, jobs, pipeline, setups, shapekey_transfer
+    from ..demo.blendfile import ensure_registered
     rep.progress(f"opening '{args.blend}'")
     bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
     registered_here = ensure_registered()
@@ -164,7 +164,7 @@ def main(argv, stdout=None, stderr=None) -> int:
         return rep.finish(out, summary + f"; saved {path}")
     finally:
         if registered_here:
-            from . import unregister
+            from ... import unregister
             unregister()
 
 

@@ -11,7 +11,7 @@
         --edit FRAME=EDITED_OBJ [--edit ...] [--mode posed|reference] \\
         [--frame-start N --frame-end M] [--pc2 FILE] [--save]
     blender -b --command deformation_transfer transfer --blend FILE --source OBJ --target OBJ \\
-        --shape-keys [--keys PATTERN] [--save]          (named shape keys; blender_cli_shapekeys.py)
+        --shape-keys [--keys PATTERN] [--save]          (named shape keys; headless/shapekeys.py)
     blender -b --command deformation_transfer transfer --blend FILE --setup NAME | --all [--save]
 
 With ``--blend`` the names after ``--source``/``--target`` are objects of that file: the
@@ -36,7 +36,7 @@ import contextlib
 import os
 import sys
 
-from . import cli
+from .. import cli
 
 COMMAND_ID = "deformation_transfer"
 PROG = "blender --command deformation_transfer"
@@ -116,9 +116,9 @@ def _main_blend(argv, stdout, stderr) -> int:
     err = stderr if stderr is not None else sys.stderr
     try:
         # named shape keys and stored setups (issue 13): --shape-keys / --setup NAME / --all
-        from . import blender_cli_shapekeys
-        if blender_cli_shapekeys.wants(argv):
-            return blender_cli_shapekeys.main(argv, stdout, stderr)
+        from . import shapekeys as shapekey_commands
+        if shapekey_commands.wants(argv):
+            return shapekey_commands.main(argv, stdout, stderr)
         parser = cli._Parser(prog=PROG, description="Deformation transfer on objects of a .blend")
         sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=cli._Parser)
         runs = {}
@@ -198,7 +198,7 @@ class _Session:
         self.path = path
         args.reporter.progress(f"opening '{args.blend}'")
         bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
-        from .demo.blendfile import ensure_registered
+        from ..demo.blendfile import ensure_registered
         self.registered_here = ensure_registered()
         self.scene = bpy.context.scene
         self.view_layer = bpy.context.view_layer
@@ -212,7 +212,7 @@ class _Session:
             raise
 
     def _object(self, name, role):
-        from .blender import geometry
+        from ...blender import geometry
         obj = self.bpy.data.objects.get(name)
         if obj is None:
             meshes = sorted(o.name for o in self.bpy.data.objects if o.type == 'MESH')
@@ -234,7 +234,7 @@ class _Session:
 
     def close(self):
         if self.registered_here:
-            from . import unregister
+            from ... import unregister
             unregister()
 
 
@@ -262,7 +262,7 @@ def _add_correspond(p):
 
 def _run_correspond(args):
     rep = args.reporter
-    from .blender import jobs, pipeline
+    from ...blender import jobs, pipeline
     s = _Session(args)
     try:
         st = s.settings
@@ -270,7 +270,7 @@ def _run_correspond(args):
         if args.reference_frame is not None:
             st.source_reference, st.source_reference_frame = 'FRAME', int(args.reference_frame)
         if args.markers:
-            from .fileio import read_markers
+            from ...fileio import read_markers
             m = read_markers(args.markers, n_source=len(s.source.data.vertices),
                              n_target=len(s.target.data.vertices))
             st.markers.clear()
@@ -321,7 +321,7 @@ def _add_transfer(p):
 
 def _run_transfer(args):
     rep = args.reporter
-    from .blender import jobs, pipeline
+    from ...blender import jobs, pipeline
     s = _Session(args)
     try:
         st = s.settings
@@ -390,7 +390,7 @@ def _parse_edits(items, session):
 def _output_object(session, name):
     """The object receiving the edited animation: existing mesh (same vertex count) or a new
     plain copy of the source's undeformed mesh (no modifiers, no armature)."""
-    from .blender import geometry
+    from ...blender import geometry
     bpy = session.bpy
     obj = bpy.data.objects.get(name)
     n = len(session.source.data.vertices)
@@ -422,9 +422,9 @@ def _run_edit(args):
     rep = args.reporter
     import numpy as np
 
-    from .blender import geometry, pointcache, safety, shapekeys
-    from .blender.editing import BATCH_FRAMES, FLOAT32_TOLERANCE
-    from .editing import EditPropagator
+    from ...blender import geometry, pointcache, safety, shapekeys
+    from ...blender.editing import BATCH_FRAMES, FLOAT32_TOLERANCE
+    from ...editing import EditPropagator
     s = _Session(args)
     try:
         start, end = s.frames(args)

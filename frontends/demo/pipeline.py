@@ -80,7 +80,7 @@ def world_to_target(P):
 
 def build_data(size: DemoSize, frames: int) -> DemoData:
     """Source horse + walk, target camel (own object space), markers."""
-    from ..procedural import make_creature, marker_pairs, skin, walk_cycle
+    from ...tooling.procedural import make_creature, marker_pairs, skin, walk_cycle
     horse = make_creature("horse", size.source_triangles, seed=1, triangulation="alternate")
     camel = make_creature("camel", size.target_triangles, seed=2, triangulation="random")
     anim = walk_cycle(horse, n_frames=int(frames), cycles=1.0, gait="walk")
@@ -92,7 +92,7 @@ def build_data(size: DemoSize, frames: int) -> DemoData:
 def propagate_edit(reference, triangles, frames, edit_index, edited, progress=None):
     """Rebuild ``frames`` ``(k, n, 3)`` so that every frame carries the edit made to frame
     ``edit_index`` (``edited`` ``(n, 3)``), posed mode (``editing.propagate_edits``)."""
-    from ..editing import propagate_edits
+    from ...editing import propagate_edits
     return np.asarray(propagate_edits(reference, triangles, frames, {int(edit_index): edited},
                                       mode="posed", progress=progress), dtype=np.float64)
 
@@ -107,7 +107,7 @@ def _shown_frames(k: int, columns: int, must: int) -> list:
 def render_sheet(data: DemoData, transferred, edited, edit_index, size: DemoSize, path,
                  moved_vertices=None):
     """Render the contact sheet to ``path`` (PNG). Returns the image ``(H, W, 3)``."""
-    from ..render import contact_sheet, frame_points, render_mesh, view_rotation, write_png
+    from ...tooling.render import contact_sheet, frame_points, render_mesh, view_rotation, write_png
     w, h = size.thumb
     R = view_rotation(-72.0, 14.0)
     ss = size.supersample
@@ -179,7 +179,7 @@ def run_demo(out_dir: str = "demo_out", frames: int | None = None, size: str = "
     stats.update(source_vertices=len(Vs), source_triangles=len(Fs), target_vertices=len(Vt),
                  target_triangles=len(Ft), frames=k, markers=len(data.markers))
 
-    from ..correspondence import fit_correspondence
+    from ...correspondence import fit_correspondence
     say(f"fitting the correspondence ({len(data.markers)} marker pairs)")
     with step("correspondence"):
         corr = fit_correspondence(Vs, Fs, Vt, Ft, data.markers)
@@ -187,14 +187,14 @@ def run_demo(out_dir: str = "demo_out", frames: int | None = None, size: str = "
     stats["coverage"] = {kk: float(v) for kk, v in (getattr(corr, "stats", {}) or {}).items()
                          if isinstance(v, (int, float, np.floating, np.integer))}
 
-    from ..solver import TransferSolver
+    from ...solver import TransferSolver
     say("transferring the walk")
     with step("transfer"):
         solver = TransferSolver(Vt, Ft, corr.pairs, source_vertices=Vs, source_triangles=Fs,
                                 source_map=corr.source_map(Vs, Vt))
         transferred = solver.transfer(data.source_frames)
 
-    from ..procedural import bump
+    from ...tooling.procedural import bump
     edit_index = k // 2
     lm = data.target.landmarks[EDIT_LANDMARK]
     diag = float(np.linalg.norm(Vt.max(0) - Vt.min(0)))

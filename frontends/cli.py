@@ -46,14 +46,14 @@ SUBCOMMANDS: dict[str, tuple[str | None, str]] = {
                          "from marker pairs"),
     "transfer": (None, "transfer source poses onto the target through a correspondence"),
     "join-pc2": (None, "join PC2 point-cache chunks (e.g. farm chunks) in frame order"),
-    "edit": (".editing.cli_edit", "rebuild a pose sequence with edited frames "
-                                  "(animation editing)"),
+    "edit": (".edit", "rebuild a pose sequence with edited frames "
+                      "(animation editing)"),
     "demo": (".demo.cli", "build procedural creatures, transfer and edit a walk, "
                           "write demo.blend and a contact sheet"),
 }
 
 # Optional hooks a plug-in module may offer to extend ``transfer`` (issue 5: transfer
-# with an edit).  If ``editing/cli_edit.py`` defines them they are used:
+# with an edit).  If ``frontends/edit.py`` defines them they are used:
 #     add_transfer_arguments(parser)                       -> None
 #     prepare_transfer_frames(args, source: ObjMesh, frames (k, n_s, 3) float64,
 #                             pose_paths: list[str], reporter: Reporter) -> frames
@@ -62,7 +62,7 @@ SUBCOMMANDS: dict[str, tuple[str | None, str]] = {
 #     transfer_target_frames(args, source: ObjMesh, target: ObjMesh, pairs (K,2) or None,
 #                            frames, reporter) -> (m_t, 3, 3) target reference frames or None
 # (optional; passed to TransferSolver(target_frames=...): the edited target reference).
-TRANSFER_HOOK_MODULE = ".editing.cli_edit"
+TRANSFER_HOOK_MODULE = ".edit"
 
 
 class UsageError(Exception):
@@ -81,7 +81,7 @@ def _one_line(msg) -> str:
 
 def _import(module: str):
     if module.startswith("."):
-        return importlib.import_module(module, __package__ or "deformation_transfer")
+        return importlib.import_module(module, __package__ or "deformation_transfer.frontends")
     return importlib.import_module(module)
 
 
@@ -90,7 +90,7 @@ def _optional_module(module: str):
     try:
         return _import(module)
     except ModuleNotFoundError as exc:
-        full = importlib.util.resolve_name(module, __package__ or "deformation_transfer")
+        full = importlib.util.resolve_name(module, __package__ or "deformation_transfer.frontends")
         if exc.name and (full == exc.name or full.startswith(exc.name + ".")):
             return None
         raise
@@ -151,7 +151,7 @@ class Reporter:
             text = json.dumps(_jsonable(out), sort_keys=False)
         if self.json_out:
             # a file of its own: nothing else (Blender's banner, a plug-in's print) ends up in it
-            from .fileio import atomic_write
+            from ..fileio import atomic_write
             with atomic_write(self.json_out, "w") as fh:
                 fh.write(text + "\n")
         if self.json_mode:
@@ -187,7 +187,7 @@ def check_coordinates(V, what: str) -> None:
     """FileFormatError when a coordinate of ``V`` ((..., 3) floats) exceeds MAX_COORDINATE."""
     import numpy as np
 
-    from .fileio import FileFormatError
+    from ..fileio import FileFormatError
     if V.size:
         big = float(np.abs(V).max())
         if not big <= MAX_COORDINATE:
@@ -198,7 +198,7 @@ def check_coordinates(V, what: str) -> None:
 def read_mesh(path: str, what: str, need_faces: bool = True):
     """Read an OBJ (``fileio.read_obj``); ``need_faces``: error if it has no faces.
     Coordinates must not exceed ``MAX_COORDINATE`` in magnitude."""
-    from .fileio import FileFormatError, read_obj
+    from ..fileio import FileFormatError, read_obj
     mesh = read_obj(path, what)
     check_coordinates(mesh.vertices, f"{what} '{path}'")
     if need_faces and mesh.triangles.shape[0] == 0:
@@ -208,7 +208,7 @@ def read_mesh(path: str, what: str, need_faces: bool = True):
 
 def _read_pose(p, reference, what: str):
     """One pose OBJ checked against ``reference`` -> (n, 3) float64."""
-    from .fileio import FileFormatError
+    from ..fileio import FileFormatError
     m = read_mesh(p, f"{what} file", need_faces=False)
     if m.n_vertices != reference.n_vertices:
         raise FileFormatError(
@@ -228,7 +228,7 @@ def read_poses(paths, reference, what: str = "pose", reporter: Reporter | None =
     """
     import numpy as np
 
-    from .fileio import FileFormatError
+    from ..fileio import FileFormatError
     paths = list(paths)
     if not paths:
         raise FileFormatError(f"no {what} files given")
@@ -251,8 +251,8 @@ class PoseSequence:
     """
 
     def __init__(self, paths, reference, what: str = "pose", reporter: Reporter | None = None):
-        from .fileio import FileFormatError
-        from .fileio.scan import count_obj_vertices
+        from ..fileio import FileFormatError
+        from ..fileio.scan import count_obj_vertices
         self.paths = list(paths)
         self.reference = reference
         self.what = what
@@ -290,7 +290,7 @@ class PoseSequence:
 def output_names(pose_paths, out_dir: str, inputs=()):
     """Output paths ``OUT_DIR/<pose file name>``; errors on duplicates and on paths that
     would overwrite an input file."""
-    from .fileio import FileFormatError
+    from ..fileio import FileFormatError
     outs = []
     seen = {}
     protected = {os.path.realpath(p) for p in list(pose_paths) + list(inputs)}
@@ -320,7 +320,7 @@ def check_output_path(path: str, inputs=(), directory: bool = False, names=()) -
     file / an input, a component is too long, it goes through a missing directory with
     ``..``, or the nearest existing folder is not a writable directory.  ``names``: file
     names that will be written inside ``path`` (``directory=True``), checked for length."""
-    from .fileio import FileFormatError
+    from ..fileio import FileFormatError
     path = os.fspath(path)
     if not path:
         raise FileFormatError("empty output path")
@@ -372,7 +372,7 @@ def _default_file_mode():
 
 
 def _write_error(final, exc):
-    from .fileio import FileFormatError
+    from ..fileio import FileFormatError
     why = exc.strerror or str(exc) if isinstance(exc, OSError) else str(exc)
     return FileFormatError(f"cannot write '{final}': {why}; nothing was written")
 
@@ -515,7 +515,7 @@ def _add_correspond_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _coarse_option(value):
-    from .fileio import FileFormatError
+    from ..fileio import FileFormatError
     v = str(value).strip().lower()
     if v == "auto":
         return None
@@ -528,8 +528,8 @@ def _coarse_option(value):
 
 
 def _fit_settings(args):
-    from .correspondence import FitSettings
-    from .fileio import FileFormatError
+    from ..correspondence import FitSettings
+    from ..fileio import FileFormatError
     kw = {}
     if args.fitted is not None:
         kw["fitted"] = args.fitted
@@ -564,7 +564,7 @@ def _fit_settings(args):
 
 def _run_correspond(args) -> int:
     rep: Reporter = args.reporter
-    from .fileio import read_markers
+    from ..fileio import read_markers
     check_output_path(args.out, [args.source, args.target, args.markers])
     coarse = _coarse_option(getattr(args, "coarse", "auto"))
     with rep.phase("read"):
@@ -574,8 +574,8 @@ def _run_correspond(args) -> int:
         markers = read_markers(args.markers, n_source=src.n_vertices,
                                n_target=tgt.n_vertices)
     settings = _fit_settings(args)
-    from .correspondence import fit_correspondence
-    from .correspondence import MarkerError
+    from ..correspondence import fit_correspondence
+    from ..correspondence import MarkerError
     with StagedOutputs() as staged:
         tmp = staged.add(args.out, ".npz")      # the output can be written: before the fit
         with rep.phase("fit"):
@@ -610,7 +610,7 @@ def _run_correspond(args) -> int:
         "timings": summary_timings,
         "output": args.out,
     }
-    from .correspondence.quality import coverage_sentence
+    from ..correspondence.quality import coverage_sentence
     cov = coverage_sentence(stats)
     return rep.finish(result, f"wrote {args.out}: {len(corr.pairs)} triangle pairs"
                               + (f" ({cov})" if cov else ""))
@@ -665,7 +665,7 @@ def stream_batch_frames(n_source: int, m_source: int, n_target: int,
                         budget: int = STREAM_BUDGET_BYTES) -> int:
     """Frames per streamed batch: what fits ``budget`` bytes (float64 source pose, fourth-vertex
     offsets, right-hand sides and result per frame), a multiple of the solver's batch."""
-    from .solver.transfer import FRAME_BATCH
+    from ..solver.transfer import FRAME_BATCH
     per_frame = 8 * 3 * (2 * n_source + 2 * m_source + 3 * n_target)
     k = max(1, budget // max(per_frame, 1))
     return int(min(4096, max(FRAME_BATCH, k - k % FRAME_BATCH)))
@@ -675,8 +675,8 @@ def _run_transfer(args) -> int:
     rep: Reporter = args.reporter
     import numpy as np
 
-    from .fileio import FileFormatError, obj_faces_text, write_obj
-    from .fileio.pc2 import Pc2Writer, pc2_header
+    from ..fileio import FileFormatError, obj_faces_text, write_obj
+    from ..fileio.pc2 import Pc2Writer, pc2_header
     if not args.out and not args.pc2:
         raise UsageError("give --out OUT_DIR and/or --pc2 FILE")
     if args.batch_frames is not None and args.batch_frames < 1:
@@ -722,7 +722,7 @@ def _run_transfer(args) -> int:
                     "different faces)")
             pairs = None
         else:
-            from .correspondence import Correspondence
+            from ..correspondence import Correspondence
             corr = Correspondence.load(args.correspondence, src.vertices, src.triangles,
                                        tgt.vertices, tgt.triangles)
             pairs = corr.pairs
@@ -739,7 +739,7 @@ def _run_transfer(args) -> int:
             target_frames = hooks.transfer_target_frames(args, src, tgt, pairs, frames, rep)
 
     faces = obj_faces_text(tgt.polygons, tgt.n_vertices) if outs else ""
-    from .solver import TransferSolver
+    from ..solver import TransferSolver
     with StagedOutputs() as staged:
         # every output exists (empty, under a temporary name) before the solve starts
         obj_tmps = [staged.add(o) for o in outs]
@@ -829,7 +829,7 @@ def _add_join_arguments(p: argparse.ArgumentParser) -> None:
 
 def _run_join(args) -> int:
     rep: Reporter = args.reporter
-    from .fileio import join_pc2
+    from ..fileio import join_pc2
     check_output_path(args.out, args.chunks)
     with rep.phase("join"):
         h = join_pc2(args.out, args.chunks)

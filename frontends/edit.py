@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import os
 
-from ..cli import StagedOutputs, check_output_path, output_names, read_mesh, read_poses
+from .cli import StagedOutputs, check_output_path, output_names, read_mesh, read_poses
 from ..fileio import FileFormatError
 
 
@@ -68,7 +68,7 @@ def run(args) -> int:
     import numpy as np
 
     from ..fileio import write_obj
-    from .propagate import EditPropagator
+    from ..editing.propagate import EditPropagator
     specs = [_parse_edit(s) for s in args.edit]
     inputs = [args.reference, *args.poses, *(e for _, e in specs)]
     check_output_path(args.out, inputs, directory=True)
@@ -142,7 +142,7 @@ def transfer_target_frames(args, source, target, pairs, frames, reporter):
     """Target reference frames (m_t, 3, 3) carrying the ``--edit``, or None (no edit / moves nothing)."""
     if getattr(args, "_edit_pose", None) is None:
         return None
-    from .transfer_edit import transfer_edit_frames
+    from ..editing.transfer_edit import transfer_edit_frames
     i, edited = args._edit_pose
     reporter.progress(f"carrying the edit of '{args.poses[i]}' onto the target")
     return transfer_edit_frames(source.vertices, source.triangles, target.vertices, target.triangles, pairs,

@@ -53,7 +53,7 @@ def ensure_registered():
     import bpy
     if hasattr(bpy.types.Scene, "deformation_transfer"):
         return False
-    from .. import register
+    from ... import register
     register()
     return True
 
@@ -66,7 +66,7 @@ def write_blend(path, data, corr, transferred, edited, edit_index, sculpt):
     """
     import bpy
 
-    from ..blender import build, geometry, pipeline, shapekeys
+    from ...blender import build, geometry, pipeline, shapekeys
     from .pipeline import TARGET_LOCATION, TARGET_SCALE, world_to_target
 
     registered_here = ensure_registered()
@@ -136,6 +136,6 @@ def write_blend(path, data, corr, transferred, edited, edit_index, sculpt):
         bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True, check_existing=False)
     finally:
         if registered_here:
-            from .. import unregister
+            from ... import unregister
             unregister()
     return str(path)
