@@ -7,9 +7,13 @@ touched from register() onwards (blender/addon.py).  Layout and dependency rule:
 
 def register():
     from .blender import addon
+    from .frontends.headless import commands
     addon.register()
+    commands.register()  # blender --command deformation_transfer ...
 
 
 def unregister():
     from .blender import addon
+    from .frontends.headless import commands
+    commands.unregister()
     addon.unregister()

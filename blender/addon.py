@@ -1,9 +1,9 @@
-"""Registration of the Blender side (called by the package's register()/unregister())."""
+"""Registration of the Blender side (called by the package's register()/unregister(), which also
+registers the headless command of frontends/headless/)."""
 import bpy
 
 from . import editing as editing_properties, live, overlay, properties
 from .. import operators, panels
-from ..frontends.headless import commands as headless_commands
 
 _classes = operators.classes + panels.classes
 
@@ -15,11 +15,9 @@ def register():
         bpy.utils.register_class(cls)
     overlay.register()  # no-op in background mode
     live.register()  # live preview handlers (blender/live.py)
-    headless_commands.register()  # blender --command deformation_transfer ...
 
 
 def unregister():
-    headless_commands.unregister()
     live.unregister()
     overlay.unregister()
     for cls in reversed(_classes):
@@ -27,3 +25,13 @@ def unregister():
             bpy.utils.unregister_class(cls)
     properties.unregister()
     editing_properties.unregister()
+
+
+def ensure_registered() -> bool:
+    """Register the Blender side (scene properties, operators, panels) if it is not, e.g. for a
+    headless command or the demo run from the ``bpy`` module; True if done here (then call
+    :func:`unregister` when done)."""
+    if hasattr(bpy.types.Scene, "deformation_transfer"):
+        return False
+    register()
+    return True

@@ -5,15 +5,15 @@
 
 rebuilds every pose with the edit(s), one OBJ per pose in OUT_DIR named after it (faces of
 REF.obj). ``transfer ... --edit SOURCE_POSE.obj=EDITED.obj`` transfers with the edit of that source
-pose carried onto the target (thesis 4.4.4). Plug-in interface of ``cli.py``: ``add_arguments`` /
-``run`` and the transfer hooks ``add_transfer_arguments`` / ``prepare_transfer_frames`` /
+pose carried onto the target (thesis 4.4.4). A plug-in subcommand of ``cli.py`` (``add_arguments`` /
+``run``); ``transfer`` calls ``add_transfer_arguments``, ``read_transfer_edit`` and
 ``transfer_target_frames``. Everything is read and checked before anything is written.
 """
 from __future__ import annotations
 
 import os
 
-from .cli import StagedOutputs, check_output_path, output_names, read_mesh, read_poses
+from .common import StagedOutputs, check_output_path, output_names, read_mesh, read_poses
 from ..fileio import FileFormatError
 
 
@@ -127,24 +127,22 @@ def add_transfer_arguments(p) -> None:
                    help="space of the --edit (default posed)")
 
 
-def prepare_transfer_frames(args, source, frames, pose_paths, reporter):
-    """Validate and read ``--edit`` (nothing is written yet); the frames are returned unchanged."""
-    args._edit_pose = None
-    if not getattr(args, "edit", None):
-        return frames
-    pose, edited = _parse_edit(args.edit)
-    i = _pose_index(pose, pose_paths)
-    args._edit_pose = (i, _read_edited(edited, source, "edited source file"))
-    return frames
-
-
-def transfer_target_frames(args, source, target, pairs, frames, reporter):
-    """Target reference frames (m_t, 3, 3) carrying the ``--edit``, or None (no edit / moves nothing)."""
-    if getattr(args, "_edit_pose", None) is None:
+def read_transfer_edit(args, source, pose_paths):
+    """``transfer --edit SRC_POSE.obj=EDITED.obj``: ``(pose index, edited (n_s, 3) float64)``,
+    read and checked against ``source`` (an ObjMesh), or None without ``--edit``."""
+    if args.edit is None:
         return None
+    pose, edited = _parse_edit(args.edit)
+    return _pose_index(pose, pose_paths), _read_edited(edited, source, "edited source file")
+
+
+def transfer_target_frames(args, source, target, pairs, frames, source_edit, source_map, reporter):
+    """Target reference frames (m_t, 3, 3) carrying ``source_edit`` (from
+    :func:`read_transfer_edit`) onto the target, or None when the edit moves nothing.
+    ``frames``: the source poses ((k, n_s, 3) or a lazy ``PoseSequence``); ``pairs`` (K, 2) or
+    None (identity); ``source_map`` (3, 3) or None, as given to the TransferSolver."""
     from ..editing.transfer_edit import transfer_edit_frames
-    i, edited = args._edit_pose
+    i, edited = source_edit
     reporter.progress(f"carrying the edit of '{args.poses[i]}' onto the target")
     return transfer_edit_frames(source.vertices, source.triangles, target.vertices, target.triangles, pairs,
-                                frames[i], edited, mode=args.edit_mode,
-                                source_map=getattr(args, "_source_map", None))
+                                frames[i], edited, mode=args.edit_mode, source_map=source_map)

@@ -9,7 +9,8 @@ import pytest
 
 import deformation_transfer
 from deformation_transfer.frontends.headless import commands as blender_cli
-from deformation_transfer.frontends.demo.pipeline import run_demo, world_to_target
+from deformation_transfer.frontends.demo.pipeline import run_demo
+from deformation_transfer.frontends.demo.placement import world_to_target
 from deformation_transfer.fileio import read_pc2
 
 K = 6

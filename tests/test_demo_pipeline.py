@@ -11,7 +11,8 @@ import pytest
 
 import deformation_transfer
 from deformation_transfer.frontends import cli
-from deformation_transfer.frontends.demo.pipeline import run_demo, world_to_target
+from deformation_transfer.frontends.demo.pipeline import run_demo
+from deformation_transfer.frontends.demo.placement import world_to_target
 
 K = 6
 

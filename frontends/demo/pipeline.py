@@ -20,11 +20,14 @@ target differs by location and scale (its object transform in the .blend).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import time
 
 import numpy as np
+
+from .placement import target_to_world
 
 __all__ = ["SIZES", "DemoSize", "DemoData", "build_data", "run_demo", "DemoResult"]
 
@@ -44,9 +47,6 @@ SIZES = {
     "small": DemoSize(1400, 2200, 12, (96, 72), 4, 1),
 }
 
-#: target placement in world space (object transform in demo.blend)
-TARGET_LOCATION = (0.0, -3.2, 0.0)
-TARGET_SCALE = 0.85
 EDIT_LANDMARK = "flank.R"     # on the side the camera sees
 
 
@@ -68,14 +68,6 @@ class DemoResult:
     transferred: np.ndarray   # (k, nt, 3) world
     edited: np.ndarray        # (k, nt, 3) world
     edit_frame: int           # 0-based index of the sculpted frame
-
-
-def target_to_world(P):
-    return np.asarray(TARGET_LOCATION) + TARGET_SCALE * np.asarray(P, dtype=np.float64)
-
-
-def world_to_target(P):
-    return (np.asarray(P, dtype=np.float64) - np.asarray(TARGET_LOCATION)) / TARGET_SCALE
 
 
 def build_data(size: DemoSize, frames: int) -> DemoData:
@@ -146,30 +138,11 @@ def run_demo(out_dir: str = "demo_out", frames: int | None = None, size: str = "
 
     frames: length of the walk (default per size: full 24, small 12; at least 2).
     progress: ``progress(message)`` for one line per step (default: silent).
-    Raises ValueError on bad arguments (nothing written then).
+    Raises DeformationTransferError (a ValueError) on bad arguments (nothing written then).
     """
-    if size not in SIZES:
-        raise ValueError(f"unknown demo size '{size}' (choose from {', '.join(SIZES)})")
-    sz = SIZES[size]
-    k = sz.frames if frames is None else int(frames)
-    if k < 2 or k > 1000:
-        raise ValueError(f"--frames must be between 2 and 1000, got {k}")
-    out_dir = os.fspath(out_dir)
-    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
-        raise ValueError(f"--out '{out_dir}' exists and is not a directory")
-    say = progress or (lambda msg: None)
-    timings, stats, paths = {}, {}, {}
-
-    def step(name):
-        class _T:
-            def __enter__(self):
-                self.t0 = time.perf_counter()
-
-            def __exit__(self, *exc):
-                timings[name] = time.perf_counter() - self.t0
-                if exc[0] is None:
-                    say(f"{name}: {timings[name]:.2f} s")
-        return _T()
+    sz, k, out_dir = _check_arguments(out_dir, frames, size)
+    steps = _Steps(progress or (lambda msg: None))
+    say, step, stats = steps.say, steps.step, {}
 
     say(f"building procedural creatures ({size}, {k} frames)")
     with step("build"):
@@ -184,7 +157,7 @@ def run_demo(out_dir: str = "demo_out", frames: int | None = None, size: str = "
     with step("correspondence"):
         corr = fit_correspondence(Vs, Fs, Vt, Ft, data.markers)
     stats["pairs"] = int(len(corr.pairs))
-    stats["coverage"] = {kk: float(v) for kk, v in (getattr(corr, "stats", {}) or {}).items()
+    stats["coverage"] = {kk: float(v) for kk, v in corr.stats.items()
                          if isinstance(v, (int, float, np.floating, np.integer))}
 
     from ...solver import TransferSolver
@@ -194,24 +167,8 @@ def run_demo(out_dir: str = "demo_out", frames: int | None = None, size: str = "
                                 source_map=corr.source_map(Vs, Vt))
         transferred = solver.transfer(data.source_frames)
 
-    from ...tooling.procedural import bump
-    edit_index = k // 2
-    lm = data.target.landmarks[EDIT_LANDMARK]
-    diag = float(np.linalg.norm(Vt.max(0) - Vt.min(0)))
-    height, radius = 0.04 * diag, 0.12 * diag
-    sculpt = bump(transferred[edit_index], Ft, lm, height, radius)
-    say(f"propagating an edit of frame {edit_index + 1} (a bump at the {EDIT_LANDMARK} landmark)")
-    with step("edit"):
-        edited = propagate_edit(Vt, Ft, transferred, edit_index, sculpt)
-    moved = np.linalg.norm(sculpt - transferred[edit_index], axis=1) > 1e-9
-    stats["edit_frame_error_relative"] = float(
-        np.abs(edited[edit_index] - sculpt).max() / diag)
-    stats["edit_apex_offset_relative"] = [float(np.linalg.norm(edited[i, lm] - transferred[i, lm]) / diag)
-                                          for i in range(k)]
-    for arr, what in ((transferred, "transfer"), (edited, "edit")):
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"the {what} produced non-finite coordinates")
-
+    edit_index, sculpt, edited, moved = _edit_step(data, transferred, steps, stats)
+    paths = {}
     os.makedirs(out_dir, exist_ok=True)
     if png:
         say("rendering the contact sheet")
@@ -226,5 +183,62 @@ def run_demo(out_dir: str = "demo_out", frames: int | None = None, size: str = "
             from .blendfile import write_blend
             write_blend(p, data, corr, transferred, edited, edit_index, sculpt)
         paths["blend"] = p
+    timings = steps.timings
     timings["total"] = sum(timings.values())
     return DemoResult(paths, timings, stats, transferred, edited, edit_index)
+
+
+def _check_arguments(out_dir, frames, size):
+    """``(DemoSize, frames, out_dir)`` checked; DeformationTransferError on a bad one."""
+    from ...solver.errors import DeformationTransferError
+    if size not in SIZES:
+        raise DeformationTransferError(f"unknown demo size '{size}' (choose from {', '.join(SIZES)})")
+    sz = SIZES[size]
+    k = sz.frames if frames is None else int(frames)
+    if k < 2 or k > 1000:
+        raise DeformationTransferError(f"--frames must be between 2 and 1000, got {k}")
+    out_dir = os.fspath(out_dir)
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise DeformationTransferError(f"--out '{out_dir}' exists and is not a directory")
+    return sz, k, out_dir
+
+
+class _Steps:
+    """Seconds per demo step (``with steps.step(name):``), one progress line per finished step."""
+
+    def __init__(self, say):
+        self.say, self.timings = say, {}
+
+    @contextlib.contextmanager
+    def step(self, name):
+        t0 = time.perf_counter()
+        yield
+        self.timings[name] = time.perf_counter() - t0
+        self.say(f"{name}: {self.timings[name]:.2f} s")
+
+
+def _edit_step(data, transferred, steps, stats):
+    """A bump sculpted on the target at the middle frame, propagated over the transferred walk.
+    Returns ``(edit_index, sculpt (nt, 3), edited (k, nt, 3), moved (nt,) bool)``; the edit's
+    checks go into ``stats``."""
+    from ...solver.errors import DeformationTransferError
+    from ...tooling.procedural import bump
+    Vt, Ft = data.target_world, data.target.triangles
+    k = len(transferred)
+    edit_index = k // 2
+    lm = data.target.landmarks[EDIT_LANDMARK]
+    diag = float(np.linalg.norm(Vt.max(0) - Vt.min(0)))
+    height, radius = 0.04 * diag, 0.12 * diag
+    sculpt = bump(transferred[edit_index], Ft, lm, height, radius)
+    steps.say(f"propagating an edit of frame {edit_index + 1} (a bump at the {EDIT_LANDMARK} landmark)")
+    with steps.step("edit"):
+        edited = propagate_edit(Vt, Ft, transferred, edit_index, sculpt)
+    moved = np.linalg.norm(sculpt - transferred[edit_index], axis=1) > 1e-9
+    stats["edit_frame_error_relative"] = float(
+        np.abs(edited[edit_index] - sculpt).max() / diag)
+    stats["edit_apex_offset_relative"] = [float(np.linalg.norm(edited[i, lm] - transferred[i, lm]) / diag)
+                                          for i in range(k)]
+    for arr, what in ((transferred, "transfer"), (edited, "edit")):
+        if not np.all(np.isfinite(arr)):
+            raise DeformationTransferError(f"the {what} produced non-finite coordinates")
+    return edit_index, sculpt, edited, moved

@@ -31,15 +31,13 @@ own lines on stdout after ``--json``'s. ``main(argv)`` runs the same thing from 
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import os
 import sys
 
-from .. import cli
+from .. import cli, common
+from . import COMMAND_ID, PROG
 
-COMMAND_ID = "deformation_transfer"
-PROG = "blender --command deformation_transfer"
 BLEND_COMMANDS = ("correspond", "transfer", "edit")
 
 _handle = None
@@ -86,7 +84,7 @@ def main(argv=None, stdout=None, stderr=None) -> int:
     if hint:
         err = stderr if stderr is not None else sys.stderr
         print(f"{PROG}: error: {hint}", file=err, flush=True)
-        return cli.EXIT_BAD_INPUT
+        return common.EXIT_BAD_INPUT
     return cli.main(argv, prog=PROG, stdout=stdout, stderr=stderr)
 
 
@@ -119,8 +117,8 @@ def _main_blend(argv, stdout, stderr) -> int:
         from . import shapekeys as shapekey_commands
         if shapekey_commands.wants(argv):
             return shapekey_commands.main(argv, stdout, stderr)
-        parser = cli._Parser(prog=PROG, description="Deformation transfer on objects of a .blend")
-        sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=cli._Parser)
+        parser = common.Parser(prog=PROG, description="Deformation transfer on objects of a .blend")
+        sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=common.Parser)
         runs = {}
         for name, (add, run, text) in _BLEND.items():
             sp = sub.add_parser(name, help=text, description=text)
@@ -129,31 +127,31 @@ def _main_blend(argv, stdout, stderr) -> int:
             runs[name] = run
         chosen = next((a for a in argv if not a.startswith("-")), None)
         if chosen not in runs:
-            raise cli.UsageError(f"--blend works with {', '.join(BLEND_COMMANDS)}, not "
+            raise common.UsageError(f"--blend works with {', '.join(BLEND_COMMANDS)}, not "
                                  f"'{chosen}'" if chosen else "give a command before --blend")
         try:
             args = parser.parse_args(argv)
         except SystemExit as exc:
             return int(exc.code or 0)
-        cli.check_json_out(args)
-        args.reporter = cli.Reporter(chosen, args.json, args.quiet, stdout=stdout, stderr=stderr,
+        common.check_json_out(args)
+        args.reporter = common.Reporter(chosen, args.json, args.quiet, stdout=stdout, stderr=stderr,
                                      json_out=args.json_out)
         code = runs[chosen](args)
-        return cli.EXIT_OK if code is None else int(code)
-    except cli.UsageError as exc:
-        print(f"{PROG}: error: {cli._one_line(exc)}", file=err, flush=True)
-        return cli.EXIT_BAD_INPUT
+        return common.EXIT_OK if code is None else int(code)
+    except common.UsageError as exc:
+        print(f"{PROG}: error: {common.one_line(exc)}", file=err, flush=True)
+        return common.EXIT_BAD_INPUT
     except (ValueError, OSError, RuntimeError) as exc:
         # RuntimeError: bpy operators (open/save) report failures this way
-        print(f"{PROG}: error: {cli._one_line(exc)}", file=err, flush=True)
-        return cli.EXIT_BAD_INPUT
+        print(f"{PROG}: error: {common.one_line(exc)}", file=err, flush=True)
+        return common.EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print(f"{PROG}: error: interrupted; the .blend was not saved", file=err, flush=True)
-        return cli.EXIT_INTERRUPTED
+        return common.EXIT_INTERRUPTED
     except Exception as exc:
         if exc.__class__.__name__ == "Cancelled":
             print(f"{PROG}: error: cancelled; the .blend was not saved", file=err, flush=True)
-            return cli.EXIT_INTERRUPTED
+            return common.EXIT_INTERRUPTED
         raise
 
 
@@ -181,32 +179,35 @@ def _add_frames(p):
 # ---------------------------------------------------------------------- shared blend steps
 
 class _Session:
-    """Open the .blend, make sure the add-on's scene settings exist, find the objects."""
+    """Open the .blend, make sure the add-on's scene settings exist, find the objects.
 
-    def __init__(self, args):
+    ``output``: the file the command writes besides the .blend (its ``--pc2`` or ``--out``), or
+    None; ``output_option``: that option as the message names it when nothing would be written;
+    ``check_output``: check ``output`` now, before the file is opened (``--pc2``);
+    ``target_may_be_new``: ``--target`` names an object the command may create (``edit``).
+    """
+
+    def __init__(self, args, output, output_option, check_output=False, target_may_be_new=False):
         import bpy
         self.bpy = bpy
         path = os.path.abspath(args.blend)
         if not os.path.isfile(path):
-            raise cli.UsageError(f"--blend '{args.blend}' is not a file")
-        if getattr(args, "pc2", None):
-            cli.check_output_path(args.pc2, [path])
-        if not args.save and not getattr(args, "pc2", None) and not getattr(args, "out", None):
-            raise cli.UsageError("nothing would be written: give --save"
-                                 + (" and/or --pc2 FILE" if hasattr(args, "frame_start") else
-                                    " and/or --out CORR.npz"))
+            raise common.UsageError(f"--blend '{args.blend}' is not a file")
+        if check_output and output:
+            common.check_output_path(output, [path])
+        if not args.save and not output:
+            raise common.UsageError(f"nothing would be written: give --save and/or {output_option}")
         self.path = path
         args.reporter.progress(f"opening '{args.blend}'")
         bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
-        from ..demo.blendfile import ensure_registered
-        self.registered_here = ensure_registered()
+        from ...blender import addon
+        self.registered_here = addon.ensure_registered()
         self.scene = bpy.context.scene
         self.view_layer = bpy.context.view_layer
         try:
             self.settings = self.scene.deformation_transfer
             self.source = self._object(args.source, "source")
-            self.target = None if getattr(args, "_target_may_be_new", False) else \
-                self._object(args.target, "target")
+            self.target = None if target_may_be_new else self._object(args.target, "target")
         except BaseException:
             self.close()
             raise
@@ -216,7 +217,7 @@ class _Session:
         obj = self.bpy.data.objects.get(name)
         if obj is None:
             meshes = sorted(o.name for o in self.bpy.data.objects if o.type == 'MESH')
-            raise cli.UsageError(f"--{role} '{name}': no such object in the file (mesh objects: "
+            raise common.UsageError(f"--{role} '{name}': no such object in the file (mesh objects: "
                                  f"{', '.join(meshes[:12]) or 'none'})")
         geometry.check_mesh_object(obj, role)
         return obj
@@ -225,7 +226,7 @@ class _Session:
         start = self.scene.frame_start if args.frame_start is None else args.frame_start
         end = self.scene.frame_end if args.frame_end is None else args.frame_end
         if end < start:
-            raise cli.UsageError(f"the frame range {start}..{end} is empty")
+            raise common.UsageError(f"the frame range {start}..{end} is empty")
         return int(start), int(end)
 
     def save(self, rep):
@@ -234,13 +235,8 @@ class _Session:
 
     def close(self):
         if self.registered_here:
-            from ... import unregister
-            unregister()
-
-
-def _report(rep, label):
-    cb = rep.callback(label)
-    return lambda fraction, message="": cb(fraction, message)
+            from ...blender import addon
+            addon.unregister()
 
 
 # ---------------------------------------------------------------------- correspond
@@ -263,7 +259,7 @@ def _add_correspond(p):
 def _run_correspond(args):
     rep = args.reporter
     from ...blender import jobs, pipeline
-    s = _Session(args)
+    s = _Session(args, args.out, "--out CORR.npz")
     try:
         st = s.settings
         st.source, st.target = s.source, s.target
@@ -278,9 +274,9 @@ def _run_correspond(args):
                 item = st.markers.add()
                 item.source_vertex, item.target_vertex = int(a), int(b)
         if len(st.markers) == 0:
-            raise cli.UsageError("no marker pairs: give --markers FILE or store markers in the file")
+            raise common.UsageError("no marker pairs: give --markers FILE or store markers in the file")
         if args.out:
-            cli.check_output_path(args.out, [s.path])
+            common.check_output_path(args.out, [s.path])
         for name, attr in (("fitted", "fitted"), ("threshold", "pair_threshold"),
                            ("w_smooth", "w_smooth"), ("w_identity", "w_identity")):
             v = getattr(args, name)
@@ -290,17 +286,17 @@ def _run_correspond(args):
             st.w_closest = args.w_closest
         rep.progress(f"fitting '{s.source.name}' -> '{s.target.name}' with {len(st.markers)} markers")
         with rep.phase("fit"):
-            res = jobs.run_sync(pipeline.fit_job(s.scene, s.view_layer), _report(rep, "correspond"))
+            res = jobs.run_sync(pipeline.fit_job(s.scene, s.view_layer), rep.callback("correspond"))
         corr = res["correspondence"]
         written = []
         if args.out:
-            cli.write_outputs([(args.out, corr.save, ".npz")])
+            common.write_outputs([(args.out, corr.save, ".npz")])
             written.append(args.out)
         if args.save:
             with rep.phase("save"):
                 s.save(rep)
             written.append(s.path)
-        stats = dict(getattr(corr, "stats", {}) or {})
+        stats = dict(corr.stats)
         return rep.finish({"blend": s.path, "source": s.source.name, "target": s.target.name,
                            "markers": len(st.markers), "pairs": int(len(corr.pairs)),
                            "coverage": stats, "outputs": written},
@@ -322,7 +318,7 @@ def _add_transfer(p):
 def _run_transfer(args):
     rep = args.reporter
     from ...blender import jobs, pipeline
-    s = _Session(args)
+    s = _Session(args, args.pc2, "--pc2 FILE", check_output=True)
     try:
         st = s.settings
         st.source, st.target = s.source, s.target
@@ -338,7 +334,7 @@ def _run_transfer(args):
         rep.progress(f"transferring frames {start}..{end} of '{s.source.name}' onto '{s.target.name}'")
         with rep.phase("transfer"):
             res = jobs.run_sync(pipeline.transfer_job(s.scene, s.view_layer, s.path),
-                                _report(rep, "transfer"))
+                                rep.callback("transfer"))
         written = [res["path"]] if res.get("path") else []
         if args.save:
             with rep.phase("save"):
@@ -364,7 +360,6 @@ def _add_edit(p):
                    help="frame number and the mesh object sculpted from it (repeatable)")
     p.add_argument("--mode", choices=("posed", "reference"), default="posed",
                    help="edit space (default posed: the edited frame is reproduced)")
-    p.set_defaults(_target_may_be_new=True)
 
 
 def _parse_edits(items, session):
@@ -376,12 +371,12 @@ def _parse_edits(items, session):
         except ValueError:
             f = None
         if not sep or f is None or not name:
-            raise cli.UsageError(f"--edit expects FRAME=EDITED_OBJ, got '{item}'")
+            raise common.UsageError(f"--edit expects FRAME=EDITED_OBJ, got '{item}'")
         if f in edits:
-            raise cli.UsageError(f"frame {f} is edited twice")
+            raise common.UsageError(f"frame {f} is edited twice")
         obj = session._object(name, "edit")
         if len(obj.data.vertices) != len(session.source.data.vertices):
-            raise cli.UsageError(f"edited object '{name}' has {len(obj.data.vertices)} vertices, the "
+            raise common.UsageError(f"edited object '{name}' has {len(obj.data.vertices)} vertices, the "
                                  f"source '{session.source.name}' has {len(session.source.data.vertices)}")
         edits[f] = obj
     return edits
@@ -397,12 +392,12 @@ def _output_object(session, name):
     if obj is not None:
         geometry.check_mesh_object(obj, "target")
         if obj == session.source:
-            raise cli.UsageError("--target must not be the source: the result goes on another object")
+            raise common.UsageError("--target must not be the source: the result goes on another object")
         if len(obj.data.vertices) != n:
-            raise cli.UsageError(f"--target '{name}' has {len(obj.data.vertices)} vertices, the "
+            raise common.UsageError(f"--target '{name}' has {len(obj.data.vertices)} vertices, the "
                                  f"source has {n}")
         if any(m.type in ('ARMATURE', 'MESH_CACHE') for m in obj.modifiers) or obj.parent:
-            raise cli.UsageError(f"--target '{name}' has deforming modifiers or a parent; it would "
+            raise common.UsageError(f"--target '{name}' has deforming modifiers or a parent; it would "
                                  "be deformed twice: give a new object name")
         return obj
     me = session.source.data.copy()
@@ -422,53 +417,20 @@ def _run_edit(args):
     rep = args.reporter
     import numpy as np
 
-    from ...blender import geometry, pointcache, safety, shapekeys
-    from ...blender.editing import BATCH_FRAMES, FLOAT32_TOLERANCE
-    from ...editing import EditPropagator
-    s = _Session(args)
+    from ...blender import safety, shapekeys
+    s = _Session(args, args.pc2, "--pc2 FILE", check_output=True, target_may_be_new=True)
     try:
         start, end = s.frames(args)
         edits = _parse_edits(args.edit, s)
         if not args.save and not args.pc2:
-            raise cli.UsageError("nothing would be written: give --save and/or --pc2 FILE")
+            raise common.UsageError("nothing would be written: give --save and/or --pc2 FILE")
         frames = list(range(start, end + 1))
-        n = len(s.source.data.vertices)
         if not args.pc2:  # shape keys hold every frame at once: refused up front above the limit
-            safety.check_shape_key_size(len(frames), n)
-        keys = sorted(edits)
-        with rep.phase("read"):
-            P, F = geometry.read_rest(s.source)
-            # the edited frames' original poses: all the propagator needs besides the batches
-            originals = geometry.read_frames(s.scene, s.source, keys, view_layer=s.view_layer)
-            pairs = {f - start: (originals[i], geometry.read_rest(edits[f])[0]) for i, f in enumerate(keys)}
-        rep.progress(f"propagating {len(keys)} edit(s) over frames {start}..{end}")
-        with rep.phase("edit"):
-            # Blender stores float32: differences below that rounding are not an artist's edit
-            prop = EditPropagator(P, F, None, pairs, mode=args.mode, tolerance=FLOAT32_TOLERANCE)
+            safety.check_shape_key_size(len(frames), len(s.source.data.vertices))
+        prop = _edit_propagator(args, rep, s, edits, start, end)
         tgt = _output_object(s, args.target)
-        inv = np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world))
-        keep, written = [], []
-        report = _report(rep, "edit")
-        # read, propagate and write in batches: a point cache's memory does not grow with the shot
-        with contextlib.ExitStack() as stack:
-            stream = None
-            if args.pc2:
-                stream = stack.enter_context(pointcache.Pc2Stream(os.path.abspath(args.pc2), len(frames),
-                                                                  n, start))
-            for b0 in range(0, len(frames), BATCH_FRAMES):
-                batch = frames[b0:b0 + BATCH_FRAMES]
-                with rep.phase("read"):
-                    X = geometry.read_frames(s.scene, s.source, batch, view_layer=s.view_layer)
-                with rep.phase("edit"):
-                    Y = prop.propagate(X, offset=b0, progress=lambda f, m="", b0=b0, k=len(batch):
-                                       report((b0 + f * k) / len(frames), m))
-                with rep.phase("write"):
-                    local = geometry.apply_matrix(inv, Y)
-                    if stream is not None:
-                        stream.write(local)
-                    else:
-                        keep.append(local.astype(np.float32))
-                del X, Y
+        written = []
+        keep = _propagate_onto(args, rep, s, prop, tgt, frames)
         with rep.phase("write"):
             if args.pc2:
                 written.append(args.pc2)
@@ -486,6 +448,58 @@ def _run_edit(args):
                           f"wrote {', '.join(written)}")
     finally:
         s.close()
+
+
+def _edit_propagator(args, rep, s, edits, start, end):
+    """The EditPropagator of the source's rest mesh and the edited frames (``edits``: scene
+    frame -> edited object); it reads only the edited frames' original poses."""
+    from ...blender import geometry
+    from ...blender.editing import FLOAT32_TOLERANCE
+    from ...editing import EditPropagator
+    keys = sorted(edits)
+    with rep.phase("read"):
+        P, F = geometry.read_rest(s.source)
+        # the edited frames' original poses: all the propagator needs besides the batches
+        originals = geometry.read_frames(s.scene, s.source, keys, view_layer=s.view_layer)
+        pairs = {f - start: (originals[i], geometry.read_rest(edits[f])[0]) for i, f in enumerate(keys)}
+    rep.progress(f"propagating {len(keys)} edit(s) over frames {start}..{end}")
+    with rep.phase("edit"):
+        # Blender stores float32: differences below that rounding are not an artist's edit
+        return EditPropagator(P, F, None, pairs, mode=args.mode, tolerance=FLOAT32_TOLERANCE)
+
+
+def _propagate_onto(args, rep, s, prop, tgt, frames):
+    """Read, propagate and write ``frames`` in batches: a point cache (``--pc2``) is streamed, so
+    its memory does not grow with the shot.  Returns the batches of float32 shape-key coordinates
+    ((b, n, 3) each, in ``tgt``'s object space); none with ``--pc2``."""
+    import numpy as np
+
+    from ...blender import geometry, pointcache
+    from ...blender.editing import BATCH_FRAMES
+    inv = np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world))
+    keep = []
+    report = rep.callback("edit")
+    start = frames[0]
+    with contextlib.ExitStack() as stack:
+        stream = None
+        if args.pc2:
+            stream = stack.enter_context(pointcache.Pc2Stream(
+                os.path.abspath(args.pc2), len(frames), len(s.source.data.vertices), start))
+        for b0 in range(0, len(frames), BATCH_FRAMES):
+            batch = frames[b0:b0 + BATCH_FRAMES]
+            with rep.phase("read"):
+                X = geometry.read_frames(s.scene, s.source, batch, view_layer=s.view_layer)
+            with rep.phase("edit"):
+                Y = prop.propagate(X, offset=b0, progress=lambda f, m="", b0=b0, k=len(batch):
+                                   report((b0 + f * k) / len(frames), m))
+            with rep.phase("write"):
+                local = geometry.apply_matrix(inv, Y)
+                if stream is not None:
+                    stream.write(local)
+                else:
+                    keep.append(local.astype(np.float32))
+            del X, Y
+    return keep
 
 
 _BLEND = {

@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import os
 
-from .. import cli
+from .. import common
+from . import PROG
 
 FLAGS = ("--shape-keys", "--setup", "--all")
 
@@ -28,8 +29,7 @@ def wants(argv) -> bool:
 
 
 def _parser():
-    from .commands import PROG
-    p = cli._Parser(prog=f"{PROG} transfer",
+    p = common.Parser(prog=f"{PROG} transfer",
                     description="Transfer named shape keys, or run the setups stored in a .blend")
     p.add_argument("command", choices=("transfer",))
     p.add_argument("--blend", required=True, metavar="FILE", help=".blend file to work on")
@@ -61,114 +61,130 @@ def main(argv, stdout=None, stderr=None) -> int:
         args = _parser().parse_args(argv)
     except SystemExit as exc:  # --help
         return int(exc.code or 0)
-    if args.shape_keys and (not args.source or not args.target):
-        raise cli.UsageError("--shape-keys needs --source OBJ and --target OBJ")
-    if not args.shape_keys and (args.source or args.target):
-        raise cli.UsageError("--source/--target go with --shape-keys; --setup and --all use the "
-                             "objects stored in the setups")
-    if args.all and args.keys is not None:
-        raise cli.UsageError("--keys goes with --shape-keys or --setup, not --all")
-    if not args.save:
-        raise cli.UsageError("nothing would be written: give --save")
-    path = os.path.abspath(args.blend)
-    if not os.path.isfile(path):
-        raise cli.UsageError(f"--blend '{args.blend}' is not a file")
-    extra = {}
-    if args.json_out is not None:  # the robust-cli branch's --json-out, where the cli has it
-        if not hasattr(cli, "check_json_out"):
-            raise cli.UsageError("--json-out is not supported by this version")
-        cli.check_json_out(args)
-        extra["json_out"] = args.json_out
-    rep = cli.Reporter("transfer", args.json, args.quiet, stdout=stdout, stderr=stderr, **extra)
+    path = _check_args(args)
+    rep = common.Reporter("transfer", args.json, args.quiet, stdout=stdout, stderr=stderr,
+                          json_out=args.json_out)
     import bpy
 
-    from ...blender import geometry, jobs, pipeline, setups, shapekey_transfer
-    from ..demo.blendfile import ensure_registered
+    from ...blender import addon
     rep.progress(f"opening '{args.blend}'")
     bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
-    registered_here = ensure_registered()
+    registered_here = addon.ensure_registered()
     try:
-        scene, view_layer = bpy.context.scene, bpy.context.view_layer
-        col = setups.items(scene)
-        names = [it.name for it in col]
-
-        def cb(label):
-            c = rep.callback(label)
-            return lambda fraction, message="": c(fraction, message)
         if args.all:
-            with rep.phase("transfer"):
-                res = jobs.run_sync(setups.transfer_all_job(scene, view_layer, path), cb("transfer all"))
-            for name, msg in res["failed"]:
-                print(f"{PROG_ERR}: warning: setup '{name}' not done: {cli._one_line(msg)}",
-                      file=rep.stderr, flush=True)
-            done = [n for n, _ in res["done"]]
-            failed = ", ".join(n for n, _ in res["failed"])
-            _save(args, rep, bpy, path)
-            return rep.finish({"blend": path, "setups_done": done,
-                               "failed": [{"setup": n, "error": m} for n, m in res["failed"]],
-                               "saved": bool(args.save)},
-                              f"transferred {len(done)} setup(s)"
-                              + (f"; not done: {failed}" if failed else "")
-                              + f"; saved {path}")
-        original = getattr(scene, setups.LOADED) if len(col) else None
-        if args.setup is not None:
-            i = setups.find(scene, args.setup)
-            if i is None:
-                raise cli.UsageError(f"--setup '{args.setup}': no such setup in the file (setups: "
-                                     f"{', '.join(names) or 'none'})")
-            setups.activate(scene, i)
-            st = scene.deformation_transfer
-        else:
-            objs = []
-            for role, name in (("source", args.source), ("target", args.target)):
-                obj = bpy.data.objects.get(name)
-                if obj is None:
-                    raise cli.UsageError(f"--{role} '{name}': no such object in the file")
-                geometry.check_mesh_object(obj, role)
-                objs.append(obj)
-            match = next((j for j, it in enumerate(col)
-                          if it.state.source == objs[0] and it.state.target == objs[1]), None)
-            if match is not None:    # the stored setup of this pair
-                setups.activate(scene, match)
-            elif len(col):           # the file's other setups stay as they are: a new one
-                setups.add(scene)
-            st = scene.deformation_transfer
-            st.source, st.target = objs
-            st.source_kind = 'SHAPE_KEYS'
-            st.source_reference = 'REST'
-            if args.correspondence == "identity":
-                jobs.run_sync(pipeline.identity_job(scene, view_layer))
-        if args.overwrite_user_keys:
-            st.shape_keys.overwrite_user_keys = True
-        label = f"setup '{args.setup}'" if args.setup is not None else \
-            f"shape keys of '{st.source.name}' onto '{st.target.name}'"
-        rep.progress(f"transferring {label}")
-        label_src = st.source.name if st.source is not None else None
-        label_tgt = st.target.name if st.target is not None else None
-        with rep.phase("transfer"):
-            res = jobs.run_sync(setups.transfer_job_for_active(scene, view_layer, path, pattern=args.keys),
-                                cb("transfer"))
-        if original is not None and 0 <= original < len(col):
-            setups.activate(scene, original)  # the file keeps its active setup
-        warnings = shapekey_transfer.warnings(res) if res.get("shape_keys") else []
-        for w in warnings:
-            rep.progress("warning: " + w)
-        _save(args, rep, bpy, path)
-        out = {"blend": path, "setup": args.setup, "source": label_src, "target": label_tgt,
-               "transfer_timings": res.get("timings", {}), "warnings": warnings}
-        if res.get("shape_keys"):
-            out.update({k: res[k] for k in ("created", "updated", "skipped", "orphaned")})
-            summary = shapekey_transfer.done_message(res)
-        else:
-            summary = f"transferred {res['timings'].get('frames')} frame(s)"
-        return rep.finish(out, summary + f"; saved {path}")
+            return _run_all(args, rep, bpy, path)
+        return _run_one(args, rep, bpy, path)
     finally:
         if registered_here:
-            from ... import unregister
-            unregister()
+            addon.unregister()
 
 
-PROG_ERR = "blender --command deformation_transfer"
+def _check_args(args) -> str:
+    """The option combinations and the paths checked before the file is opened; returns the
+    .blend's absolute path."""
+    if args.shape_keys and (not args.source or not args.target):
+        raise common.UsageError("--shape-keys needs --source OBJ and --target OBJ")
+    if not args.shape_keys and (args.source or args.target):
+        raise common.UsageError("--source/--target go with --shape-keys; --setup and --all use the "
+                                "objects stored in the setups")
+    if args.all and args.keys is not None:
+        raise common.UsageError("--keys goes with --shape-keys or --setup, not --all")
+    if not args.save:
+        raise common.UsageError("nothing would be written: give --save")
+    path = os.path.abspath(args.blend)
+    if not os.path.isfile(path):
+        raise common.UsageError(f"--blend '{args.blend}' is not a file")
+    common.check_json_out(args)
+    return path
+
+
+def _run_all(args, rep, bpy, path) -> int:
+    """``--all``: every stored setup in turn; a failed setup is a warning, the others are done."""
+    from ...blender import jobs, setups
+    scene, view_layer = bpy.context.scene, bpy.context.view_layer
+    with rep.phase("transfer"):
+        res = jobs.run_sync(setups.transfer_all_job(scene, view_layer, path),
+                            rep.callback("transfer all"))
+    for name, msg in res["failed"]:
+        print(f"{PROG}: warning: setup '{name}' not done: {common.one_line(msg)}",
+              file=rep.stderr, flush=True)
+    done = [n for n, _ in res["done"]]
+    failed = ", ".join(n for n, _ in res["failed"])
+    _save(args, rep, bpy, path)
+    return rep.finish({"blend": path, "setups_done": done,
+                       "failed": [{"setup": n, "error": m} for n, m in res["failed"]],
+                       "saved": bool(args.save)},
+                      f"transferred {len(done)} setup(s)"
+                      + (f"; not done: {failed}" if failed else "")
+                      + f"; saved {path}")
+
+
+def _run_one(args, rep, bpy, path) -> int:
+    """``--setup NAME`` or ``--shape-keys``: one transfer; the file keeps its active setup."""
+    from ...blender import jobs, setups, shapekey_transfer
+    scene, view_layer = bpy.context.scene, bpy.context.view_layer
+    col = setups.items(scene)
+    original = getattr(scene, setups.LOADED) if len(col) else None
+    st = _activate_setup(args, bpy, scene, view_layer, col)
+    if args.overwrite_user_keys:
+        st.shape_keys.overwrite_user_keys = True
+    label = f"setup '{args.setup}'" if args.setup is not None else \
+        f"shape keys of '{st.source.name}' onto '{st.target.name}'"
+    rep.progress(f"transferring {label}")
+    label_src = st.source.name if st.source is not None else None
+    label_tgt = st.target.name if st.target is not None else None
+    with rep.phase("transfer"):
+        res = jobs.run_sync(setups.transfer_job_for_active(scene, view_layer, path, pattern=args.keys),
+                            rep.callback("transfer"))
+    if original is not None and 0 <= original < len(col):
+        setups.activate(scene, original)  # the file keeps its active setup
+    warnings = shapekey_transfer.warnings(res) if res.get("shape_keys") else []
+    for w in warnings:
+        rep.progress("warning: " + w)
+    _save(args, rep, bpy, path)
+    out = {"blend": path, "setup": args.setup, "source": label_src, "target": label_tgt,
+           "transfer_timings": res.get("timings", {}), "warnings": warnings}
+    if res.get("shape_keys"):
+        out.update({k: res[k] for k in ("created", "updated", "skipped", "orphaned")})
+        summary = shapekey_transfer.done_message(res)
+    else:
+        summary = f"transferred {res['timings'].get('frames')} frame(s)"
+    return rep.finish(out, summary + f"; saved {path}")
+
+
+def _activate_setup(args, bpy, scene, view_layer, col):
+    """Make the setup to run the active one and return the scene settings: ``--setup NAME``, or
+    for ``--shape-keys`` the stored setup of that source/target pair (else a new one, the file's
+    other setups kept as they are)."""
+    from ...blender import geometry, jobs, pipeline, setups
+    if args.setup is not None:
+        i = setups.find(scene, args.setup)
+        if i is None:
+            names = [it.name for it in col]
+            raise common.UsageError(f"--setup '{args.setup}': no such setup in the file (setups: "
+                                    f"{', '.join(names) or 'none'})")
+        setups.activate(scene, i)
+        return scene.deformation_transfer
+    objs = []
+    for role, name in (("source", args.source), ("target", args.target)):
+        obj = bpy.data.objects.get(name)
+        if obj is None:
+            raise common.UsageError(f"--{role} '{name}': no such object in the file")
+        geometry.check_mesh_object(obj, role)
+        objs.append(obj)
+    match = next((j for j, it in enumerate(col)
+                  if it.state.source == objs[0] and it.state.target == objs[1]), None)
+    if match is not None:    # the stored setup of this pair
+        setups.activate(scene, match)
+    elif len(col):           # the file's other setups stay as they are: a new one
+        setups.add(scene)
+    st = scene.deformation_transfer
+    st.source, st.target = objs
+    st.source_kind = 'SHAPE_KEYS'
+    st.source_reference = 'REST'
+    if args.correspondence == "identity":
+        jobs.run_sync(pipeline.identity_job(scene, view_layer))
+    return st
 
 
 def _save(args, rep, bpy, path):

@@ -54,7 +54,7 @@ BONE_PARENTS = np.array(
 )
 
 # Shape parameters (lengths in object units, angles in degrees).
-_DEFAULTS = dict(
+SHAPE_DEFAULTS = dict(
     body_length=1.6, body_width=0.55, body_height=0.62, hump=0.0, withers=0.05,
     leg_length=1.0, leg_thickness=0.17, knee_scale=0.78, hoof_scale=1.2,
     neck_length=0.75, neck_angle=55.0, neck_curve=0.0, neck_thickness=0.3,
@@ -455,7 +455,7 @@ def make_creature(kind: str = "horse", target_triangles: int = 5000, seed: int =
     """Build a procedural quadruped.
 
     kind: one of ``KINDS`` (horse, camel, cat, lion, elephant, dog); ``**shape`` overrides any
-    shape parameter (see ``_DEFAULTS``: body_length, leg_length, neck_length, neck_angle, ...).
+    shape parameter (see ``SHAPE_DEFAULTS``: body_length, leg_length, neck_length, neck_angle, ...).
     target_triangles: wanted triangle count (hit within ~2 % above ~1,400; the minimum is
     1,376 = Catmull-Clark level 1). The result has ``V = T/2 + 2`` vertices (closed genus 0).
     seed: picks which chords are refined and, with ``triangulation="random"``, the diagonals.
@@ -466,7 +466,7 @@ def make_creature(kind: str = "horse", target_triangles: int = 5000, seed: int =
     """
     if kind not in KINDS:
         raise ProceduralError(f"unknown creature kind {kind!r} (choose from {', '.join(KINDS)})")
-    bad = set(shape) - set(_DEFAULTS)
+    bad = set(shape) - set(SHAPE_DEFAULTS)
     if bad:
         raise ProceduralError(f"unknown shape parameter(s): {', '.join(sorted(bad))}")
     try:
@@ -477,7 +477,7 @@ def make_creature(kind: str = "horse", target_triangles: int = 5000, seed: int =
         raise ProceduralError("target_triangles must be between 1 and 5,000,000")
     if not (np.isfinite(scale) and scale > 0):
         raise ProceduralError("scale must be a positive finite number")
-    params = dict(_DEFAULTS)
+    params = dict(SHAPE_DEFAULTS)
     params.update(KINDS[kind])
     params.update(shape)
     for k, v in params.items():

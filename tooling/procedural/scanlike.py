@@ -144,12 +144,12 @@ def scanlike_creature(kind, n_vertices, seed=0, thin=True, split_fraction=0.3, s
     ``**placement``: scale, rotation_z, location for ``make_creature``.
     Returns (creature (the base mesh: its vertices are the first of V2), V2, F2).
     """
-    from .creature import KINDS, _DEFAULTS, make_creature
+    from .creature import KINDS, SHAPE_DEFAULTS, make_creature
     if kind not in KINDS:
         raise ProceduralError(f"unknown creature kind {kind!r}")
     shape = {}
     if thin:
-        p = dict(_DEFAULTS)
+        p = dict(SHAPE_DEFAULTS)
         p.update(KINDS[kind])
         shape = {"tail_thickness": THIN * p["tail_thickness"],
                  "leg_thickness": LEGS * p["leg_thickness"]}
