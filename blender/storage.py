@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import BlenderInputError
+
 KEY = "deformation_transfer_correspondence"
 _ARR = "__ndarray__"
 
@@ -20,7 +22,7 @@ def encode(value):
         flat = value.ravel()
         if kind in "iub":
             if flat.size and (flat.max() > 2**31 - 1 or flat.min() < -2**31):
-                raise ValueError("integer array too large to store in the .blend")
+                raise BlenderInputError("integer array too large to store in the .blend")
             data = flat.astype(np.int32)
         else:
             data = flat.astype(np.float64)

@@ -16,6 +16,7 @@ import numpy as np
 
 from scipy.spatial import cKDTree
 
+from ..solver.errors import StaleCorrespondenceError
 from .geometry import as_mesh, bbox_diagonal, closest_points_on_triangles
 
 __all__ = ["FitQuality", "fit_quality", "gap_colors", "coverage_sentence", "describe_regions",
@@ -105,7 +106,7 @@ def fit_quality(corr, Vs, Fs, Vt, Ft, markers=None, n_regions=5):
         Ff, Vo, Fo, ocol = Ft, Vs, Fs, 0
     X = corr.fitted_vertices
     if X.shape[0] != (Vs.shape[0] if corr.fitted == "source" else Vt.shape[0]):
-        raise ValueError("fit_quality: the correspondence was made for other meshes")
+        raise StaleCorrespondenceError("fit_quality: the correspondence was made for other meshes")
     diag = max(bbox_diagonal(Vo), 1e-300)
     used = np.zeros(X.shape[0], dtype=bool)
     used[Ff.ravel()] = True

@@ -25,7 +25,7 @@ import zipfile
 import numpy as np
 from numpy.lib import format as npy_format
 
-from .errors import CorrespondenceFileError
+from ..solver.errors import CorrespondenceFileError
 
 __all__ = ["read_npz", "MAX_MEMBERS", "MAX_RATIO", "MIN_LIMIT_BYTES"]
 
@@ -48,7 +48,7 @@ def _read_header(fh):
     elif version in ((2, 0), (3, 0)):
         shape, fortran, dtype = npy_format.read_array_header_2_0(fh, max_header_size=_MAX_HEADER)
     else:  # pragma: no cover - read_magic only returns those
-        raise ValueError(f"unsupported .npy version {version}")
+        raise CorrespondenceFileError(f"unsupported .npy version {version}")
     return shape, fortran, dtype
 
 

@@ -1,6 +1,7 @@
 """Shared helpers for the file readers/writers: error types and atomic writes.
 
-No bpy.  All errors raised by ``fileio`` are ``FileFormatError`` (a ``ValueError``)
+No bpy.  All errors raised by ``fileio`` are ``FileFormatError`` (a
+``solver.errors.DeformationTransferError``, the project's error root)
 with a one-line, user-facing message that names the file (and the line, where it
 applies).
 """
@@ -13,6 +14,8 @@ import tempfile
 import warnings
 
 import numpy as np
+
+from ..solver.errors import DeformationTransferError
 
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)
@@ -32,7 +35,7 @@ def _size_text(n: int) -> str:
     return f"{n / (1 << 30):.1f} GiB" if n >= 1 << 30 else f"{n / (1 << 20):.0f} MiB"
 
 
-class FileFormatError(ValueError):
+class FileFormatError(DeformationTransferError):
     """A file could not be read or written: one-line message naming the file."""
 
 

@@ -17,8 +17,10 @@ Conventions shared by every subcommand (plug-ins included, see ``SUBCOMMANDS``):
 * every input is read and validated before anything is written, and outputs are written
   to temporary names and renamed at the end, so a failed run leaves no output file.
 
-``main()`` imports nothing heavy: numpy/scipy and the core are imported by the chosen
-subcommand only.
+``main()`` imports only the error family (``solver.errors``, which loads the ``solver`` package)
+before a subcommand is chosen; the rest of the core is imported by the chosen subcommand.
+Errors: every bad input is a ``DeformationTransferError`` (the project's one error root,
+``UsageError`` included) or an ``OSError``; each becomes one ``error:`` line and exit status 2.
 """
 from __future__ import annotations
 
@@ -29,9 +31,10 @@ import importlib.util
 import os
 import sys
 
+from ..solver.errors import Cancelled, DeformationTransferError
 from .common import (EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_OK, PROG, Parser, PoseSequence,
                      Reporter, StagedOutputs, UsageError, check_json_out, check_output_path,
-                     one_line, output_names, read_mesh, read_poses, write_error)
+                     error_line, output_names, read_mesh, read_poses, write_error)
 
 # Subcommand registry: name -> (module, one-line help).  ``module`` None = built in here;
 # otherwise a module path relative to this package (or absolute) exposing
@@ -540,25 +543,15 @@ def main(argv=None, prog: str = PROG, subcommands=None, stdout=None, stderr=None
         with contextlib.redirect_stdout(err) if json_mode else contextlib.nullcontext():
             code = run(args)
         return EXIT_OK if code is None else int(code)
-    except UsageError as exc:
-        print(f"{prog}: error: {one_line(exc)}", file=err, flush=True)
-        return EXIT_BAD_INPUT
-    except (ValueError, OSError) as exc:
-        msg = one_line(exc)
-        if isinstance(exc, OSError) and getattr(exc, "filename", None) and \
-                str(exc.filename) not in msg:
-            msg = f"{msg}: '{exc.filename}'"
-        print(f"{prog}: error: {msg}", file=err, flush=True)
+    except (DeformationTransferError, OSError) as exc:
+        print(f"{prog}: error: {error_line(exc)}", file=err, flush=True)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print(f"{prog}: error: interrupted; nothing was written", file=err, flush=True)
         return EXIT_INTERRUPTED
-    except Exception as exc:
-        # Cancelled from a progress callback, or a bug: still one line, nothing written.
-        if exc.__class__.__name__ == "Cancelled":
-            print(f"{prog}: error: cancelled; nothing was written", file=err, flush=True)
-            return EXIT_INTERRUPTED
-        raise
+    except Cancelled:  # from a progress callback: nothing was written
+        print(f"{prog}: error: cancelled; nothing was written", file=err, flush=True)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

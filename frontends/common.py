@@ -15,11 +15,13 @@ import sys
 import tempfile
 import time
 
+from ..solver.errors import DeformationTransferError
+
 PROG = "deformation-transfer"
 EXIT_OK, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 2, 130
 
 
-class UsageError(Exception):
+class UsageError(DeformationTransferError):
     """Bad command line (raised instead of argparse printing usage and exiting)."""
 
 
@@ -28,6 +30,15 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message):
         raise UsageError(message)
+
+
+def error_line(exc: BaseException) -> str:
+    """The one line a front end prints for an input error: ``one_line(exc)``, and the file name
+    of an OSError that does not name it already."""
+    msg = one_line(exc)
+    if isinstance(exc, OSError) and exc.filename and str(exc.filename) not in msg:
+        msg = f"{msg}: '{exc.filename}'"
+    return msg
 
 
 def one_line(msg) -> str:

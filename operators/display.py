@@ -4,6 +4,8 @@ from __future__ import annotations
 import bpy
 
 from ..blender import colors, geometry, pipeline, storage
+from ..blender.errors import BlenderInputError
+from ..solver.errors import DeformationTransferError
 from . import polls
 
 
@@ -11,7 +13,7 @@ def _stored(context):
     from ..correspondence import Correspondence
     data, meta = storage.load(context.scene)
     if data is None:
-        raise ValueError("No correspondence yet: set markers and run Fit first")
+        raise BlenderInputError("No correspondence yet: set markers and run Fit first")
     return Correspondence.from_dict(data), meta
 
 
@@ -36,9 +38,9 @@ class DT_OT_show_fitted(bpy.types.Operator):
             corr, meta = _stored(context)
             like = src if corr.fitted == "source" else tgt
             if len(like.data.vertices) != len(corr.fitted_vertices):
-                raise ValueError("The stored fitted mesh no longer matches the "
+                raise BlenderInputError("The stored fitted mesh no longer matches the "
                                  f"{corr.fitted} object: Fit again")
-        except ValueError as exc:
+        except DeformationTransferError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         ob = colors.make_preview(context.scene.collection, like, corr.fitted_vertices, scene=context.scene)
@@ -97,11 +99,11 @@ class DT_OT_color_correspondence(bpy.types.Operator):
             corr, meta = _stored(context)
             why = pipeline.stale_reason(meta, src, tgt, s)
             if why and "reference pose" not in why:
-                raise ValueError("Stale correspondence: " + why)
+                raise BlenderInputError("Stale correspondence: " + why)
             Vs = geometry.apply_matrix(geometry.matrix_to_numpy(src.matrix_world), geometry.rest_vertices(src))
             Fs, src_t2p = geometry.mesh_triangles(src.data)
             Ft, tgt_t2p = geometry.mesh_triangles(tgt.data)
-        except ValueError as exc:
+        except DeformationTransferError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         st = colors.source_triangle_colors(Vs, Fs)

@@ -5,6 +5,7 @@ import bpy
 from bpy.props import BoolProperty, IntProperty
 
 from ..blender import editing
+from ..solver.errors import DeformationTransferError
 from .jobs import _JobOperator
 
 
@@ -45,7 +46,7 @@ class DT_OT_edit_make_copy(bpy.types.Operator):
                 if s.obj is None:
                     raise editing.BlenderInputError("Choose the animated object first")
                 copy = editing.make_editable_copy(context, s.obj)
-        except ValueError as exc:
+        except DeformationTransferError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         for ob in context.view_layer.objects:

@@ -7,6 +7,7 @@ import bpy
 from ..blender import pipeline, pointcache
 from ..blender.errors import Cancelled
 from ..blender.jobs import ModalRunner, run_sync
+from ..solver.errors import DeformationTransferError
 
 
 # While a job runs, only view navigation reaches the rest of Blender: undo/redo, deleting
@@ -22,12 +23,12 @@ def tick_outcome(runner):
     """One step of ``runner``: ``None`` while it runs, else ``(status, level, message, value)``
     for the operator to report (``level`` None: report ``done_message(value)`` as INFO).
 
-    Input errors (ValueError) and IDs removed under the job (ReferenceError) become an ERROR
+    Input errors (DeformationTransferError) and IDs removed under the job (ReferenceError) become an ERROR
     report; other exceptions propagate (bugs).
     """
     try:
         res = runner.tick()
-    except ValueError as exc:
+    except DeformationTransferError as exc:
         return {'CANCELLED'}, 'ERROR', str(exc), None
     except ReferenceError:
         return {'CANCELLED'}, 'ERROR', REMOVED_MESSAGE, None
@@ -56,7 +57,7 @@ class _JobOperator:
         except Cancelled:
             self.report({'WARNING'}, "Cancelled")
             return {'CANCELLED'}
-        except ValueError as exc:  # all user-facing input errors are ValueError subclasses
+        except DeformationTransferError as exc:  # every input error (solver/errors.py's family)
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         except ReferenceError:

@@ -5,6 +5,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from ..blender import live, pipeline
+from ..solver.errors import DeformationTransferError
 from . import polls
 
 
@@ -41,7 +42,7 @@ class DT_OT_live(bpy.types.Operator):
                     self.report({'WARNING'}, "Live is not on for this target")
                     return {'CANCELLED'}
                 self.report({'INFO'}, f"Live off: '{tgt.name}' restored")
-        except ValueError as exc:
+        except DeformationTransferError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         return {'FINISHED'}

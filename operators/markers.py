@@ -8,6 +8,7 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..blender import markers_io, pipeline
 from ..blender.errors import BlenderInputError
+from ..solver.errors import DeformationTransferError
 from . import polls
 
 
@@ -73,7 +74,7 @@ class DT_OT_marker_add_pair(bpy.types.Operator):
             for i, m in enumerate(s.markers):
                 if m.source_vertex == a and m.target_vertex == b:
                     raise BlenderInputError(f"The pair ({a}, {b}) is already marker {i + 1}")
-        except ValueError as exc:
+        except DeformationTransferError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         m = s.markers.add()
@@ -179,7 +180,7 @@ class DT_OT_markers_mirror(bpy.types.Operator):
             pipeline.check_markers(markers, src, tgt)
             res = mirror_markers(rest_vertices(src), rest_vertices(tgt), markers, axis=s.mirror_axis,
                                  tolerance=s.mirror_tolerance)
-        except ValueError as exc:
+        except DeformationTransferError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         # everything is decided above; the list changes only here, all pairs at once
@@ -213,7 +214,7 @@ class DT_OT_markers_import(bpy.types.Operator, ImportHelper):
             # always a path (never marker text); '//' is relative to the .blend
             path = bpy.path.abspath(self.filepath)
             pairs = markers_io.read_markers(path, len(src.data.vertices), len(tgt.data.vertices))
-        except (ValueError, OSError) as exc:
+        except (DeformationTransferError, OSError) as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         if not self.append:
@@ -247,7 +248,7 @@ class DT_OT_markers_export(bpy.types.Operator, ExportHelper):
             if s.source is not None and s.target is not None:
                 comment = f"source {s.source.name} -> target {s.target.name}"
             markers_io.write_markers(self.filepath, pairs, comment)
-        except (ValueError, OSError) as exc:
+        except (DeformationTransferError, OSError) as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         self.report({'INFO'}, f"Wrote {len(pairs)} marker pairs to {self.filepath}")

@@ -6,6 +6,7 @@ import bpy
 from bpy.props import BoolProperty
 
 from ..blender import setups, shapekey_transfer
+from ..solver.errors import DeformationTransferError
 from .jobs import _JobOperator
 
 
@@ -93,7 +94,7 @@ class DT_OT_setup_remove(bpy.types.Operator):
     def execute(self, context):
         try:
             setups.remove(context.scene)
-        except ValueError as exc:
+        except DeformationTransferError as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
         return {'FINISHED'}

@@ -9,7 +9,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .errors import MeshError
+from .errors import DeformationTransferError, MeshError
 
 BACKENDS = ("superlu", "cholespy")
 
@@ -52,9 +52,9 @@ def resolve_backend(backend):
     if backend in (None, "auto"):
         return "cholespy" if cholespy_available() else "superlu"
     if backend not in BACKENDS:
-        raise ValueError(f"unknown solver backend {backend!r}; choose one of auto, {', '.join(BACKENDS)}")
+        raise DeformationTransferError(f"unknown solver backend {backend!r}; choose one of auto, {', '.join(BACKENDS)}")
     if backend == "cholespy" and not cholespy_available():
-        raise ValueError("solver backend 'cholespy' was requested but the cholespy package is not installed")
+        raise DeformationTransferError("solver backend 'cholespy' was requested but the cholespy package is not installed")
     return backend
 
 

@@ -197,6 +197,8 @@ def test_subprocess_module_entry_point(files, tmp_path):
 
 def test_plugin_contract_and_clean_json_stdout(capsys, monkeypatch):
     import types
+
+    from deformation_transfer.solver.errors import DeformationTransferError
     mod = types.ModuleType("dt_fake_cli_plugin")
 
     def add_arguments(parser):
@@ -208,7 +210,8 @@ def test_plugin_contract_and_clean_json_stdout(capsys, monkeypatch):
         with args.reporter.phase("work"):
             pass
         if args.value < 0:
-            raise ValueError("value must be non-negative\nsecond line")
+            # the plug-in contract: bad input is the project's error root (issue 11)
+            raise DeformationTransferError("value must be non-negative\nsecond line")
         return args.reporter.finish({"value": args.value}, f"value {args.value}")
 
     mod.add_arguments, mod.run = add_arguments, run

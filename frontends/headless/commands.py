@@ -35,6 +35,7 @@ import contextlib
 import os
 import sys
 
+from ...solver.errors import Cancelled, DeformationTransferError
 from .. import cli, common
 from . import COMMAND_ID, PROG
 
@@ -128,31 +129,26 @@ def _main_blend(argv, stdout, stderr) -> int:
         chosen = next((a for a in argv if not a.startswith("-")), None)
         if chosen not in runs:
             raise common.UsageError(f"--blend works with {', '.join(BLEND_COMMANDS)}, not "
-                                 f"'{chosen}'" if chosen else "give a command before --blend")
+                                    f"'{chosen}'" if chosen else "give a command before --blend")
         try:
             args = parser.parse_args(argv)
         except SystemExit as exc:
             return int(exc.code or 0)
         common.check_json_out(args)
         args.reporter = common.Reporter(chosen, args.json, args.quiet, stdout=stdout, stderr=stderr,
-                                     json_out=args.json_out)
+                                        json_out=args.json_out)
         code = runs[chosen](args)
         return common.EXIT_OK if code is None else int(code)
-    except common.UsageError as exc:
-        print(f"{PROG}: error: {common.one_line(exc)}", file=err, flush=True)
-        return common.EXIT_BAD_INPUT
-    except (ValueError, OSError, RuntimeError) as exc:
+    except (DeformationTransferError, OSError, RuntimeError) as exc:
         # RuntimeError: bpy operators (open/save) report failures this way
         print(f"{PROG}: error: {common.one_line(exc)}", file=err, flush=True)
         return common.EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print(f"{PROG}: error: interrupted; the .blend was not saved", file=err, flush=True)
         return common.EXIT_INTERRUPTED
-    except Exception as exc:
-        if exc.__class__.__name__ == "Cancelled":
-            print(f"{PROG}: error: cancelled; the .blend was not saved", file=err, flush=True)
-            return common.EXIT_INTERRUPTED
-        raise
+    except Cancelled:  # from a job's progress callback
+        print(f"{PROG}: error: cancelled; the .blend was not saved", file=err, flush=True)
+        return common.EXIT_INTERRUPTED
 
 
 def _add_blend_common(p):
@@ -218,7 +214,7 @@ class _Session:
         if obj is None:
             meshes = sorted(o.name for o in self.bpy.data.objects if o.type == 'MESH')
             raise common.UsageError(f"--{role} '{name}': no such object in the file (mesh objects: "
-                                 f"{', '.join(meshes[:12]) or 'none'})")
+                                    f"{', '.join(meshes[:12]) or 'none'})")
         geometry.check_mesh_object(obj, role)
         return obj
 
@@ -377,7 +373,7 @@ def _parse_edits(items, session):
         obj = session._object(name, "edit")
         if len(obj.data.vertices) != len(session.source.data.vertices):
             raise common.UsageError(f"edited object '{name}' has {len(obj.data.vertices)} vertices, the "
-                                 f"source '{session.source.name}' has {len(session.source.data.vertices)}")
+                                    f"source '{session.source.name}' has {len(session.source.data.vertices)}")
         edits[f] = obj
     return edits
 
@@ -395,10 +391,10 @@ def _output_object(session, name):
             raise common.UsageError("--target must not be the source: the result goes on another object")
         if len(obj.data.vertices) != n:
             raise common.UsageError(f"--target '{name}' has {len(obj.data.vertices)} vertices, the "
-                                 f"source has {n}")
+                                    f"source has {n}")
         if any(m.type in ('ARMATURE', 'MESH_CACHE') for m in obj.modifiers) or obj.parent:
             raise common.UsageError(f"--target '{name}' has deforming modifiers or a parent; it would "
-                                 "be deformed twice: give a new object name")
+                                    "be deformed twice: give a new object name")
         return obj
     me = session.source.data.copy()
     me.name = name

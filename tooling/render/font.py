@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .raster import RenderError
+
 __all__ = ["GLYPH_W", "GLYPH_H", "text_mask", "draw_text", "text_width"]
 
 GLYPH_W, GLYPH_H = 5, 7
@@ -89,7 +91,7 @@ def text_mask(text: str, scale: int = 1) -> np.ndarray:
     """Boolean ink mask ``(7 * scale, text_width)`` of one line of text."""
     s = int(scale)
     if s < 1:
-        raise ValueError("text scale must be >= 1")
+        raise RenderError("text scale must be >= 1")
     w = text_width(text, 1)
     mask = np.zeros((GLYPH_H, max(w, 0)), dtype=bool)
     for i, ch in enumerate(text):

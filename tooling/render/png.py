@@ -11,6 +11,8 @@ import zlib
 
 import numpy as np
 
+from ...solver.errors import DeformationTransferError
+
 __all__ = ["write_png", "read_png", "encode_png", "decode_png", "PNGError"]
 
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -18,7 +20,7 @@ _COLOR_TYPES = {1: 0, 3: 2, 4: 6}      # channels -> PNG colour type
 _CHANNELS = {0: 1, 2: 3, 6: 4}
 
 
-class PNGError(ValueError):
+class PNGError(DeformationTransferError):
     """Bad image array or unreadable PNG file."""
 
 

@@ -14,10 +14,12 @@ import math
 
 import numpy as np
 
+from ...solver.errors import DeformationTransferError
+
 __all__ = ["view_rotation", "Framing", "frame_points", "render_mesh", "RenderError"]
 
 
-class RenderError(ValueError):
+class RenderError(DeformationTransferError):
     """Bad mesh, view or image size given to the renderer."""
 
 

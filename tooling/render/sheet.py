@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .raster import RenderError
 from .font import GLYPH_H, draw_text, text_width
 
 __all__ = ["contact_sheet"]
@@ -20,12 +21,12 @@ def contact_sheet(rows, labels=None, captions=None, title: str | None = None, pa
     """
     rows = [list(r) for r in rows]
     if not rows or not any(rows):
-        raise ValueError("contact_sheet needs at least one image")
+        raise RenderError("contact_sheet needs at least one image")
     h, w = np.asarray(next(im for r in rows for im in r)).shape[:2]
     for r in rows:
         for im in r:
             if np.asarray(im).shape[:2] != (h, w):
-                raise ValueError("all contact-sheet images must have the same size")
+                raise RenderError("all contact-sheet images must have the same size")
     line = GLYPH_H * text_scale + 4
     ncol = max(len(r) for r in rows)
     has_caps = captions is not None and any(captions)
