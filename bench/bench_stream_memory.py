@@ -21,7 +21,7 @@ import time
 
 
 _DRIVER = ("import resource, sys\n"
-           "from deformation_transfer import cli\n"
+           "from deformation_transfer.frontends import cli\n"
            "code = cli.main(sys.argv[1:])\n"
            "print('PEAK_KB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\n"
            "sys.exit(code)\n")

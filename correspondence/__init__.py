@@ -8,8 +8,8 @@ No bpy. Public API::
 See docs/ARCHITECTURE.md ("correspondence/ API") for shapes and behaviour.
 """
 
-from ..solver.errors import (CorrespondenceError, MarkerError, CorrespondenceFileError,
-                             StaleCorrespondenceError)
+from .errors import (CorrespondenceError, MarkerError, CorrespondenceFileError,
+                     StaleCorrespondenceError)
 from .geometry import closest_points, SurfaceIndex, vertex_normals, triangle_normals
 from .pairing import pair_triangles
 from .store import Correspondence, mesh_fingerprint

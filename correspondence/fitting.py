@@ -37,7 +37,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..solver.errors import CorrespondenceError, MarkerError
+from .errors import CorrespondenceError, MarkerError
 from .geometry import as_mesh, bbox_diagonal, degenerate_triangles, vertex_normals, SurfaceIndex
 from .pairing import pair_triangles
 from .multifrontal import MultifrontalCholesky

@@ -7,7 +7,7 @@ Lengths are in the mesh's own units. Everything is vectorised over points/triang
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..solver.errors import CorrespondenceError
+from .errors import CorrespondenceError
 
 __all__ = [
     "as_mesh",

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..solver.errors import MarkerError
+from .errors import MarkerError
 from .geometry import bbox_diagonal
 
 __all__ = ["MirrorResult", "mirror_markers", "DEFAULT_TOLERANCE"]

@@ -22,7 +22,7 @@ try:  # optional: small dense kernels are much faster without BLAS threading ove
 except Exception:  # pragma: no cover - depends on the environment
     _threadpool_limits = None
 
-from ..solver.errors import CorrespondenceError
+from .errors import CorrespondenceError
 
 __all__ = ["nested_dissection", "MultifrontalCholesky", "single_threaded_blas"]
 

@@ -46,7 +46,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
-from ..solver.errors import CorrespondenceError
+from .errors import CorrespondenceError
 from .geometry import SurfaceIndex, bbox_diagonal, degenerate_triangles, vertex_normals
 
 __all__ = ["COARSE_ABOVE", "PROXY_TRIANGLES", "proxy_size", "cluster_decimate",

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..solver.errors import MarkerError
+from .errors import MarkerError
 from .geometry import bbox_diagonal
 
 __all__ = ["MarkerSimilarity", "marker_similarity", "check_orientable", "source_map",

@@ -12,7 +12,7 @@ source triangle its nearest compatible target triangle; the union is returned
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..solver.errors import CorrespondenceError
+from .errors import CorrespondenceError
 from .geometry import as_mesh, bbox_diagonal, triangle_normals
 
 __all__ = ["pair_triangles", "nearest_compatible"]

@@ -16,7 +16,7 @@ import numpy as np
 
 from scipy.spatial import cKDTree
 
-from ..solver.errors import StaleCorrespondenceError
+from .errors import StaleCorrespondenceError
 from .geometry import as_mesh, bbox_diagonal, closest_points_on_triangles
 
 __all__ = ["FitQuality", "fit_quality", "gap_colors", "coverage_sentence", "describe_regions",

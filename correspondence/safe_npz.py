@@ -25,7 +25,7 @@ import zipfile
 import numpy as np
 from numpy.lib import format as npy_format
 
-from ..solver.errors import CorrespondenceFileError
+from .errors import CorrespondenceFileError
 
 __all__ = ["read_npz", "MAX_MEMBERS", "MAX_RATIO", "MIN_LIMIT_BYTES"]
 

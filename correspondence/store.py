@@ -26,7 +26,7 @@ import os
 
 import numpy as np
 
-from ..solver.errors import CorrespondenceFileError, StaleCorrespondenceError, CorrespondenceError
+from .errors import CorrespondenceFileError, StaleCorrespondenceError, CorrespondenceError
 from .geometry import as_mesh, bbox_diagonal
 
 __all__ = ["Correspondence", "mesh_fingerprint", "FORMAT_NAME", "FORMAT_VERSION"]

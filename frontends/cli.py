@@ -532,11 +532,11 @@ def main(argv=None, prog: str = PROG, subcommands=None, stdout=None, stderr=None
         if run is None:
             parser.print_help(err)
             return EXIT_BAD_INPUT
-        json_mode = bool(getattr(args, "json", False))
+        json_mode = args.json
         check_json_out(args)
-        args.reporter = Reporter(name, json_mode, getattr(args, "quiet", False),
+        args.reporter = Reporter(name, json_mode, args.quiet,
                                  stdout=stdout if stdout is not None else sys.stdout,
-                                 stderr=err, json_out=getattr(args, "json_out", None))
+                                 stderr=err, json_out=args.json_out)
         args.prog = prog
         # under --json nothing but the one JSON object may reach stdout: stray prints of
         # the core or of a plug-in go to stderr

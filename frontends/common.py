@@ -427,6 +427,5 @@ def write_outputs(items) -> list[str]:
 
 def check_json_out(args) -> None:
     """Refuse a ``--json-out`` path that cannot be written, before any work."""
-    path = getattr(args, "json_out", None)
-    if path is not None:
-        check_output_path(path)
+    if args.json_out is not None:
+        check_output_path(args.json_out)
