@@ -5,8 +5,11 @@
     deformation-transfer transfer --source SRC_REF.obj --target TGT_REF.obj \\
         --correspondence CORR.npz|identity --out OUT_DIR [--pc2 FILE] SRC_POSE_1.obj ...
     deformation-transfer join-pc2 --out ALL.pc2 CHUNK_1.pc2 CHUNK_2.pc2 ...
-    deformation-transfer edit ...     (editing/cli_edit.py)
-    deformation-transfer demo ...     (demo/cli.py)
+    deformation-transfer edit ...     (frontends/edit.py)
+    deformation-transfer demo ...     (frontends/demo/cli.py)
+
+Shared front-end pieces (reporter, mesh and pose reading, output checks and staging) live in
+``frontends/common.py``.
 
 Conventions shared by every subcommand (plug-ins included, see ``SUBCOMMANDS``):
 * exit status 0 on success, 2 on bad input with ONE line ``deformation-transfer: error: ...``

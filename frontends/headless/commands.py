@@ -37,7 +37,7 @@ import sys
 
 from ...solver.errors import Cancelled, DeformationTransferError
 from .. import cli, common
-from . import COMMAND_ID, PROG
+from . import COMMAND_ID, PROG, add_output_arguments
 
 BLEND_COMMANDS = ("correspond", "transfer", "edit")
 
@@ -155,12 +155,7 @@ def _add_blend_common(p):
     p.add_argument("--blend", required=True, metavar="FILE", help=".blend file to work on")
     p.add_argument("--source", required=True, metavar="OBJ", help="source object name")
     p.add_argument("--target", required=True, metavar="OBJ", help="target object name")
-    p.add_argument("--save", action="store_true", help="save the .blend with the results")
-    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    p.add_argument("--json-out", metavar="FILE", default=None,
-                   help="write that JSON object to FILE (atomically): parse this, not stdout, "
-                        "where Blender prints its own lines")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    add_output_arguments(p)
 
 
 def _add_frames(p):
