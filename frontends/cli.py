@@ -20,8 +20,9 @@ Conventions shared by every subcommand (plug-ins included, see ``SUBCOMMANDS``):
 * every input is read and validated before anything is written, and outputs are written
   to temporary names and renamed at the end, so a failed run leaves no output file.
 
-``main()`` imports only the error family (``solver.errors``, which loads the ``solver`` package)
-before a subcommand is chosen; the rest of the core is imported by the chosen subcommand.
+``main()`` imports nothing heavy: only the error family (``solver.errors``; the ``solver`` package
+loads its numerical modules on first use) before a subcommand is chosen; numpy/scipy and the rest
+of the core are imported by the chosen subcommand.
 Errors: every bad input is a ``DeformationTransferError`` (the project's one error root,
 ``UsageError`` included) or an ``OSError``; each becomes one ``error:`` line and exit status 2.
 """

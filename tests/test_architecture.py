@@ -383,3 +383,15 @@ def test_each_rule_is_enforced():
     _, found = _analyse("frontends.headless.commands", ast.parse(
         "import bpy\nfrom ...blender import geometry\nfrom .. import cli\n"), "x.py")
     assert found == []
+
+
+def test_the_command_line_starts_without_numpy():
+    # the error family is all `main()` needs before a subcommand is chosen (solver/__init__.py
+    # loads its numerical modules lazily); --help and usage errors stay instant
+    import subprocess
+    import sys
+    code = ("import sys; from deformation_transfer.frontends import cli; "
+            "from deformation_transfer.solver.errors import DeformationTransferError; "
+            "print(sorted(m for m in ('numpy', 'scipy', 'bpy') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
