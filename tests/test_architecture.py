@@ -4,8 +4,7 @@ Layers (docs/ARCHITECTURE.md, "Packages"):
 
 * core: ``solver``, ``correspondence``, ``editing``, ``fileio`` -- never ``bpy`` (nor Blender's
   other modules), and only the core;
-* tooling: ``tooling`` (procedural data, the renderer) -- no ``bpy``, itself and the core (its
-  error root);
+* tooling: ``tooling`` (procedural data, the renderer) -- no ``bpy``, itself and the core;
 * Blender layer: ``blender``, ``operators``, ``panels`` -- the core and itself;
 * front ends: ``frontends`` -- anything but the add-on entry;
 * the add-on entry: the package's ``__init__.py`` (registration only).
@@ -56,7 +55,7 @@ def _layer(module: str) -> str:
 #: layer -> the layers it may import (its own included)
 ALLOWED = {
     "core": {"core"},
-    "tooling": {"tooling", "core"},  # the core's error root (solver/errors.py)
+    "tooling": {"tooling", "core"},  # the core's error root and primitives
     "Blender layer": {"Blender layer", "core"},
     "front end": {"front end", "Blender layer", "core", "tooling"},
     "entry": {"entry", "front end", "Blender layer", "core", "tooling"},
