@@ -394,3 +394,13 @@ def test_the_command_line_starts_without_numpy():
             "print(sorted(m for m in ('numpy', 'scipy', 'bpy') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_the_architecture_document_lists_every_package():
+    with open(os.path.join(REPO, "docs", "ARCHITECTURE.md"), encoding="utf-8") as fh:
+        text = fh.read()
+    table = text[text.index("## Packages"):text.index("## Dependencies point one way")]
+    rows = [line for line in table.splitlines() if line.startswith("| `")]
+    listed = " ".join(row.split("|")[1] for row in rows)
+    packages = sorted(m.replace(".", "/") + "/" for m in MODULES if m and _is_package(m))
+    assert [p for p in packages if f"`{p}`" not in listed] == []
