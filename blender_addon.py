@@ -1,15 +1,14 @@
 """Registration of the Blender side (called by the package's register()/unregister())."""
 import bpy
 
-from .blender import editing as editing_properties, live, overlay, properties
+from .blender import live, overlay, properties
 from . import blender_cli, operators, panels
 
 _classes = operators.classes + panels.classes
 
 
 def register():
-    properties.register()
-    editing_properties.register()  # scene.deformation_editing (animation editing)
+    properties.register()  # every PropertyGroup and scene property of the add-on
     for cls in _classes:
         bpy.utils.register_class(cls)
     overlay.register()  # no-op in background mode
@@ -22,7 +21,6 @@ def unregister():
     live.unregister()
     overlay.unregister()
     for cls in reversed(_classes):
-        if getattr(cls, "is_registered", False):
+        if cls.is_registered:
             bpy.utils.unregister_class(cls)
     properties.unregister()
-    editing_properties.unregister()

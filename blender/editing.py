@@ -1,7 +1,7 @@
 """Blender side of animation editing (issue 5): settings, the editable copy, the propagate job and
 the transfer-with-edit input. I/O only; the math is in ``editing/``.
 
-Settings live in ``scene.deformation_editing`` (:class:`DT_EditSettings`). The result of a
+Settings live in ``scene.deformation_editing`` (``properties.DT_EditSettings``). The result of a
 propagation is written onto a NEW object (a copy of the animated object's mesh without shape keys,
 modifiers, armature or parent) as one shape key per frame (``blender/shapekeys``) or a PC2 point
 cache (``blender/pointcache``); the animated object is never changed.
@@ -10,91 +10,17 @@ from __future__ import annotations
 
 import time
 
+import bpy
 import numpy as np
 
 from . import geometry, pointcache, safety
 from .errors import BlenderInputError
 from .jobs import Work, read_frames_stepwise
 
-try:
-    import bpy
-    from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, IntProperty, PointerProperty,
-                           StringProperty)
-except ImportError:  # imported outside Blender (documentation tools)
-    bpy = None
-
 RESULT_SUFFIX = " edited"
 # Blender stores float32 coordinates: differences below this fraction of the diagonal are rounding
 # noise of the copy, not an edit (editing/: ``tolerance``).
 FLOAT32_TOLERANCE = 1e-6
-_MODES = [('POSED', "Posed", "The edit is made in the posed frame: that frame is reproduced exactly"),
-          ('REFERENCE', "Reference", "The thesis as written: the edit acts in the reference pose's space")]
-
-
-def _mesh_poll(self, obj):
-    return obj.type == 'MESH'
-
-
-if bpy is not None:
-    class DT_EditedFrame(bpy.types.PropertyGroup):
-        frame: IntProperty(name="Frame", default=1, description="Frame of the animation that was edited")
-        edited: PointerProperty(name="Edited", type=bpy.types.Object, poll=_mesh_poll,
-                                description="Edited copy of that frame (same vertices, same order)")
-
-    class DT_EditSettings(bpy.types.PropertyGroup):
-        obj: PointerProperty(name="Animated", type=bpy.types.Object, poll=_mesh_poll,
-                             description="Animated mesh whose frames are rebuilt with the edits")
-        reference: EnumProperty(
-            name="Reference", default='REST',
-            items=[('REST', "Undeformed mesh", "The mesh without modifiers, armature or shape keys"),
-                   ('FRAME', "Frame", "The evaluated mesh at a chosen frame")])
-        reference_frame: IntProperty(name="Reference frame", default=1)
-        use_scene_range: BoolProperty(name="Scene frame range", default=True)
-        frame_start: IntProperty(name="Start", default=1)
-        frame_end: IntProperty(name="End", default=250)
-        edits: CollectionProperty(type=DT_EditedFrame)
-        active_edit: IntProperty(name="Active edit", default=0)
-        mode: EnumProperty(name="Edit space", default='POSED', items=_MODES)
-        output: EnumProperty(name="Output", default='SHAPE_KEYS',
-                             items=[('SHAPE_KEYS', "Shape keys", "One shape key per frame"),
-                                    ('POINT_CACHE', "Point cache", "A PC2 file and a Mesh Cache modifier")])
-        cache_path: StringProperty(name="Cache file", subtype='FILE_PATH', default="",
-                                   description="PC2 file; empty = next to the .blend",
-                                   **pointcache.path_property_options())
-        result: PointerProperty(name="Result", type=bpy.types.Object,
-                                description="Object holding the last propagated animation")
-        timings: StringProperty(name="Last propagation", default="")
-        # transfer with an edit (thesis 4.4.4), used by the Transfer panel
-        transfer_use_edit: BoolProperty(name="Include an edit", default=False,
-                                        description="Carry an edit of one source frame onto the target")
-        transfer_edit_frame: IntProperty(name="Source frame", default=1,
-                                         description="Source frame that was edited")
-        transfer_edit_object: PointerProperty(name="Edited source", type=bpy.types.Object, poll=_mesh_poll,
-                                              description="Edited copy of that source frame")
-        transfer_edit_mode: EnumProperty(name="Edit space", default='POSED', items=_MODES)
-
-        def frame_range(self, scene):
-            if self.use_scene_range:
-                return scene.frame_start, scene.frame_end
-            return self.frame_start, self.frame_end
-
-    property_classes = (DT_EditedFrame, DT_EditSettings)
-else:
-    property_classes = ()
-
-
-def register():
-    for cls in property_classes:
-        bpy.utils.register_class(cls)
-    bpy.types.Scene.deformation_editing = PointerProperty(type=DT_EditSettings)
-
-
-def unregister():
-    if hasattr(bpy.types.Scene, "deformation_editing"):
-        del bpy.types.Scene.deformation_editing
-    for cls in reversed(property_classes):
-        if getattr(cls, "is_registered", False):
-            bpy.utils.unregister_class(cls)
 
 
 def settings_of(scene):
@@ -166,10 +92,8 @@ def check_inputs(scene, blend_filepath=""):
     if obj is None:
         raise BlenderInputError("Choose the animated object to edit")
     geometry.check_mesh_object(obj, "animated object")
-    start, end = s.frame_range(scene)
-    if end < start:
-        raise BlenderInputError(f"The frame range {start}-{end} is empty")
-    frames = list(range(int(start), int(end) + 1))
+    frames = s.frame_numbers(scene)
+    start, end = frames[0], frames[-1]
     if len(s.edits) == 0:
         raise BlenderInputError("No edited frame: make an editable copy of a frame and sculpt it")
     n = len(obj.data.vertices)
@@ -359,8 +283,6 @@ def transfer_target_frames(scene, src, frames, src_frames, Vs, Fs, Vt, Ft, pairs
                            source_map=None):
     """Target reference frames (m_t, 3, 3) carrying the edit of one source frame, or None when the
     Transfer panel's "Include an edit" is off (or the edit moves nothing). Raises on bad input."""
-    if not hasattr(scene, "deformation_editing"):
-        return None
     s = settings_of(scene)
     if not s.transfer_use_edit:
         return None

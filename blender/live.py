@@ -268,7 +268,7 @@ def _check_pair(scene, src, tgt):
     ps = pair_settings(scene, src, tgt)
     if ps.meta is None:
         raise BlenderInputError("No correspondence yet: set markers and run Fit first")
-    why = pipeline.stale_reason(ps.meta, src, tgt, ps, check_shapes=False)
+    why = pipeline.stale_reason(ps.meta, src, tgt, ps, check_shapes=False, check_markers=False)
     if why:
         raise BlenderInputError("Stale correspondence: " + why)
     return ps
@@ -277,7 +277,7 @@ def _check_pair(scene, src, tgt):
 def _load_correspondence(ps, src, tgt, Vs, Fs, Ft):
     from ..correspondence import Correspondence
     Vs_check, Vt_check = pipeline.check_space_vertices(ps, src, tgt, Vs)
-    why = pipeline.stale_reason(ps.meta, src, tgt, ps, Vs_check, Vt_check)
+    why = pipeline.stale_reason(ps.meta, src, tgt, ps, Vs_check, Vt_check, check_markers=False)
     if why:
         raise BlenderInputError("Stale correspondence: " + why)
     corr = Correspondence.from_dict(ps.correspondence_data())
@@ -403,7 +403,7 @@ def _solve(entry, scene, depsgraph, view_layer=None):
         if ps.source_reference == 'REST':
             Vs = geometry.apply_matrix(geometry.matrix_to_numpy(src.matrix_world), geometry.rest_vertices(src))
         Vs_check, Vt_check = pipeline.check_space_vertices(ps, src, tgt, Vs)
-        why = pipeline.stale_reason(ps.meta, src, tgt, ps, Vs_check, Vt_check)
+        why = pipeline.stale_reason(ps.meta, src, tgt, ps, Vs_check, Vt_check, check_markers=False)
         if why:
             raise BlenderInputError("Stale correspondence: " + why)
         entry.geometry_generation = pipeline._geometry_generation[0]

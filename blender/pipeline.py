@@ -61,13 +61,6 @@ def check_markers(markers, src, tgt):
                                     f"({nt} vertices)")
 
 
-def frame_numbers(settings, scene):
-    start, end = settings.frame_range(scene)
-    if end < start:
-        raise BlenderInputError(f"The frame range {start}-{end} is empty")
-    return list(range(int(start), int(end) + 1))
-
-
 def read_source_reference(scene, settings, src, view_layer=None):
     return geometry.read_reference(scene, src, settings.source_reference,
                                    settings.source_reference_frame, view_layer=view_layer, role="source")
@@ -79,22 +72,14 @@ def _checksum(V):
     return [float(V.sum()), float((V * w[:, None]).sum() / len(V))]
 
 
-def fit_settings_kwargs(settings, n_src_tris, n_tgt_tris):
-    try:
-        schedule = tuple(float(s) for s in settings.w_closest.replace(";", ",").split(",") if s.strip())
-    except ValueError:
-        raise BlenderInputError(f"The closest-point schedule '{settings.w_closest}' is not a list of numbers")
-    if not schedule:
-        raise BlenderInputError("The closest-point schedule is empty")
-    fitted = settings.fitted.lower()
-    if fitted == 'auto':
-        fitted = "source" if n_src_tris <= n_tgt_tris else "target"
-    kw = dict(w_smooth=settings.w_smooth, w_identity=settings.w_identity, w_closest=schedule,
-              pair_threshold=settings.pair_threshold, fitted=fitted)
-    for prop, key in (("auto_orient", "orient"), ("fit_settle", "settle")):  # issue 12
-        if hasattr(settings, prop):
-            kw[key] = bool(getattr(settings, prop))
-    return kw
+def fit_settings(settings):
+    """The validated core ``FitSettings`` of the scene's fit settings (one parser for every front end:
+    ``correspondence.parse_fit_settings``)."""
+    from ..correspondence import parse_fit_settings
+    return parse_fit_settings(w_smooth=settings.w_smooth, w_identity=settings.w_identity,
+                              w_closest=settings.w_closest, w_closest_label="The closest-point schedule",
+                              pair_threshold=settings.pair_threshold, fitted=settings.fitted,
+                              orient=settings.auto_orient, settle=settings.fit_settle)
 
 
 _STAT_KEYS = ("target_paired_fraction", "source_paired_fraction", "mean_distance_relative",
@@ -199,12 +184,13 @@ def store_correspondence(scene, settings, src, tgt, corr, Vs_world, markers):
     storage.store(scene, corr.to_dict(), meta)
 
 
-def stale_reason(meta, src, tgt, settings, Vs=None, Vt=None, check_shapes=True):
+def stale_reason(meta, src, tgt, settings, Vs=None, Vt=None, check_shapes=True, check_markers=True):
     """Why the stored correspondence does not match the current objects ('' when it does).
 
     ``Vs``/``Vt``: the check-space reference shapes (:func:`check_space_vertices`) when already read;
     otherwise they are read here (a frame reference of the source is then not re-evaluated).
     ``check_shapes=False``: names, counts and settings only (no mesh is read).
+    ``check_markers=False``: ``settings`` has no marker list (a live pair's settings).
     """
     if src is None or tgt is None or src.type != 'MESH' or tgt.type != 'MESH':
         return "Source or target missing"
@@ -216,7 +202,7 @@ def stale_reason(meta, src, tgt, settings, Vs=None, Vt=None, check_shapes=True):
             return f"The {role} vertex count changed since the fit ({meta.get(f'{role}_vertices')} -> {nv}): Fit again"
         if int(meta.get(f"{role}_polygons", -1)) != len(obj.data.polygons):
             return f"The {role} faces changed since the fit: Fit again"
-    why = markers_changed(meta, settings)
+    why = markers_changed(meta, settings) if check_markers else ""
     if why:
         return why
     if meta.get("source_reference") != settings.source_reference or (
@@ -241,7 +227,7 @@ def stale_reason(meta, src, tgt, settings, Vs=None, Vt=None, check_shapes=True):
 
 def markers_changed(meta, settings) -> str:
     """'' when the marker list is the one the stored fit used, else the reason (issue 12)."""
-    if "markers" not in meta or not hasattr(settings, "markers"):  # (setups' pair settings: no list)
+    if "markers" not in meta:
         return ""
     then = np.asarray(meta["markers"], dtype=np.int64).reshape(-1, 2)
     if then.shape[0] == 0:  # the identity correspondence uses no markers
@@ -300,7 +286,7 @@ def check_job_objects(src, tgt, output):
 
 def fit_job(scene, view_layer=None):
     """Generator: fit the correspondence for the scene's source/target/markers and store it."""
-    from ..correspondence import FitSettings, fit_correspondence
+    from ..correspondence import fit_correspondence
     settings = settings_of(scene)
     src, tgt = check_objects(settings)
     check_job_objects(src, tgt, 'ANY')
@@ -310,11 +296,11 @@ def fit_job(scene, view_layer=None):
     Vs, Fs = read_source_reference(scene, settings, src, view_layer)
     Vt, Ft = geometry.read_rest(tgt)
     yield Step(0.05, "Read reference meshes")
-    kwargs = fit_settings_kwargs(settings, len(Fs), len(Ft))
+    fit = fit_settings(settings)
     t_read = time.perf_counter() - t0
 
     def work(progress):
-        corr = fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=FitSettings(**kwargs),
+        corr = fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=fit,
                                   progress=progress)
         t_q = time.perf_counter()  # the gap map's measurements, still off the main thread
         return corr, fit_quality_map(corr, Vs, Fs, Vt, Ft, markers), time.perf_counter() - t_q
@@ -323,11 +309,10 @@ def fit_job(scene, view_layer=None):
     # ---- the scene changes only from here on
     t_store = time.perf_counter()
     store_correspondence(scene, settings, src, tgt, corr, Vs, markers)
-    settings.fit_stats = format_stats(getattr(corr, "stats", {}))
+    settings.fit_stats = format_stats(corr.stats)
     skipped = write_gap_map(src, tgt, quality)
-    if hasattr(settings, "fit_regions"):
-        from ..correspondence.quality import describe_regions
-        settings.fit_regions = "; ".join(describe_regions(quality.regions)) if quality else ""
+    from ..correspondence.quality import describe_regions
+    settings.fit_regions = "; ".join(describe_regions(quality.regions)) if quality else ""
     t_all = time.perf_counter() - t0
     return {"correspondence": corr, "read_s": t_read, "total_s": t_all, "quality": quality,
             "quality_s": t_quality, "gap_map_s": time.perf_counter() - t_store, "gap_map_skipped": skipped}
@@ -410,7 +395,7 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
         view_layer = bpy.context.view_layer
     settings = settings_of(scene)
     src, tgt = check_objects(settings)
-    frames = frame_numbers(settings, scene)
+    frames = settings.frame_numbers(scene)
     output = settings.output
     check_job_objects(src, tgt, output)
     if output != 'POINT_CACHE':
@@ -468,15 +453,10 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
             def solve(progress, X=X, share=share):
                 t1 = time.perf_counter()
                 sub = lambda f, m="": progress(0.1 + 0.8 * (share[0] + f * share[1]) / share[2], m)  # noqa: E731
-                try:
-                    out = solver.transfer(X, progress=sub)
-                except TypeError:  # a core without the progress argument
-                    out = solver.transfer(X)
-                return out, time.perf_counter() - t1
+                return solver.transfer(X, progress=sub), time.perf_counter() - t1
             world_rel, dt = yield Work(solve, "Solving transfer")
             t_solve += dt
-            for k, v in dict(getattr(solver, "timings", {})).items():
-                core_timings[k] = v
+            core_timings.update(solver.timings)
             _recheck(settings, src, tgt, n, len(Vt))
             world_rel = np.asarray(world_rel)
             if not np.all(np.isfinite(world_rel)):

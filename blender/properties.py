@@ -1,32 +1,30 @@
-"""Scene-level settings of the add-on (``scene.deformation_transfer``), saved in the .blend."""
+"""Every PropertyGroup of the add-on and the scene properties that hold them, saved in the .blend:
+
+- ``scene.deformation_transfer`` (:class:`DT_Settings`): the active transfer setup;
+- ``scene.deformation_editing`` (:class:`DT_EditSettings`): animation editing (issue 5);
+- ``scene.deformation_transfer_setups`` (:class:`DT_Setup` items), its index and the loaded
+  setup (``blender/setups.py`` holds the logic).
+
+Properties two groups share (the reference pose, the frame range, the output) are written once
+(:func:`_reference_property`, :class:`_FrameRange`, :class:`_Output`); their names inside each
+group are the ones files were saved with, so older .blend files open with their values.
+"""
 from __future__ import annotations
 
 import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
                        PointerProperty, StringProperty)
 
-from . import pointcache, shapekey_props
+from ..correspondence import FitSettings
+from . import frames, pointcache
 
-
-def _fit_defaults():
-    """Defaults of the correspondence fit, taken from the core's FitSettings when it exists."""
-    d = {"w_smooth": 1.0, "w_identity": 0.001, "w_closest": (0.0, 1.0, 50.0, 500.0, 5000.0),
-         "pair_threshold": 0.05}
-    try:
-        import dataclasses
-
-        from ..correspondence import FitSettings
-        fs = FitSettings()
-        for name in d:
-            if hasattr(fs, name):
-                d[name] = getattr(fs, name)
-        del dataclasses
-    except Exception:
-        pass
-    return d
-
-
-_D = _fit_defaults()
+_D = FitSettings()  # the panel's defaults are the core's
+EDIT_MODES = [('POSED', "Posed", "The edit is made in the posed frame: that frame is reproduced exactly"),
+              ('REFERENCE', "Reference", "The thesis as written: the edit acts in the reference pose's space")]
+SOURCE_KINDS = [('ANIMATION', "Animation", "Transfer the source's animation over a frame range "
+                 "(one shape key per frame, or a point cache)"),
+                ('SHAPE_KEYS', "Shape keys", "Transfer the source's named shape keys (blendshapes) "
+                 "with their names, slider ranges and drivers; reference: the source's Basis")]
 
 
 def _mesh_poll(self, obj):
@@ -34,45 +32,94 @@ def _mesh_poll(self, obj):
 
 
 def _redraw(self, context):
-    for window in getattr(context.window_manager, "windows", []):
+    """Redraw the 3D views (the marker overlay); no window manager in background mode."""
+    wm = context.window_manager
+    for window in (wm.windows if wm is not None else ()):
         for area in window.screen.areas:
             if area.type == 'VIEW_3D':
                 area.tag_redraw()
 
 
+def _reference_property(what):
+    """The reference-pose choice of ``what`` ("source mesh", "mesh")."""
+    return EnumProperty(
+        name="Reference", default='REST',
+        items=[('REST', "Undeformed mesh", f"The {what} without modifiers, armature or shape keys"),
+               ('FRAME', "Frame", f"The evaluated {what.split()[0]} at a chosen frame")])
+
+
+def _reference_frame_property():
+    return IntProperty(name="Reference frame", default=1)
+
+
+class _FrameRange:
+    """The frame range of a job: the scene's, or its own ``frame_start``..``frame_end``."""
+    use_scene_range: BoolProperty(name="Scene frame range", default=True)
+    frame_start: IntProperty(name="Start", default=1)
+    frame_end: IntProperty(name="End", default=250)
+
+    def frame_numbers(self, scene):
+        """The frames of the job (a list of ints); raises BlenderInputError on an empty range."""
+        own = (None, None) if self.use_scene_range else (self.frame_start, self.frame_end)
+        return frames.frame_numbers((scene.frame_start, scene.frame_end), *own)
+
+
+class _Output:
+    """Where a job writes its frames: shape keys on the object, or a PC2 point cache."""
+    output: EnumProperty(name="Output", default='SHAPE_KEYS',
+                         items=[('SHAPE_KEYS', "Shape keys", "One shape key per frame"),
+                                ('POINT_CACHE', "Point cache", "A PC2 file and a Mesh Cache modifier")])
+    cache_path: StringProperty(name="Cache file", subtype='FILE_PATH', default="",
+                               description="PC2 file; empty = next to the .blend",
+                               **pointcache.path_property_options())
+
+
+# ---------------------------------------------------------------- named shape keys (issue 13)
+class DT_KeyChoice(bpy.types.PropertyGroup):
+    """One source shape key in the list (``name`` is the key's name)."""
+    use: BoolProperty(name="Transfer", default=True, description="Transfer this shape key")
+
+
+class DT_ShapeKeyOptions(bpy.types.PropertyGroup):
+    choices: CollectionProperty(type=DT_KeyChoice)
+    active_key: IntProperty(name="Active key", default=0)
+    key_filter: StringProperty(
+        name="Filter", default="",
+        description="Only keys whose names match: comma-separated patterns (* ? wildcards; without "
+                    "wildcards, names containing the text); empty = all")
+    overwrite_user_keys: BoolProperty(
+        name="Overwrite user keys", default=False,
+        description="Replace target shape keys of a chosen name that you made yourself (otherwise "
+                    "they are left alone and listed in the report)")
+
+
+# ---------------------------------------------------------------- transfer
 class DT_Marker(bpy.types.PropertyGroup):
     source_vertex: IntProperty(name="Source vertex", min=0, description="0-based source vertex index")
     target_vertex: IntProperty(name="Target vertex", min=0, description="0-based target vertex index")
 
 
-class DT_Settings(bpy.types.PropertyGroup):
+class DT_Settings(_FrameRange, _Output, bpy.types.PropertyGroup):
     source: PointerProperty(name="Source", type=bpy.types.Object, poll=_mesh_poll,
                             description="Animated mesh whose deformation is transferred")
-    source_reference: EnumProperty(
-        name="Reference", default='REST',
-        items=[('REST', "Undeformed mesh", "The source mesh without modifiers, armature or shape keys"),
-               ('FRAME', "Frame", "The evaluated source at a chosen frame")])
-    source_reference_frame: IntProperty(name="Reference frame", default=1)
+    source_reference: _reference_property("source mesh")
+    source_reference_frame: _reference_frame_property()
     target: PointerProperty(name="Target", type=bpy.types.Object, poll=_mesh_poll,
                             description="Mesh that receives the animation (reference: its undeformed "
                                         "mesh, or its Basis shape key)")
-    use_scene_range: BoolProperty(name="Scene frame range", default=True)
-    frame_start: IntProperty(name="Start", default=1)
-    frame_end: IntProperty(name="End", default=250)
-
     markers: CollectionProperty(type=DT_Marker)
     active_marker: IntProperty(name="Active marker", default=0, update=_redraw)
     show_overlay: BoolProperty(name="Show markers", default=True, update=_redraw)
 
-    w_smooth: FloatProperty(name="Smoothness", default=float(_D["w_smooth"]), min=0.0,
+    w_smooth: FloatProperty(name="Smoothness", default=float(_D.w_smooth), min=0.0,
                             description="w_S: keeps neighbouring triangles' deformations alike")
-    w_identity: FloatProperty(name="Identity", default=float(_D["w_identity"]), min=0.0, precision=4,
+    w_identity: FloatProperty(name="Identity", default=float(_D.w_identity), min=0.0, precision=4,
                               description="w_I: keeps triangles close to undeformed")
     w_closest: StringProperty(name="Closest schedule",
-                              default=", ".join(f"{float(w):g}" for w in _D["w_closest"]),
+                              default=", ".join(f"{float(w):g}" for w in _D.w_closest),
                               description="w_C per solve, comma separated (closest points "
                                           "recomputed before each)")
-    pair_threshold: FloatProperty(name="Pair threshold", default=float(_D["pair_threshold"]), min=0.0,
+    pair_threshold: FloatProperty(name="Pair threshold", default=float(_D.pair_threshold), min=0.0,
                                   precision=4, description="Max centroid distance for a triangle "
                                   "pair, relative to the source bounding-box diagonal")
     fitted: EnumProperty(name="Deform", default='AUTO',
@@ -100,25 +147,65 @@ class DT_Settings(bpy.types.PropertyGroup):
         description="Largest distance of a mirror vertex from the mirrored position, relative to "
                     "the mesh's bounding-box diagonal")
 
-    output: EnumProperty(name="Output", default='SHAPE_KEYS',
-                         items=[('SHAPE_KEYS', "Shape keys", "One shape key per frame"),
-                                ('POINT_CACHE', "Point cache", "A PC2 file and a Mesh Cache modifier")])
-    cache_path: StringProperty(name="Cache file", subtype='FILE_PATH', default="",
-                               description="PC2 file; empty = next to the .blend",
-                               **pointcache.path_property_options())
     transfer_timings: StringProperty(name="Last transfer", default="")
 
     # named shape-key transfer (issue 13; blender/shapekey_transfer.py)
-    source_kind: EnumProperty(name="Source kind", default='ANIMATION', items=shapekey_props.SOURCE_KINDS)
-    shape_keys: PointerProperty(type=shapekey_props.DT_ShapeKeyOptions)
-
-    def frame_range(self, scene):
-        if self.use_scene_range:
-            return scene.frame_start, scene.frame_end
-        return self.frame_start, self.frame_end
+    source_kind: EnumProperty(name="Source kind", default='ANIMATION', items=SOURCE_KINDS)
+    shape_keys: PointerProperty(type=DT_ShapeKeyOptions)
 
 
-classes = shapekey_props.classes + (DT_Marker, DT_Settings)
+
+# ---------------------------------------------------------------- animation editing (issue 5)
+class DT_EditedFrame(bpy.types.PropertyGroup):
+    frame: IntProperty(name="Frame", default=1, description="Frame of the animation that was edited")
+    edited: PointerProperty(name="Edited", type=bpy.types.Object, poll=_mesh_poll,
+                            description="Edited copy of that frame (same vertices, same order)")
+
+
+class DT_EditSettings(_FrameRange, _Output, bpy.types.PropertyGroup):
+    obj: PointerProperty(name="Animated", type=bpy.types.Object, poll=_mesh_poll,
+                         description="Animated mesh whose frames are rebuilt with the edits")
+    reference: _reference_property("mesh")
+    reference_frame: _reference_frame_property()
+    edits: CollectionProperty(type=DT_EditedFrame)
+    active_edit: IntProperty(name="Active edit", default=0)
+    mode: EnumProperty(name="Edit space", default='POSED', items=EDIT_MODES)
+    result: PointerProperty(name="Result", type=bpy.types.Object,
+                            description="Object holding the last propagated animation")
+    timings: StringProperty(name="Last propagation", default="")
+    # transfer with an edit (thesis 4.4.4), used by the Transfer panel
+    transfer_use_edit: BoolProperty(name="Include an edit", default=False,
+                                    description="Carry an edit of one source frame onto the target")
+    transfer_edit_frame: IntProperty(name="Source frame", default=1,
+                                     description="Source frame that was edited")
+    transfer_edit_object: PointerProperty(name="Edited source", type=bpy.types.Object, poll=_mesh_poll,
+                                          description="Edited copy of that source frame")
+    transfer_edit_mode: EnumProperty(name="Edit space", default='POSED', items=EDIT_MODES)
+
+
+# ---------------------------------------------------------------- several setups per .blend
+class DT_Setup(bpy.types.PropertyGroup):
+    """One source -> target setup (``name``; its state; its correspondence as an ID property)."""
+    state: PointerProperty(type=DT_Settings)
+
+
+def _on_setup_index(scene, context):
+    from . import setups
+    setups.on_index(scene, context)
+
+
+classes = (DT_KeyChoice, DT_ShapeKeyOptions, DT_Marker, DT_Settings, DT_EditedFrame, DT_EditSettings,
+           DT_Setup)
+
+
+def scene_properties():
+    """``(name, property)`` of every scene property the add-on registers."""
+    from .setups import INDEX, LOADED, SETUPS
+    return (("deformation_transfer", PointerProperty(type=DT_Settings)),
+            ("deformation_editing", PointerProperty(type=DT_EditSettings)),
+            (SETUPS, CollectionProperty(type=DT_Setup)),
+            (INDEX, IntProperty(name="Active setup", default=0, min=0, update=_on_setup_index)),
+            (LOADED, IntProperty(name="Setup in the panels", default=0, options={'HIDDEN'})))
 
 
 @bpy.app.handlers.persistent
@@ -149,22 +236,22 @@ def _handlers():
 def register():
     for cls in classes:
         bpy.utils.register_class(cls)
-    bpy.types.Scene.deformation_transfer = PointerProperty(type=DT_Settings)
+    for name, prop in scene_properties():
+        setattr(bpy.types.Scene, name, prop)
     for name, fn in _handlers():
         if fn not in getattr(bpy.app.handlers, name):
             getattr(bpy.app.handlers, name).append(fn)
-    from . import setups
-    setups.register()  # scene.deformation_transfer_setups (several setups per .blend)
 
 
 def unregister():
-    from . import setups
-    setups.unregister()
+    from . import shapekey_transfer
+    shapekey_transfer.clear_solver_cache()
     for name, fn in _handlers():
         if fn in getattr(bpy.app.handlers, name):
             getattr(bpy.app.handlers, name).remove(fn)
-    if hasattr(bpy.types.Scene, "deformation_transfer"):
-        del bpy.types.Scene.deformation_transfer
+    for name, _prop in reversed(scene_properties()):
+        if hasattr(bpy.types.Scene, name):  # (a failed register() leaves some unset)
+            delattr(bpy.types.Scene, name)
     for cls in reversed(classes):
-        if getattr(cls, "is_registered", False):
+        if cls.is_registered:
             bpy.utils.unregister_class(cls)

@@ -12,10 +12,8 @@ existed open unchanged, and the first Add turns their state into the list's firs
 from __future__ import annotations
 
 import bpy
-from bpy.props import CollectionProperty, IntProperty, PointerProperty
 
 from . import storage
-from .properties import DT_Settings
 from .errors import BlenderInputError
 from .jobs import Step, Work
 
@@ -133,7 +131,8 @@ def activate(scene, i):
         _set_index(scene, i)
 
 
-def _on_index(scene, context):
+def on_index(scene, context):
+    """Update of the setup index (``properties``): activate the chosen setup."""
     if _guard[0]:
         return
     col = items(scene)
@@ -278,34 +277,3 @@ def transfer_all_job(scene, view_layer=None, blend_filepath="", done=None):
     finally:
         activate(scene, original)
     return {"done": out, "failed": failed}
-
-
-# ------------------------------------------------------------------------------ registration
-class DT_Setup(bpy.types.PropertyGroup):
-    """One source -> target setup (``name``; its state; its correspondence as an ID property)."""
-    state: PointerProperty(type=DT_Settings)
-
-
-_registered = []
-
-
-def register():
-    cls = DT_Setup
-    bpy.utils.register_class(cls)
-    _registered.append(cls)
-    setattr(bpy.types.Scene, SETUPS, CollectionProperty(type=cls))
-    setattr(bpy.types.Scene, INDEX, IntProperty(name="Active setup", default=0, min=0, update=_on_index))
-    setattr(bpy.types.Scene, LOADED, IntProperty(name="Setup in the panels", default=0,
-                                                  options={'HIDDEN'}))
-
-
-def unregister():
-    from . import shapekey_transfer
-    shapekey_transfer._solver_cache.clear()
-    for name in (LOADED, INDEX, SETUPS):
-        if hasattr(bpy.types.Scene, name):
-            delattr(bpy.types.Scene, name)
-    while _registered:
-        cls = _registered.pop()
-        if getattr(cls, "is_registered", False):
-            bpy.utils.unregister_class(cls)

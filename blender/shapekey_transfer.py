@@ -351,6 +351,11 @@ def write_keys(tgt, src, order, info, poses_local, actions, owned):
 _solver_cache = {}
 
 
+def clear_solver_cache():
+    """Drop the cached factorizations (the add-on is unregistered)."""
+    _solver_cache.clear()
+
+
 def cached_solver(Vt, Ft, Vs, Fs, corr):
     """The factored :class:`~..solver.TransferSolver` for these reference meshes (world space)
     and correspondence, and whether it was cached: ``(solver, cached)``.  The last one is kept,

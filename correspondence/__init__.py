@@ -15,9 +15,10 @@ from .pairing import pair_triangles
 from .store import Correspondence, mesh_fingerprint
 from .fitting import FitSettings, fit_correspondence, parse_markers, similarity_from_markers
 from .orientation import marker_similarity, check_orientable, source_map
+from .options import parse_fit_settings, parse_weights
 
 __all__ = [
-    "FitSettings", "fit_correspondence", "Correspondence", "pair_triangles", "closest_points",
+    "FitSettings", "parse_fit_settings", "parse_weights", "fit_correspondence", "Correspondence", "pair_triangles", "closest_points",
     "SurfaceIndex", "mesh_fingerprint", "parse_markers", "similarity_from_markers",
     "vertex_normals", "triangle_normals", "marker_similarity", "check_orientable", "source_map",
     "CorrespondenceError", "MarkerError", "CorrespondenceFileError", "StaleCorrespondenceError",

@@ -6,8 +6,9 @@ import bpy
 from bpy.props import IntProperty, StringProperty, BoolProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from ..blender import markers_io, pipeline
+from ..blender import pipeline
 from ..blender.errors import BlenderInputError
+from ..fileio.markers import read_markers, write_markers
 from . import polls
 
 
@@ -212,7 +213,7 @@ class DT_OT_markers_import(bpy.types.Operator, ImportHelper):
             src, tgt = pipeline.check_objects(s, allow_edit_mode=True)
             # always a path (never marker text); '//' is relative to the .blend
             path = bpy.path.abspath(self.filepath)
-            pairs = markers_io.read_markers(path, len(src.data.vertices), len(tgt.data.vertices))
+            pairs = read_markers(path, len(src.data.vertices), len(tgt.data.vertices))
         except (ValueError, OSError) as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}
@@ -246,7 +247,7 @@ class DT_OT_markers_export(bpy.types.Operator, ExportHelper):
             comment = None
             if s.source is not None and s.target is not None:
                 comment = f"source {s.source.name} -> target {s.target.name}"
-            markers_io.write_markers(self.filepath, pairs, comment)
+            write_markers(self.filepath, pairs, comment)
         except (ValueError, OSError) as exc:
             self.report({'ERROR'}, str(exc))
             return {'CANCELLED'}

@@ -219,17 +219,17 @@ def test_undo_removes_the_propagated_result(anim_scene):
 
 
 def test_unregister_leaves_no_editing_class_or_property():
-    from deformation_transfer.blender import editing as bed_mod
+    from deformation_transfer.blender import properties as props_mod
     from deformation_transfer.operators import editing as ops_mod
     from deformation_transfer.panels import editing as pan_mod
     deformation_transfer.unregister()
     try:
         assert not hasattr(bpy.types.Scene, "deformation_editing")
-        assert not any(c.is_registered for c in bed_mod.property_classes + ops_mod.classes + pan_mod.classes)
+        assert not any(c.is_registered for c in props_mod.classes + ops_mod.classes + pan_mod.classes)
     finally:
         deformation_transfer.register()
     assert hasattr(bpy.types.Scene, "deformation_editing")
-    assert all(c.is_registered for c in bed_mod.property_classes + ops_mod.classes + pan_mod.classes)
+    assert all(c.is_registered for c in props_mod.classes + ops_mod.classes + pan_mod.classes)
 
 
 class _Rec:

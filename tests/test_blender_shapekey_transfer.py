@@ -408,11 +408,16 @@ def test_old_layout_file_opens_with_its_setup_and_save_reload_rerun_is_identical
     assert _transfer() == {'FINISHED'}
     path = str(tmp_path / "old.blend")
     # the layout of a file made before the setup list existed: save without its properties
-    setups.unregister()
+    from deformation_transfer.blender import properties
+    listed = [(name, prop) for name, prop in properties.scene_properties()
+              if name in (setups.SETUPS, setups.INDEX, setups.LOADED)]
+    for name, _prop in listed:
+        delattr(bpy.types.Scene, name)
     try:
         bpy.ops.wm.save_as_mainfile(filepath=path)
     finally:
-        setups.register()
+        for name, prop in listed:
+            setattr(bpy.types.Scene, name, prop)
     before = _state(tgt)
     bpy.ops.wm.open_mainfile(filepath=path)
     scene = bpy.context.scene
