@@ -48,10 +48,7 @@ import numpy as np
 from . import geometry, pipeline, storage
 from .errors import BlenderInputError
 
-try:
-    import bpy
-except ImportError:  # documentation tools
-    bpy = None
+import bpy
 
 MARK = "deformation_transfer_live"
 KEY_NAME = "DT Live"
@@ -93,17 +90,15 @@ def report(level, text):
     messages.append((level, text))
     del messages[:-_MAX_MESSAGES]
     shown = False
-    if bpy is not None:
+    if not bpy.app.background and threading.current_thread() is threading.main_thread():
         try:
-            op = getattr(bpy.ops.deformation_transfer, "live_report", None)
-            if op is not None and not bpy.app.background and threading.current_thread() is threading.main_thread():
-                op(level=level, message=text)
-                shown = True
-                for window in bpy.context.window_manager.windows:  # the panel shows the new state
-                    for area in window.screen.areas:
-                        if area.type == 'VIEW_3D':
-                            area.tag_redraw()
-        except Exception:
+            bpy.ops.deformation_transfer.live_report(level=level, message=text)
+            shown = True
+            for window in bpy.context.window_manager.windows:  # the panel shows the new state
+                for area in window.screen.areas:
+                    if area.type == 'VIEW_3D':
+                        area.tag_redraw()
+        except RuntimeError:  # no context for an operator here (a render job): printed below
             shown = False
     if not shown:
         print(f"deformation-transfer: {level.lower()}: {text}", file=sys.stderr)
@@ -155,7 +150,7 @@ def _mark(obj) -> dict:
 
 def _source_of(mark):
     src = mark.get("source_object")
-    if src is not None and getattr(src, "type", None) == 'MESH':
+    if isinstance(src, bpy.types.Object) and src.type == 'MESH':
         return src
     return bpy.data.objects.get(str(mark.get("source", "")))
 
@@ -189,7 +184,7 @@ def status_text(obj) -> str:
 
 # ------------------------------------------------------------------------------ checks, build
 def _check_target_editable(tgt):
-    if tgt.library is not None or getattr(tgt.data, "library", None) is not None:
+    if tgt.library is not None or tgt.data.library is not None:
         raise BlenderInputError(f"The target '{tgt.name}' is linked from a library: Live needs a local mesh")
     users = tgt.data.users - int(tgt.data.use_fake_user)
     if users > 1:
@@ -223,12 +218,12 @@ def pair_settings(scene, src, tgt):
         and scene_meta.get("target") == tgt.name
     ps.from_scene = current
     if current:
-        e = getattr(scene, "deformation_editing", None)
+        e = scene.deformation_editing
         ps.source_reference, ps.source_reference_frame = s.source_reference, int(s.source_reference_frame)
-        ps.use_edit = bool(e is not None and e.transfer_use_edit)
-        ps.edit_frame = int(e.transfer_edit_frame) if e is not None else 1
-        ps.edit_object = e.transfer_edit_object if e is not None else None
-        ps.edit_mode = e.transfer_edit_mode if e is not None else 'POSED'
+        ps.use_edit = bool(e.transfer_use_edit)
+        ps.edit_frame = int(e.transfer_edit_frame)
+        ps.edit_object = e.transfer_edit_object
+        ps.edit_mode = e.transfer_edit_mode
     else:
         ps.source_reference = str(mark.get("source_reference", 'REST'))
         ps.source_reference_frame = int(mark.get("source_reference_frame", 1))
@@ -556,8 +551,6 @@ def rearm(solve_now=False):
     are still live keep their factorization (re-checked by signature); others are dropped."""
     old = dict(_registry)
     _registry.clear()
-    if bpy is None:
-        return
     for obj in bpy.data.objects:
         if not is_live(obj):
             continue
@@ -631,7 +624,7 @@ def on_frame_change(scene, depsgraph=None):
         return
     if depsgraph is None:
         depsgraph = bpy.context.evaluated_depsgraph_get()
-    rendering = getattr(depsgraph, "mode", 'VIEWPORT') == 'RENDER'
+    rendering = depsgraph.mode == 'RENDER'
     for entry in list(_registry.values()):
         if not _of_scene(entry, scene):
             continue
@@ -661,7 +654,7 @@ def on_depsgraph_update(scene, depsgraph=None):
     changed, moved, scene_updated = set(), set(), False
     for u in depsgraph.updates:
         try:
-            idv = getattr(u.id, "original", None) or u.id
+            idv = u.id.original or u.id
             if isinstance(idv, bpy.types.Object):
                 if u.is_updated_geometry or u.is_updated_transform:
                     changed.add(idv.name)
@@ -734,7 +727,7 @@ def register():
             lst.append(fn)
     try:
         rearm(solve_now=False)  # enabling the add-on in a file that has live targets
-    except Exception:  # restricted context while the add-on loads
+    except AttributeError:  # bpy.data is restricted while Blender starts up: load_post re-arms
         pass
 
 

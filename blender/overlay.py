@@ -33,7 +33,7 @@ def _world_co(obj, depsgraph, index):
 def _drawn_depsgraph(context):
     """The view layer's depsgraph as it was last evaluated: draw callbacks must not force a
     re-evaluation (``evaluated_depsgraph_get`` would)."""
-    view_layer = getattr(context, "view_layer", None)
+    view_layer = context.view_layer
     return view_layer.depsgraph if view_layer is not None else None
 
 
@@ -53,7 +53,7 @@ def marker_world_points(context, settings, indices):
 
 def _collect(context):
     scene = context.scene
-    s = getattr(scene, "deformation_transfer", None)
+    s = scene.deformation_transfer if scene is not None else None
     if s is None or not s.show_overlay or len(s.markers) == 0:
         return None
     src, tgt = s.source, s.target

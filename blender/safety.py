@@ -140,10 +140,10 @@ def owned_modifier(obj, type_='MESH_CACHE'):
     The uid is stored on the object; a library override drops that property and renews the uids on
     reload, so for overrides the scenes showing the object also list the cache files of the Mesh
     Cache modifiers the add-on set up (``"MESH_CACHE:<file path>"``)."""
-    uid = obj.get(MODIFIER_PROP) if hasattr(obj, "get") else None
+    uid = obj.get(MODIFIER_PROP)
     if uid is not None:
         for m in obj.modifiers:
-            if getattr(m, "persistent_uid", None) == int(uid) and m.type == type_:
+            if m.persistent_uid == int(uid) and m.type == type_:
                 return m
     signs = set()
     for scene in obj.users_scene:
@@ -173,7 +173,7 @@ def forget_modifier(obj):
 
 # ----------------------------------------------------------------------------------- linked data
 def _library_name(idb):
-    lib = getattr(idb, "library", None)
+    lib = idb.library
     return os.path.basename(lib.filepath) if lib is not None and lib.filepath else "a library"
 
 
@@ -193,7 +193,7 @@ def check_output_object(obj, output: str, role: str = "target"):
             "local (Object > Relations > Make Local) or use a library override")
     if output in ('SHAPE_KEYS', 'MESH_DATA'):
         mesh = obj.data
-        if mesh.library is not None or getattr(mesh, "override_library", None) is not None:
+        if mesh.library is not None or mesh.override_library is not None:
             how = "library override" if obj.override_library is not None else "object"
             what = ("shape keys on it are not saved; use Point cache output, or make" if output == 'SHAPE_KEYS'
                     else "what is written on it (colours) is not saved; make")

@@ -195,7 +195,7 @@ def find(scene, name):
 def transfer_job_for_active(scene, view_layer=None, blend_filepath="", pattern=None):
     """The active setup's transfer: named shape keys or the animation, by its source kind."""
     settings = scene.deformation_transfer
-    if getattr(settings, "source_kind", 'ANIMATION') == 'SHAPE_KEYS':
+    if settings.source_kind == 'SHAPE_KEYS':
         from . import shapekey_transfer
         return shapekey_transfer.transfer_job(scene, view_layer, pattern=pattern)
     from . import pipeline

@@ -222,7 +222,7 @@ def copy_driver(src_fc, tgt_kb, src_key, tgt_key):
         v.type = sv.type
         for st, t in zip(sv.targets, v.targets):
             for prop in _TARGET_PROPS:
-                if not hasattr(st, prop):
+                if not hasattr(st, prop):  # DriverTarget's properties differ between Blender versions
                     continue
                 val = getattr(st, prop)
                 if prop == "id" and val is not None and val == src_key:
@@ -370,8 +370,8 @@ def cached_solver(Vt, Ft, Vs, Fs, corr):
         h.update(str((a.dtype.str, a.shape)).encode())
         h.update(a.tobytes())
     # issue 12: the source turned and scaled into the target's frame by the markers (objects as now)
-    smap = corr.source_map(Vs, Vt) if hasattr(corr, "source_map") else None
-    scale = float(getattr(corr, "motion_scale", 1.0)) if smap is None else 1.0
+    smap = corr.source_map(Vs, Vt)
+    scale = corr.motion_scale if smap is None else 1.0
     key = (h.hexdigest(), scale, None if smap is None else smap.tobytes())
     solver = _solver_cache.get(key)
     if solver is not None:

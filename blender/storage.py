@@ -44,16 +44,13 @@ def encode(value):
 
 
 def _array(prop, dtype):
-    try:
-        a = np.frombuffer(prop, dtype=np.int32 if prop.typecode == 'i' else np.float64)
-        return np.array(a)
-    except Exception:
-        return np.asarray(prop.to_list() if hasattr(prop, "to_list") else list(prop))
+    """An ID-property array (int32 'i' or float64 'd', as :func:`encode` stores them) as numpy."""
+    return np.array(np.frombuffer(prop, dtype=np.int32 if prop.typecode == 'i' else np.float64))
 
 
 def decode(prop):
     """Inverse of :func:`encode` for a value read back from ID properties."""
-    if hasattr(prop, "keys") and not isinstance(prop, dict):
+    if hasattr(prop, "keys") and not isinstance(prop, dict):  # an ID-property group (bpy's type)
         keys = set(prop.keys())
         if _ARR in keys:
             shape = tuple(int(s) for s in prop["shape"])
@@ -71,7 +68,7 @@ def decode(prop):
         return {k: decode(v) for k, v in prop.items()}
     if isinstance(prop, str):
         return prop
-    if hasattr(prop, "to_list"):
+    if hasattr(prop, "to_list"):  # an ID-property array (bpy's type)
         return prop.to_list()
     return prop
 

@@ -5,15 +5,12 @@ import bpy
 from bpy.props import BoolProperty, IntProperty
 
 from ..blender import editing
-from .jobs import _JobOperator
+from . import polls
+from .jobs import JobOperator
 
 
 def _settings(context):
     return editing.settings_of(context.scene)
-
-
-def _has_settings(context):
-    return context.scene is not None and hasattr(context.scene, "deformation_editing")
 
 
 class DT_OT_edit_make_copy(bpy.types.Operator):
@@ -28,7 +25,7 @@ class DT_OT_edit_make_copy(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.scene is not None and hasattr(context.scene, "deformation_editing")
+        return polls.has_scene(cls, context)
 
     def execute(self, context):
         s = _settings(context)
@@ -65,7 +62,7 @@ class DT_OT_edit_add(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _has_settings(context)
+        return polls.has_scene(cls, context)
 
     def execute(self, context):
         s = _settings(context)
@@ -85,12 +82,7 @@ class DT_OT_edit_remove(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if not _has_settings(context):
-            return False
-        if len(context.scene.deformation_editing.edits) == 0:
-            cls.poll_message_set("No edited frames")
-            return False
-        return True
+        return polls.edited_frames(cls, context)
 
     def execute(self, context):
         s = _settings(context)
@@ -103,16 +95,11 @@ class DT_OT_edit_remove(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class DT_OT_edit_propagate(_JobOperator, bpy.types.Operator):
+class DT_OT_edit_propagate(JobOperator, bpy.types.Operator):
     """Rebuild every frame of the animated object with the edits, onto a new object (the original
     is left untouched); Esc cancels"""
     bl_idname = "deformation_transfer.edit_propagate"
     bl_label = "Propagate"
-    bl_options = {'REGISTER', 'UNDO'}
-
-    @classmethod
-    def poll(cls, context):
-        return context.scene is not None and hasattr(context.scene, "deformation_editing")
 
     def make_job(self, context):
         return editing.propagate_job(context.scene, context.view_layer, bpy.data.filepath)

@@ -7,6 +7,7 @@ import bpy
 from ..blender import pipeline, pointcache
 from ..blender.errors import Cancelled
 from ..blender.jobs import ModalRunner, run_sync
+from . import polls
 
 
 # While a job runs, only view navigation reaches the rest of Blender: undo/redo, deleting
@@ -39,7 +40,7 @@ def tick_outcome(runner):
     return {'FINISHED'}, None, "", value
 
 
-class _JobOperator:
+class JobOperator:
     bl_options = {'REGISTER', 'UNDO'}
     _runner = None
     _timer = None
@@ -48,7 +49,7 @@ class _JobOperator:
     # optionally warnings(context, result) -> list of str, reported after a successful run
     @classmethod
     def poll(cls, context):
-        return context.scene is not None and hasattr(context.scene, "deformation_transfer")
+        return polls.has_scene(cls, context)
 
     def execute(self, context):
         try:
@@ -134,11 +135,10 @@ class _JobOperator:
         return {'RUNNING_MODAL'}
 
 
-class DT_OT_fit(_JobOperator, bpy.types.Operator):
+class DT_OT_fit(JobOperator, bpy.types.Operator):
     """Fit the correspondence between the source and target reference meshes from the markers"""
     bl_idname = "deformation_transfer.fit"
     bl_label = "Fit Correspondence"
-    bl_options = {'REGISTER', 'UNDO'}
 
     def make_job(self, context):
         return pipeline.fit_job(context.scene, context.view_layer)
@@ -162,11 +162,10 @@ class DT_OT_fit(_JobOperator, bpy.types.Operator):
         return out
 
 
-class DT_OT_identity(_JobOperator, bpy.types.Operator):
+class DT_OT_identity(JobOperator, bpy.types.Operator):
     """Use the identity correspondence (source and target have the same vertices and faces)"""
     bl_idname = "deformation_transfer.identity_correspondence"
     bl_label = "Identity Correspondence"
-    bl_options = {'REGISTER', 'UNDO'}
 
     def make_job(self, context):
         return pipeline.identity_job(context.scene, context.view_layer)
@@ -175,11 +174,10 @@ class DT_OT_identity(_JobOperator, bpy.types.Operator):
         return f"Identity correspondence: {len(result['correspondence'].pairs)} pairs"
 
 
-class DT_OT_transfer(_JobOperator, bpy.types.Operator):
+class DT_OT_transfer(JobOperator, bpy.types.Operator):
     """Transfer the source's deformation over the frame range onto the target"""
     bl_idname = "deformation_transfer.transfer"
     bl_label = "Transfer"
-    bl_options = {'REGISTER', 'UNDO'}
 
     def make_job(self, context):
         from ..blender import setups  # source kind: animation (pipeline) or named shape keys
@@ -211,25 +209,18 @@ class DT_OT_clear_correspondence(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        from ..blender import storage
-        if context.scene is None or not hasattr(context.scene, "deformation_transfer"):
-            return False
-        if not storage.has_correspondence(context.scene):
-            cls.poll_message_set("No correspondence is stored")
-            return False
-        return True
+        return polls.any_correspondence(cls, context)
 
     def execute(self, context):
         from ..blender import storage
         storage.clear(context.scene)
         s = context.scene.deformation_transfer
         s.fit_stats = ""
-        if hasattr(s, "fit_regions"):  # issue 12: the worst regions and gap maps of that fit
-            s.fit_regions = ""
-            from ..blender import colors
-            for obj in (s.source, s.target):
-                if obj is not None and obj.type == 'MESH':
-                    colors.remove_gap_colors(obj)
+        s.fit_regions = ""  # issue 12: the worst regions and gap maps of that fit
+        from ..blender import colors
+        for obj in (s.source, s.target):
+            if obj is not None and obj.type == 'MESH':
+                colors.remove_gap_colors(obj)
         return {'FINISHED'}
 
 

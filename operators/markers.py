@@ -26,15 +26,10 @@ def _selected_vertex(obj, role):
     return sel[0]
 
 
-def _poll_markers(cls, context):
-    """Cheap poll: there is at least one marker pair."""
-    s = polls.transfer_settings(context)
-    if s is None:
-        return False
-    if len(s.markers) == 0:
-        cls.poll_message_set("No marker pairs")
-        return False
-    return True
+def _chosen_marker(op, s):
+    """The marker index an operator acts on (its ``index``, -1: the active one), or None if absent."""
+    i = op.index if op.index >= 0 else s.active_marker
+    return i if 0 <= i < len(s.markers) else None
 
 
 def _vertex_count(obj):
@@ -94,12 +89,12 @@ class DT_OT_marker_remove(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_markers(cls, context)
+        return polls.markers(cls, context)
 
     def execute(self, context):
         s = context.scene.deformation_transfer
-        i = self.index if self.index >= 0 else s.active_marker
-        if not 0 <= i < len(s.markers):
+        i = _chosen_marker(self, s)
+        if i is None:
             self.report({'ERROR'}, "No marker pair to remove")
             return {'CANCELLED'}
         s.markers.remove(i)
@@ -115,7 +110,7 @@ class DT_OT_marker_clear(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_markers(cls, context)
+        return polls.markers(cls, context)
 
     def execute(self, context):
         s = context.scene.deformation_transfer
@@ -135,12 +130,12 @@ class DT_OT_marker_select(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_markers(cls, context)
+        return polls.markers(cls, context)
 
     def execute(self, context):
         s = context.scene.deformation_transfer
-        i = self.index if self.index >= 0 else s.active_marker
-        if not 0 <= i < len(s.markers):
+        i = _chosen_marker(self, s)
+        if i is None:
             self.report({'ERROR'}, "No such marker pair")
             return {'CANCELLED'}
         s.active_marker = i
@@ -168,7 +163,7 @@ class DT_OT_markers_mirror(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_markers(cls, context) and polls.source_and_target(cls, context)
+        return polls.markers(cls, context) and polls.source_and_target(cls, context)
 
     def execute(self, context):
         from ..blender.geometry import rest_vertices
@@ -238,7 +233,7 @@ class DT_OT_markers_export(bpy.types.Operator, ExportHelper):
 
     @classmethod
     def poll(cls, context):
-        return _poll_markers(cls, context)
+        return polls.markers(cls, context)
 
     def execute(self, context):
         s = context.scene.deformation_transfer

@@ -6,11 +6,8 @@ import bpy
 from bpy.props import BoolProperty
 
 from ..blender import setups, shapekey_transfer
-from .jobs import _JobOperator
-
-
-def _settings(context):
-    return getattr(context.scene, "deformation_transfer", None) if context.scene is not None else None
+from . import polls
+from .jobs import JobOperator
 
 
 class DT_OT_shape_keys_refresh(bpy.types.Operator):
@@ -21,14 +18,10 @@ class DT_OT_shape_keys_refresh(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        s = _settings(context)
-        if s is None or s.source is None or s.source.type != 'MESH':
-            cls.poll_message_set("Choose a source mesh first")
-            return False
-        return True
+        return polls.source_mesh(cls, context)
 
     def execute(self, context):
-        s = _settings(context)
+        s = polls.transfer_settings(context)
         shapekey_transfer.sync_key_list(s.shape_keys, s.source)
         if len(s.shape_keys.choices) == 0:
             self.report({'WARNING'}, f"'{s.source.name}' has no shape keys besides its Basis")
@@ -45,10 +38,10 @@ class DT_OT_shape_keys_select(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return DT_OT_shape_keys_refresh.poll(context)
+        return polls.source_mesh(cls, context)
 
     def execute(self, context):
-        s = _settings(context)
+        s = polls.transfer_settings(context)
         opts = s.shape_keys
         shapekey_transfer.sync_key_list(opts, s.source)
         for item in opts.choices:
@@ -67,7 +60,7 @@ class DT_OT_setup_add(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _settings(context) is not None and hasattr(context.scene, setups.SETUPS)
+        return polls.has_scene(cls, context)
 
     def execute(self, context):
         i = setups.add(context.scene, duplicate=self.duplicate)
@@ -83,7 +76,7 @@ class DT_OT_setup_remove(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        if _settings(context) is None or not hasattr(context.scene, setups.SETUPS):
+        if not polls.has_scene(cls, context):
             return False
         if len(setups.items(context.scene)) <= 1:
             cls.poll_message_set("The last setup cannot be removed")
@@ -99,11 +92,11 @@ class DT_OT_setup_remove(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class DT_OT_transfer_all(_JobOperator, bpy.types.Operator):
+class DT_OT_transfer_all(JobOperator, bpy.types.Operator):
     """Run the transfer of every setup in turn (one progress bar, one undo step)"""
     bl_idname = "deformation_transfer.transfer_all"
     bl_label = "Transfer All"
-    bl_options = {'REGISTER', 'UNDO'}
+    _done = ()  # the setups written so far (make_job starts the list)
 
     def make_job(self, context):
         self._done = []
@@ -122,7 +115,7 @@ class DT_OT_transfer_all(_JobOperator, bpy.types.Operator):
         return out
 
     def _cancelled(self, message):
-        done = getattr(self, "_done", [])
+        done = self._done
         if done:  # keep one undo step for what was written
             self.report({'WARNING'}, f"Cancelled after {len(done)} setup(s) ({', '.join(done)}): "
                                      "Ctrl Z undoes them")

@@ -66,8 +66,6 @@ class DT_PT_setups(bpy.types.Panel):
     def draw(self, context):
         scene = context.scene
         layout = self.layout
-        if not hasattr(scene, setups.SETUPS):
-            return
         row = layout.row()
         if len(setups.items(scene)) == 0:
             row.label(text="One setup (the panels below)", icon='INFO')
