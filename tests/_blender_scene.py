@@ -6,6 +6,15 @@ from __future__ import annotations
 
 import numpy as np
 
+#: points on the tube (``tube()``, radius 0.5, length 4) where the tests put their marker pairs
+MARKER_POINTS = [(0.5, 0, 0), (0, 0.5, 0), (-0.5, 0, 0), (0, -0.5, 0), (0.5, 0, 4), (0, 0.5, 4),
+                 (-0.5, 0, 4), (0, -0.5, 4), (0.5, 0, 2), (-0.5, 0, 2), (0, 0, 0), (0, 0, 4)]
+
+
+def near(V, p):
+    """Index of the vertex of ``V`` (n, 3) nearest to the point ``p`` (3,)."""
+    return int(np.argmin(((V - np.asarray(p)) ** 2).sum(1)))
+
 
 def reset():
     import bpy
@@ -109,3 +118,34 @@ def evaluated_local(obj, frame):
     V = np.array([v.co[:] for v in me.vertices])
     ob.to_mesh_clear()
     return V
+
+
+def run_to_end(runner):
+    """Tick a ``blender.jobs.ModalRunner`` until it ends; returns its outcome tuple."""
+    res = None
+    while res is None:
+        res = runner.tick()
+    return res
+
+
+def cancel_in_worker(runner):
+    """Cancel ``runner`` while its first worker-thread step is running, then run it to its end.
+
+    The worker is held at its start until the cancel was requested, so it cannot finish first
+    (deterministic, no race). Returns ``(busy_in_thread when cancelled, outcome)``.
+    """
+    import threading
+    gate, started = threading.Event(), []
+    real_run_work = runner._run_work
+
+    def gated(fn):
+        started.append(fn)
+        gate.wait(timeout=60)
+        real_run_work(fn)
+    runner._run_work = gated
+    while not started:
+        assert runner.tick(budget_s=0.0) is None
+    busy = runner.busy_in_thread
+    runner.cancel()
+    gate.set()
+    return busy, run_to_end(runner)

@@ -63,3 +63,13 @@ def pytest_unconfigure(config):
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(getattr(config, "_dt_exitstatus", 0))
+
+
+@pytest.fixture(scope="module")
+def registered():
+    """The add-on registered from the source tree for one test module (``pytestmark =
+    pytest.mark.usefixtures("registered")``), unregistered after its last test."""
+    import deformation_transfer
+    deformation_transfer.register()
+    yield
+    deformation_transfer.unregister()

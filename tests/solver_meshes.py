@@ -54,3 +54,12 @@ def wobble(V, k, amplitude=0.25, drift=(0.3, -0.1, 0.05), seed=0):
         R = rotation([0.3, 1.0, 0.2], 0.4 * f)
         out.append(X @ R.T + np.asarray(drift) * f)
     return np.array(out)
+
+
+def wavy_grid(nx, ny, z=0.0):
+    """A wavy open grid of quads on [0, 1]^2: (V (nx*ny, 3), quads ((nx-1)*(ny-1), 4))."""
+    x, y = np.meshgrid(np.linspace(0, 1, nx), np.linspace(0, 1, ny), indexing="ij")
+    V = np.stack([x.ravel(), y.ravel(), z + 0.1 * np.sin(3 * x.ravel()) * y.ravel()], 1)
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1)
+    return V, quads.reshape(-1, 4)

@@ -1,28 +1,16 @@
 """Issue 12 on the Blender side: orientation from the markers at transfer time, staleness when
 the marker list changes, the Mirror Markers operator, and the gap map written after Fit."""
-import os
-import sys
-
 import numpy as np
 import pytest
 
 bpy = pytest.importorskip("bpy")
-sys.path.insert(0, os.path.dirname(__file__))
 import _blender_scene as S  # noqa: E402
 
 import deformation_transfer  # noqa: E402
 from deformation_transfer.blender import colors, pipeline, shapekeys  # noqa: E402
 
 
-@pytest.fixture(scope="module", autouse=True)
-def registered():
-    deformation_transfer.register()
-    yield
-    deformation_transfer.unregister()
-
-
-def _near(V, p):
-    return int(np.argmin(((V - np.asarray(p)) ** 2).sum(1)))
+pytestmark = pytest.mark.usefixtures("registered")  # the add-on, for the whole module (conftest)
 
 
 # one side (x >= 0) of the tubes, and points on the plane x = 0
@@ -42,7 +30,7 @@ def scene():
     s.source, s.target = src, tgt
     for p in POINTS:
         assert bpy.ops.deformation_transfer.marker_add_pair(
-            source_vertex=_near(V, p), target_vertex=_near(V2, p)) == {'FINISHED'}
+            source_vertex=S.near(V, p), target_vertex=S.near(V2, p)) == {'FINISHED'}
     yield bpy.context.scene, src, tgt, V, V2
     S.reset()
 
@@ -166,13 +154,12 @@ def test_mirror_refuses_edit_mode_and_changes_nothing(scene):
 
 def test_panel_shows_the_legend_and_the_worst_regions(scene):
     from deformation_transfer import panels
-    from test_blender_ui import _Layout
+    from _panel_draw import draw_panel
     scene, src, tgt, V, V2 = scene
     s = scene.deformation_transfer
     assert bpy.ops.deformation_transfer.fit() == {'FINISHED'}
     s.fit_regions = "gap 0.65 % on the target near marker 3 (vertex 7)"   # as the Fit writes it
-    log = []
-    panels.DT_PT_correspondence.draw(type("P", (), {"layout": _Layout(log)})(), bpy.context)
+    log = draw_panel(panels.DT_PT_correspondence, bpy.context)
     texts = [kw.get("text", "") for kind, args, kw in log if kind == "label"]
     assert any("magenta" in t for t in texts) and any("red 1 %" in t for t in texts)
     assert "gap 0.65 % on the target near marker 3 (vertex 7)" in texts
@@ -180,7 +167,6 @@ def test_panel_shows_the_legend_and_the_worst_regions(scene):
     ops = [args[0] for kind, args, kw in log if kind == "operator"]
     props = [args[1] for kind, args, kw in log if kind == "prop"]
     assert "auto_orient" in props and "fit_settle" in props
-    log = []
-    panels.DT_PT_markers.draw(type("P", (), {"layout": _Layout(log)})(), bpy.context)
+    log = draw_panel(panels.DT_PT_markers, bpy.context)
     assert "deformation_transfer.markers_mirror" in [a[0] for k, a, kw in log if k == "operator"]
     assert ops

@@ -6,17 +6,14 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 import _blender_scene as S  # noqa: E402
+from _panel_draw import draw_panel  # noqa: E402
 
 import deformation_transfer  # noqa: E402
 from deformation_transfer.blender import editing as bed, jobs, shapekeys  # noqa: E402
 from deformation_transfer.editing import EditPropagator, transfer_with_edit  # noqa: E402
 
 
-@pytest.fixture(scope="module", autouse=True)
-def registered():
-    deformation_transfer.register()
-    yield
-    deformation_transfer.unregister()
+pytestmark = pytest.mark.usefixtures("registered")  # the add-on, for the whole module (conftest)
 
 
 def _world_rest(obj):
@@ -137,23 +134,7 @@ def test_cancel_and_undo_flags(anim_scene):
     _sculpt(bpy.context.view_layer.objects.active)
     n = len(bpy.data.objects)
     runner = jobs.ModalRunner(bed.propagate_job(scene, bpy.context.view_layer))
-    # the worker is held at its start until the cancel was requested (no race with it finishing)
-    import threading
-    gate, started = threading.Event(), []
-    real_run_work = runner._run_work
-
-    def gated(fn):
-        started.append(fn)
-        gate.wait(timeout=60)
-        real_run_work(fn)
-    runner._run_work = gated
-    while not started:
-        assert runner.tick(budget_s=0.0) is None
-    runner.cancel()
-    gate.set()
-    res = None
-    while res is None:
-        res = runner.tick()
+    _busy, res = S.cancel_in_worker(runner)
     assert res == ('CANCELLED', None)
     assert len(bpy.data.objects) == n and s.result is None and scene.frame_current == 6
     for name in ("edit_make_copy", "edit_propagate", "edit_add", "edit_remove"):
@@ -232,24 +213,6 @@ def test_unregister_leaves_no_editing_class_or_property():
     assert all(c.is_registered for c in props_mod.classes + ops_mod.classes + pan_mod.classes)
 
 
-class _Rec:
-    """Recording layout: prop/operator calls are logged, everything else returns a recorder."""
-
-    def __init__(self, log):
-        object.__setattr__(self, "log", log)
-
-    def __getattr__(self, name):
-        if name in ("prop", "operator", "template_list", "label"):
-            def call(*args, **kw):
-                self.log.append((name, args, kw))
-                return type("Props", (), {})()
-            return call
-        return lambda *a, **k: _Rec(self.log)
-
-    def __setattr__(self, name, value):
-        pass
-
-
 def test_panels_draw_real_properties_and_operators(anim_scene):
     from deformation_transfer.panels import editing as pan
     scene, obj = anim_scene
@@ -264,18 +227,11 @@ def test_panels_draw_real_properties_and_operators(anim_scene):
         for cls in pan.classes:
             if not issubclass(cls, bpy.types.Panel):
                 continue
-            log = []
-            fake = type("P", (), {"layout": _Rec(log)})()
-            cls.draw(fake, bpy.context)
-            if hasattr(cls, "draw_header"):
-                cls.draw_header(fake, bpy.context)
-            for kind, args, kw in log:
+            methods = ("draw", "draw_header") if hasattr(cls, "draw_header") else ("draw",)
+            for kind, args, kw in draw_panel(cls, bpy.context, methods):
                 if kind == "prop":
-                    assert args[1] in args[0].bl_rna.properties, args[1]
                     seen.add(args[1])
                 elif kind == "operator":
-                    mod, op = args[0].split(".")
-                    assert getattr(getattr(bpy.ops, mod), op).get_rna_type() is not None
                     seen.add(args[0])
     assert {"obj", "mode", "reference_frame", "cache_path", "transfer_use_edit", "transfer_edit_object",
             "deformation_transfer.edit_make_copy", "deformation_transfer.edit_propagate"} <= seen

@@ -1,33 +1,19 @@
 """Live preview (issue 15), headless through the bpy module: the live target equals the baked
 result on every frame (random order, after a bone change), solve counts (no feedback loops),
 byte-for-byte restore (off, save/reload, undo), two live pairs, bad input, rendering."""
-import os
-import sys
-
 import numpy as np
 import pytest
 
 bpy = pytest.importorskip("bpy")
-sys.path.insert(0, os.path.dirname(__file__))
 import _blender_scene as S  # noqa: E402
 
 import deformation_transfer  # noqa: E402
 from deformation_transfer.blender import live, storage  # noqa: E402
 
-MARKER_POINTS = [(0.5, 0, 0), (0, 0.5, 0), (-0.5, 0, 0), (0, -0.5, 0), (0.5, 0, 4), (0, 0.5, 4),
-                 (-0.5, 0, 4), (0, -0.5, 4), (0.5, 0, 2), (-0.5, 0, 2), (0, 0, 0), (0, 0, 4)]
 FRAMES = (1, 8)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def registered():
-    deformation_transfer.register()
-    yield
-    deformation_transfer.unregister()
-
-
-def _near(V, p):
-    return int(np.argmin(((V - np.asarray(p)) ** 2).sum(1)))
+pytestmark = pytest.mark.usefixtures("registered")  # the add-on, for the whole module (conftest)
 
 
 def _pair(name, offset, own_keys=True, angle=1.2, fit=True):
@@ -50,9 +36,9 @@ def _pair(name, offset, own_keys=True, angle=1.2, fit=True):
     s = bpy.context.scene.deformation_transfer
     s.source, s.target = src, tgt
     s.markers.clear()
-    for p in MARKER_POINTS:
+    for p in S.MARKER_POINTS:
         m = s.markers.add()
-        m.source_vertex, m.target_vertex = _near(V, p), _near(V2, p)
+        m.source_vertex, m.target_vertex = S.near(V, p), S.near(V2, p)
     if fit:
         assert bpy.ops.deformation_transfer.fit() == {'FINISHED'}
     bpy.context.scene.frame_set(FRAMES[0])  # animated values evaluated

@@ -1,21 +1,15 @@
 """Import Markers takes a path, never marker text (issue 10 case 4), headless through bpy."""
 import os
-import sys
 
 import pytest
 
 bpy = pytest.importorskip("bpy")
-sys.path.insert(0, os.path.dirname(__file__))
 import _blender_scene as S  # noqa: E402
 
 import deformation_transfer  # noqa: E402
 
 
-@pytest.fixture(scope="module", autouse=True)
-def registered():
-    deformation_transfer.register()
-    yield
-    deformation_transfer.unregister()
+pytestmark = pytest.mark.usefixtures("registered")  # the add-on, for the whole module (conftest)
 
 
 @pytest.fixture

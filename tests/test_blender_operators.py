@@ -1,31 +1,17 @@
 """Operators of the add-on, headless through the bpy module (registered from the source tree)."""
 import os
-import sys
 
 import numpy as np
 import pytest
 
 bpy = pytest.importorskip("bpy")
-sys.path.insert(0, os.path.dirname(__file__))
 import _blender_scene as S  # noqa: E402
 
 import deformation_transfer  # noqa: E402
 from deformation_transfer.blender import jobs, pipeline, shapekeys, storage  # noqa: E402
 
 
-@pytest.fixture(scope="module", autouse=True)
-def registered():
-    deformation_transfer.register()
-    yield
-    deformation_transfer.unregister()
-
-
-def _near(V, p):
-    return int(np.argmin(((V - np.asarray(p)) ** 2).sum(1)))
-
-
-MARKER_POINTS = [(0.5, 0, 0), (0, 0.5, 0), (-0.5, 0, 0), (0, -0.5, 0), (0.5, 0, 4), (0, 0.5, 4),
-                 (-0.5, 0, 4), (0, -0.5, 4), (0.5, 0, 2), (-0.5, 0, 2), (0, 0, 0), (0, 0, 4)]
+pytestmark = pytest.mark.usefixtures("registered")  # the add-on, for the whole module (conftest)
 
 
 @pytest.fixture
@@ -45,8 +31,8 @@ def rig_scene():
     own.keyframe_insert("value", frame=50)
     s = bpy.context.scene.deformation_transfer
     s.source, s.target = src, tgt
-    for p in MARKER_POINTS:
-        r = bpy.ops.deformation_transfer.marker_add_pair(source_vertex=_near(V, p), target_vertex=_near(V2, p))
+    for p in S.MARKER_POINTS:
+        r = bpy.ops.deformation_transfer.marker_add_pair(source_vertex=S.near(V, p), target_vertex=S.near(V2, p))
         assert r == {'FINISHED'}
     yield bpy.context.scene, src, tgt
     S.reset()
@@ -139,7 +125,7 @@ def test_save_reload_transfer_again_without_refit(rig_scene, tmp_path):
     bpy.ops.wm.open_mainfile(filepath=path)
     scene = bpy.context.scene
     s = scene.deformation_transfer
-    assert s.source.name == "Src" and s.target.name == "Tgt" and len(s.markers) == len(MARKER_POINTS)
+    assert s.source.name == "Src" and s.target.name == "Tgt" and len(s.markers) == len(S.MARKER_POINTS)
     np.testing.assert_array_equal(storage.load(scene)[0]["pairs"], pairs_before)
     assert pipeline.correspondence_status(scene)[0] == 'OK'
     import deformation_transfer.correspondence as corr_mod
@@ -275,33 +261,13 @@ def test_cancel_leaves_scene_unchanged(rig_scene):
         res = runner.tick()
     assert res == ('CANCELLED', None)
     assert _snapshot() == before and scene.frame_current == 3
-    # cancel while the solver runs in its worker thread: the worker is held at its start until
-    # the cancel was requested, so it cannot finish first (deterministic, no race)
-    import threading
-    runner = jobs.ModalRunner(pipeline.transfer_job(scene, bpy.context.view_layer))
-    gate, started = threading.Event(), []
-    real_run_work = runner._run_work
-
-    def gated(fn):
-        started.append(fn)
-        gate.wait(timeout=60)
-        real_run_work(fn)
-    runner._run_work = gated
-    while not started:
-        assert runner.tick(budget_s=0.0) is None
-    assert runner.busy_in_thread
-    runner.cancel()
-    gate.set()
-    res = None
-    while res is None:
-        res = runner.tick()
+    # cancel while the solver runs in its worker thread (held there until the cancel: no race)
+    busy, res = S.cancel_in_worker(jobs.ModalRunner(pipeline.transfer_job(scene, bpy.context.view_layer)))
+    assert busy
     assert res == ('CANCELLED', None)
     assert _snapshot() == before
     # uncancelled modal run finishes and writes
-    runner = jobs.ModalRunner(pipeline.transfer_job(scene, bpy.context.view_layer))
-    res = None
-    while res is None:
-        res = runner.tick()
+    res = S.run_to_end(jobs.ModalRunner(pipeline.transfer_job(scene, bpy.context.view_layer)))
     assert res[0] == 'FINISHED' and len(shapekeys.transfer_keys(tgt)) == scene.frame_end - scene.frame_start + 1
 
 

@@ -1,13 +1,12 @@
 """Named shape-key transfer (issue 13) and several setups per .blend, headless through bpy."""
 import os
-import sys
 
 import numpy as np
 import pytest
 
 bpy = pytest.importorskip("bpy")
-sys.path.insert(0, os.path.dirname(__file__))
 import _blender_scene as S  # noqa: E402
+from _panel_draw import draw_panel  # noqa: E402
 
 import deformation_transfer  # noqa: E402
 from deformation_transfer.blender import jobs, setups, shapekey_transfer, storage  # noqa: E402
@@ -16,11 +15,7 @@ LONG = "Ä" * 31 + "x"  # 63 bytes in UTF-8, the longest shape-key name Blender 
 assert len(LONG.encode()) == 63
 
 
-@pytest.fixture(scope="module", autouse=True)
-def registered():
-    deformation_transfer.register()
-    yield
-    deformation_transfer.unregister()
+pytestmark = pytest.mark.usefixtures("registered")  # the add-on, for the whole module (conftest)
 
 
 # ------------------------------------------------------------------------------ scene helpers
@@ -73,14 +68,6 @@ def _identity_scene():
     return bpy.context.scene, src, tgt
 
 
-def _near(V, p):
-    return int(np.argmin(((V - np.asarray(p)) ** 2).sum(1)))
-
-
-MARKER_POINTS = [(0.5, 0, 0), (0, 0.5, 0), (-0.5, 0, 0), (0, -0.5, 0), (0.5, 0, 4), (0, 0.5, 4),
-                 (-0.5, 0, 4), (0, -0.5, 4), (0.5, 0, 2), (-0.5, 0, 2), (0, 0, 0), (0, 0, 4)]
-
-
 def _fitted_scene():
     S.reset()
     src = _source_with_keys()
@@ -89,9 +76,9 @@ def _fitted_scene():
     tgt = S.mesh_object("Tgt", V2, f2, location=(4, 0, 0), rotation=(0, 0, 0.7), scale=(1.5, 1.5, 1.5))
     s = bpy.context.scene.deformation_transfer
     s.source, s.target, s.source_kind = src, tgt, 'SHAPE_KEYS'
-    for p in MARKER_POINTS:
+    for p in S.MARKER_POINTS:
         item = s.markers.add()
-        item.source_vertex, item.target_vertex = _near(V, p), _near(V2, p)
+        item.source_vertex, item.target_vertex = S.near(V, p), S.near(V2, p)
     assert bpy.ops.deformation_transfer.fit() == {'FINISHED'}
     return bpy.context.scene, src, tgt
 
@@ -423,7 +410,7 @@ def test_old_layout_file_opens_with_its_setup_and_save_reload_rerun_is_identical
     scene = bpy.context.scene
     s = scene.deformation_transfer
     assert s.source.name == "Src" and s.target.name == "Tgt" and s.source_kind == 'SHAPE_KEYS'
-    assert len(s.markers) == len(MARKER_POINTS) and len(setups.items(scene)) == 0
+    assert len(s.markers) == len(S.MARKER_POINTS) and len(setups.items(scene)) == 0
     tgt = bpy.data.objects["Tgt"]
     _same_state(before, _state(tgt))
     assert _transfer() == {'FINISHED'}                 # re-run after reload: identical
@@ -503,36 +490,8 @@ def test_headless_shape_keys_setup_and_all(tmp_path):
 
 
 # ------------------------------------------------------------------------------ panels
-class _Layout:
-    """Records prop()/operator()/template_list() calls; other layout calls give another recorder."""
-
-    def __init__(self, log):
-        object.__setattr__(self, "log", log)
-
-    def __getattr__(self, name):
-        if name in ("prop", "operator", "template_list", "label"):
-            def call(*args, **kw):
-                self.log.append((name, args, kw))
-                return type("R", (), {})()
-            return call
-        return lambda *a, **k: _Layout(self.log)
-
-    def __setattr__(self, name, value):
-        object.__setattr__(self, name, value)
-
-
 def _draw(cls):
-    log = []
-    cls.draw(type("P", (), {"layout": _Layout(log)})(), bpy.context)
-    for kind, args, kw in log:
-        if kind == "prop":
-            assert args[1] in args[0].bl_rna.properties, args[1]
-        elif kind == "operator":
-            mod, op = args[0].split(".")
-            assert getattr(getattr(bpy.ops, mod), op).get_rna_type() is not None
-        elif kind == "template_list":
-            assert args[3] in args[2].bl_rna.properties and args[5] in args[4].bl_rna.properties
-    return log
+    return draw_panel(cls, bpy.context)
 
 
 def test_panels_show_the_key_list_and_the_setups():

@@ -1,46 +1,16 @@
 """Panels and overlay, without a window: panel draw() runs against a recording layout (every
 prop/operator it names must exist), the overlay collects the right marker points."""
-import os
-import sys
-
 import numpy as np
 import pytest
 
 bpy = pytest.importorskip("bpy")
-sys.path.insert(0, os.path.dirname(__file__))
 import _blender_scene as S  # noqa: E402
+from _panel_draw import draw_panel  # noqa: E402
 
 import deformation_transfer  # noqa: E402
 
 
-class _Layout:
-    """Records prop()/operator() calls; every other layout call returns another recorder."""
-
-    def __init__(self, log):
-        self.log = log
-
-    def __getattr__(self, name):
-        if name in ("prop", "operator", "template_list", "label"):
-            def call(*args, **kw):
-                self.log.append((name, args, kw))
-                return _Props()
-            return call
-        return lambda *a, **k: _Layout(self.log)
-
-    def __setattr__(self, name, value):
-        object.__setattr__(self, name, value)
-
-
-class _Props:
-    def __setattr__(self, name, value):
-        object.__setattr__(self, name, value)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def registered():
-    deformation_transfer.register()
-    yield
-    deformation_transfer.unregister()
+pytestmark = pytest.mark.usefixtures("registered")  # the add-on, for the whole module (conftest)
 
 
 def test_panels_draw_and_name_real_properties_and_operators():
@@ -60,17 +30,10 @@ def test_panels_draw_and_name_real_properties_and_operators():
         for cls in panels.classes:
             if not issubclass(cls, bpy.types.Panel):
                 continue
-            log = []
-            fake = type("P", (), {"layout": _Layout(log)})()
-            cls.draw(fake, bpy.context)
-            for kind, args, kw in log:
+            for kind, args, kw in draw_panel(cls, bpy.context):
                 if kind == "prop":
-                    owner, name = args[0], args[1]
-                    assert name in owner.bl_rna.properties, name
-                    seen_props.add(name)
+                    seen_props.add(args[1])
                 elif kind == "operator":
-                    mod, op = args[0].split(".")
-                    assert getattr(getattr(bpy.ops, mod), op).get_rna_type() is not None
                     seen_ops.add(args[0])
         assert {"source", "target", "w_smooth", "pair_threshold", "output"} <= seen_props
         assert {"deformation_transfer.fit", "deformation_transfer.transfer",
@@ -131,8 +94,7 @@ def test_transfer_panel_warns_about_deforming_modifiers_on_the_target():
     s.source, s.target = src, tgt
 
     def labels():
-        log = []
-        panels.DT_PT_transfer.draw(type("P", (), {"layout": _Layout(log)})(), bpy.context)
+        log = draw_panel(panels.DT_PT_transfer, bpy.context)
         return " | ".join(kw.get("text", "") for kind, _, kw in log if kind == "label")
 
     assert "deforming" not in labels()

@@ -7,15 +7,7 @@ import pytest
 
 from deformation_transfer import cli
 from deformation_transfer.fileio import write_markers, write_obj, write_pc2
-
-
-def _grid(nx, ny, z=0.0):
-    """A wavy open grid (quads): (V (n,3), quads list)."""
-    x, y = np.meshgrid(np.linspace(0, 1, nx), np.linspace(0, 1, ny), indexing="ij")
-    V = np.stack([x.ravel(), y.ravel(), z + 0.1 * np.sin(3 * x.ravel()) * y.ravel()], 1)
-    idx = np.arange(nx * ny).reshape(nx, ny)
-    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1)
-    return V, quads.reshape(-1, 4)
+from solver_meshes import wavy_grid
 
 
 @pytest.fixture(scope="module")
@@ -23,8 +15,8 @@ def base(tmp_path_factory):
     """Valid inputs in base/in plus a valid correspondence base/in/corr.npz."""
     d = tmp_path_factory.mktemp("clierr") / "in"
     d.mkdir()
-    Vs, Qs = _grid(6, 5)
-    Vt, Qt = _grid(8, 7)
+    Vs, Qs = wavy_grid(6, 5)
+    Vt, Qt = wavy_grid(8, 7)
     Vt = 1.5 * Vt + 0.2
     write_obj(d / "src.obj", Vs, Qs)
     write_obj(d / "tgt.obj", Vt, Qt)
@@ -123,7 +115,7 @@ def test_pose_problems(base, tmp_path, capsys):
 def test_correspondence_problems(base, tmp_path, capsys):
     root, d = _case(base, tmp_path)
     # a correspondence made for other meshes: same counts, different target shape
-    Vt, Qt = _grid(8, 7)
+    Vt, Qt = wavy_grid(8, 7)
     write_obj(d / "tgt2.obj", 3.0 * Vt[:, [1, 0, 2]], Qt)
     argv = _transfer(d)
     argv[4] = d / "tgt2.obj"

@@ -20,15 +20,7 @@ import pytest
 from deformation_transfer import cli
 from deformation_transfer.correspondence import Correspondence, CorrespondenceFileError
 from deformation_transfer.fileio import read_pc2, write_markers, write_obj
-
-
-def _grid(nx, ny, z=0.0):
-    """A wavy open grid (quads): (V (n,3), quads (q,4))."""
-    x, y = np.meshgrid(np.linspace(0, 1, nx), np.linspace(0, 1, ny), indexing="ij")
-    V = np.stack([x.ravel(), y.ravel(), z + 0.1 * np.sin(3 * x.ravel()) * y.ravel()], 1)
-    idx = np.arange(nx * ny).reshape(nx, ny)
-    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1)
-    return V, quads.reshape(-1, 4)
+from solver_meshes import wavy_grid
 
 
 @pytest.fixture(scope="module")
@@ -36,8 +28,8 @@ def base(tmp_path_factory):
     """Valid inputs in base/: src.obj, tgt.obj, markers.txt, p0/p1.obj, corr.npz."""
     d = tmp_path_factory.mktemp("robust") / "in"
     d.mkdir()
-    Vs, Qs = _grid(6, 5)
-    Vt, Qt = _grid(8, 7)
+    Vs, Qs = wavy_grid(6, 5)
+    Vt, Qt = wavy_grid(8, 7)
     write_obj(d / "src.obj", Vs, Qs)
     write_obj(d / "tgt.obj", 1.5 * Vt + 0.2, Qt)
     write_markers(d / "markers.txt", np.stack([[0, 4, 25, 29, 12], [0, 6, 49, 55, 24]], 1))
@@ -470,7 +462,7 @@ def stream_inputs(tmp_path_factory):
     """A 12 x 12 grid (144 vertices) and 5 bent versions (vertices only, which poses may be:
     quick to read 2,000 times): source = target (identity)."""
     d = tmp_path_factory.mktemp("stream")
-    V, Q = _grid(12, 12)
+    V, Q = wavy_grid(12, 12)
     write_obj(d / "ref.obj", V, Q)
     poses = []
     for k in range(5):
