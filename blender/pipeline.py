@@ -82,6 +82,23 @@ def fit_settings(settings):
                               orient=settings.auto_orient, settle=settings.fit_settle)
 
 
+def set_fit_options(settings, **options):
+    """Write the fit options a script gives (``fitted``, ``pair_threshold``, ``w_smooth``, ``w_identity``,
+    ``w_closest`` as text; None keeps the scene's value) into the scene's settings, after the core's
+    parser accepted them (a bad value fails here, naming its command-line flag, and changes nothing).
+    """
+    from ..correspondence import parse_fit_settings
+    given = {k: v for k, v in options.items() if v is not None}
+    parse_fit_settings(**given)
+    if "fitted" in given:
+        settings.fitted = given["fitted"].upper()
+    if "w_closest" in given:
+        settings.w_closest = given["w_closest"]  # (as typed: fit_settings parses it again)
+    for key in ("pair_threshold", "w_smooth", "w_identity"):
+        if key in given:
+            setattr(settings, key, given[key])
+
+
 _STAT_KEYS = ("target_paired_fraction", "source_paired_fraction", "mean_distance_relative",
               "max_distance_relative", "n_pairs")
 

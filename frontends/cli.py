@@ -528,38 +528,13 @@ def _coarse_option(value):
 
 
 def _fit_settings(args):
-    from ..correspondence import FitSettings
-    from ..fileio import FileFormatError
-    kw = {}
-    if args.fitted is not None:
-        kw["fitted"] = args.fitted
-    if args.threshold is not None:
-        kw["pair_threshold"] = args.threshold
-    if args.w_smooth is not None:
-        kw["w_smooth"] = args.w_smooth
-    if args.w_identity is not None:
-        kw["w_identity"] = args.w_identity
-    if args.w_closest is not None:
-        try:
-            kw["w_closest"] = tuple(float(x) for x in args.w_closest.replace(" ", "").split(",")
-                                    if x != "")
-        except ValueError:
-            raise FileFormatError(f"--w-closest expects comma-separated numbers, got "
-                                  f"'{args.w_closest}'") from None
-    if args.max_normal_angle is not None:
-        kw["max_normal_angle_deg"] = args.max_normal_angle
-    if args.no_align:
-        kw["align"] = False
-    if getattr(args, "no_orient", False):
-        kw["orient"] = False
-    if getattr(args, "no_settle", False):
-        kw["settle"] = False
-    if args.backend is not None:
-        kw["backend"] = args.backend
-    settings = FitSettings(**kw)
-    if hasattr(settings, "validated"):
-        settings = settings.validated()
-    return settings
+    """The validated FitSettings of the correspond options (the core's one parser)."""
+    from ..correspondence import parse_fit_settings
+    return parse_fit_settings(fitted=args.fitted, pair_threshold=args.threshold, w_smooth=args.w_smooth,
+                              w_identity=args.w_identity, w_closest=args.w_closest,
+                              max_normal_angle_deg=args.max_normal_angle,
+                              align=False if args.no_align else None, orient=False if args.no_orient else None,
+                              settle=False if args.no_settle else None, backend=args.backend)
 
 
 def _run_correspond(args) -> int:

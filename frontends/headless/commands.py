@@ -222,11 +222,11 @@ class _Session:
         return obj
 
     def frames(self, args):
-        start = self.scene.frame_start if args.frame_start is None else args.frame_start
-        end = self.scene.frame_end if args.frame_end is None else args.frame_end
-        if end < start:
-            raise cli.UsageError(f"the frame range {start}..{end} is empty")
-        return int(start), int(end)
+        """``(start, end)`` of --frame-start/--frame-end, the scene's where not given (the frame-range
+        rule of the Blender layer: ``blender.frames``)."""
+        from ...blender.frames import frame_numbers
+        frames = frame_numbers((self.scene.frame_start, self.scene.frame_end), args.frame_start, args.frame_end)
+        return frames[0], frames[-1]
 
     def save(self, rep):
         rep.progress(f"saving '{self.path}'")
@@ -281,13 +281,8 @@ def _run_correspond(args):
             raise cli.UsageError("no marker pairs: give --markers FILE or store markers in the file")
         if args.out:
             cli.check_output_path(args.out, [s.path])
-        for name, attr in (("fitted", "fitted"), ("threshold", "pair_threshold"),
-                           ("w_smooth", "w_smooth"), ("w_identity", "w_identity")):
-            v = getattr(args, name)
-            if v is not None:
-                setattr(st, attr, v.upper() if name == "fitted" else v)
-        if args.w_closest is not None:
-            st.w_closest = args.w_closest
+        pipeline.set_fit_options(st, fitted=args.fitted, pair_threshold=args.threshold, w_smooth=args.w_smooth,
+                                 w_identity=args.w_identity, w_closest=args.w_closest)
         rep.progress(f"fitting '{s.source.name}' -> '{s.target.name}' with {len(st.markers)} markers")
         with rep.phase("fit"):
             res = jobs.run_sync(pipeline.fit_job(s.scene, s.view_layer), _report(rep, "correspond"))
