@@ -170,6 +170,54 @@ def scene_frame_message(message: str, first_frame: int) -> str:
 BATCH_FRAMES = 64
 
 
+def _edit_pairs(scene, view_layer, obj, frames, edits, n):
+    """``{frame index: (original (n, 3), edited (n, 3))}`` world space, of every edited frame."""
+    dg = view_layer.depsgraph
+    originals = geometry.read_frames(scene, obj, [f for f, _ in edits], view_layer=view_layer,
+                                     role="animated object")
+    pairs = {}
+    for (f, o), orig in zip(edits, originals):
+        E = edited_world_vertices(o, n, f"edited copy of frame {f}", dg)
+        if not np.all(np.isfinite(E)):
+            raise BlenderInputError(f"The edited copy of frame {f} ('{o.name}') has non-finite vertex coordinates")
+        pairs[f - frames[0]] = (orig, E)
+    return pairs
+
+
+def _propagate_batches(scene, view_layer, s, obj, frames, V, ep, inv, sink, times):
+    """Generator step of :func:`propagate_job`: read, propagate and hand to ``sink`` (result local
+    space, ``inv`` its inverse world matrix) the frames batch by batch; ``times`` gets read_s and
+    solve_s added. Returns the core's timings. Refuses an object that does not move."""
+    n = len(obj.data.vertices)
+    scale = max(float(np.linalg.norm(V.max(0) - V.min(0))), 1e-12)
+    first, moved, core = None, 0.0, {}
+    for b0 in range(0, len(frames), BATCH_FRAMES):
+        batch = frames[b0:b0 + BATCH_FRAMES]
+        tr = time.perf_counter()
+        X = yield from read_frames_stepwise(scene, view_layer, obj, batch, "animated object",
+                                            share=0.85 * len(batch) / len(frames),
+                                            start=0.1 + 0.85 * b0 / len(frames))
+        times["read_s"] += time.perf_counter() - tr
+        if first is None:
+            first = X[0].copy()
+        moved = max(moved, float(np.abs(X - first).max()))
+
+        def work(progress, X=X, b0=b0, k=len(batch)):
+            t1 = time.perf_counter()
+            out = ep.propagate(X, offset=b0,
+                               progress=lambda f, m="": progress(0.1 + 0.85 * (b0 + f * k) / len(frames), m))
+            return out, time.perf_counter() - t1, dict(ep.timings)
+        world, dt, core = yield Work(work, "Propagating the edit")
+        times["solve_s"] += dt
+        if s.obj != obj or len(obj.data.vertices) != n:
+            raise BlenderInputError("The animated object changed during the propagation; run it again")
+        sink.write(geometry.apply_matrix(inv, world))
+        del world, X
+    if len(frames) > 1 and moved <= 1e-9 * scale and np.abs(first - V).max() <= 1e-9 * scale:
+        raise BlenderInputError(f"'{obj.name}' has no animation in frames {frames[0]}-{frames[-1]}")
+    return core
+
+
 def propagate_job(scene, view_layer=None, blend_filepath=""):
     """Generator (blender/jobs): rebuild every frame of the animated object with the edits and write
     the result onto a new object. Nothing changes in the scene until the solve has finished.
@@ -191,17 +239,9 @@ def propagate_job(scene, view_layer=None, blend_filepath=""):
     t0 = time.perf_counter()
     V, F = geometry.read_reference(scene, obj, s.reference, s.reference_frame, view_layer=view_layer,
                                    role="animated object")
-    dg = view_layer.depsgraph
-    originals = geometry.read_frames(scene, obj, [f for f, _ in edits], view_layer=view_layer,
-                                     role="animated object")
-    pairs = {}
-    for (f, o), orig in zip(edits, originals):
-        E = edited_world_vertices(o, n, f"edited copy of frame {f}", dg)
-        if not np.all(np.isfinite(E)):
-            raise BlenderInputError(f"The edited copy of frame {f} ('{o.name}') has non-finite vertex coordinates")
-        pairs[f - frames[0]] = (orig, E)
+    pairs = _edit_pairs(scene, view_layer, obj, frames, edits, n)
     yield Step(0.05, "Read the edited frames")
-    t_read = time.perf_counter() - t0
+    times = {"read_s": time.perf_counter() - t0, "solve_s": 0.0}
     mode = _mode(s.mode)
 
     def setup(progress):
@@ -212,67 +252,22 @@ def propagate_job(scene, view_layer=None, blend_filepath=""):
         except ValueError as exc:  # the core counts frames from 0: say the scene frame
             raise BlenderInputError(scene_frame_message(str(exc), frames[0])) from None
         return ep, time.perf_counter() - t1
-    ep, t_setup = yield Work(setup, "Setting up the edit")
+    ep, times["setup_s"] = yield Work(setup, "Setting up the edit")
     M = geometry.matrix_to_numpy((reuse or obj).matrix_world)
-    inv = np.linalg.inv(M)
-    scale = max(float(np.linalg.norm(V.max(0) - V.min(0))), 1e-12)
-    first, moved = None, 0.0
-    keep = [] if s.output != 'POINT_CACHE' else None
-    core, t_solve, t_write = {}, 0.0, 0.0
-    stream = pointcache.Pc2Stream(path, len(frames), n, frames[0]) if path is not None else None
-    if stream is not None:
-        stream.__enter__()
-    try:
-        for b0 in range(0, len(frames), BATCH_FRAMES):
-            batch = frames[b0:b0 + BATCH_FRAMES]
-            tr = time.perf_counter()
-            X = yield from read_frames_stepwise(scene, view_layer, obj, batch, "animated object",
-                                                share=0.85 * len(batch) / len(frames),
-                                                start=0.1 + 0.85 * b0 / len(frames))
-            t_read += time.perf_counter() - tr
-            if first is None:
-                first = X[0].copy()
-            moved = max(moved, float(np.abs(X - first).max()))
-
-            def work(progress, X=X, b0=b0, k=len(batch)):
-                t1 = time.perf_counter()
-                out = ep.propagate(X, offset=b0,
-                                   progress=lambda f, m="": progress(0.1 + 0.85 * (b0 + f * k) / len(frames), m))
-                return out, time.perf_counter() - t1, dict(ep.timings)
-            world, dt, core = yield Work(work, "Propagating the edit")
-            t_solve += dt
-            if s.obj != obj or len(obj.data.vertices) != n:
-                raise BlenderInputError("The animated object changed during the propagation; run it again")
-            local = geometry.apply_matrix(inv, world)
-            del world, X
-            if stream is not None:
-                tw = time.perf_counter()
-                stream.write(local)
-                t_write += time.perf_counter() - tw
-            else:
-                keep.append(local.astype(np.float32))
-        if len(frames) > 1 and moved <= 1e-9 * scale and np.abs(first - V).max() <= 1e-9 * scale:
-            raise BlenderInputError(f"'{obj.name}' has no animation in frames {frames[0]}-{frames[-1]}")
-        if stream is not None:
-            tw = time.perf_counter()
-            stream.__exit__(None, None, None)
-            t_write += time.perf_counter() - tw
-    except BaseException:
-        if stream is not None:
-            stream.__exit__(*__import__("sys").exc_info())
-        raise
+    with pointcache.FrameSink(path, len(frames), n, frames[0]) as sink:
+        core = yield from _propagate_batches(scene, view_layer, s, obj, frames, V, ep, np.linalg.inv(M), sink,
+                                             times)
     # ---- the scene changes only from here on
     t2 = time.perf_counter()
     res = _result_object(scene, obj, s)
-    local = np.concatenate(keep) if keep is not None else None
+    local = sink.frames()
     warnings = []
     pointcache.write_result(res, local, frames, s.output, path, warnings=warnings, pc2_written=True)
-    t_write += time.perf_counter() - t2
-    s.timings = (f"{len(frames)} frames, {len(edits)} edit(s): read {t_read:.2f} s, setup {t_setup:.2f} s, "
-                 f"solve {t_solve:.2f} s, write {t_write:.2f} s")
+    t = dict(times, write_s=sink.seconds + time.perf_counter() - t2, frames=len(frames))
+    s.timings = (f"{len(frames)} frames, {len(edits)} edit(s): read {t['read_s']:.2f} s, setup "
+                 f"{t['setup_s']:.2f} s, solve {t['solve_s']:.2f} s, write {t['write_s']:.2f} s")
     out = {"result": res, "frames": frames, "path": path, "core_timings": core, "warnings": warnings,
-           "timings": {"read_s": t_read, "setup_s": t_setup, "solve_s": t_solve, "write_s": t_write,
-                       "frames": len(frames)}}
+           "timings": {k: t[k] for k in ("read_s", "setup_s", "solve_s", "write_s", "frames")}}
     if local is not None:
         out["result_world"] = geometry.apply_matrix(M, local)
     return out

@@ -398,6 +398,75 @@ class _LazyFrames:
         return geometry.read_frames(self.scene, self.obj, [self.frame_numbers[i]], view_layer=self.view_layer)[0]
 
 
+class _TransferInputs:
+    """What a transfer solves with, read and checked before any frame: the reference meshes (world
+    space), the stored correspondence, the source map, the edit's target frames and the origin the
+    solve is relative to (the target's)."""
+
+    def __init__(self, scene, view_layer, settings, src, tgt, frames):
+        from . import editing, live
+        with live.paused():  # no live-preview solve for a FRAME reference read with frame_set
+            self.Vs, self.Fs = read_source_reference(scene, settings, src, view_layer)
+        self.Vt, self.Ft = geometry.read_rest(tgt)
+        self.corr = load_correspondence(scene, src, tgt, settings, self.Vs, self.Fs, self.Vt, self.Ft)
+        # issue 12: the source's motion turned and scaled into the target's frame, from the markers on
+        # the objects as they stand now (world space; a similarity's linear part ignores the origin)
+        self.source_map = self.corr.source_map(self.Vs, self.Vt)
+        # transfer with an edit of one source frame (issue 5; blender/editing.py): None when off
+        self.target_frames = editing.transfer_target_frames(
+            scene, src, frames, _LazyFrames(scene, view_layer, src, frames), self.Vs, self.Fs, self.Vt,
+            self.Ft, self.corr.pairs, view_layer, source_map=self.source_map)
+        # solve relative to the target's origin: float64 throughout, and far-away objects lose nothing
+        self.origin = geometry.matrix_to_numpy(tgt.matrix_world)[:3, 3].copy()
+
+    def factor(self, progress):
+        """Worker step: the factored TransferSolver and its seconds."""
+        from ..solver import TransferSolver
+        t1 = time.perf_counter()
+        solver = TransferSolver(self.Vt - self.origin, self.Ft, self.corr.pairs,
+                                source_vertices=self.Vs - self.origin, source_triangles=self.Fs,
+                                target_frames=self.target_frames, backend="auto", source_map=self.source_map)
+        return solver, time.perf_counter() - t1
+
+
+def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sink, times):
+    """Generator step of :func:`transfer_job`: read, solve and hand to ``sink`` (target local space)
+    the frames batch by batch; the solver is factored after the first batch was read. ``times``
+    (dict) gets read_s, factor_s and solve_s added; returns the core's timings."""
+    from . import live
+    n, nt = len(src.data.vertices), len(inputs.Vt)
+    inv = np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world)[:3, :3])
+    solver, core_timings = None, {}
+    with live.paused():  # no live-preview solve for the source frames the job steps through
+        for b0 in range(0, len(frames), BATCH_FRAMES):
+            batch = frames[b0:b0 + BATCH_FRAMES]
+            share = (b0, len(batch), len(frames))
+            tr = time.perf_counter()
+            X = yield from read_frames_stepwise(scene, view_layer, src, batch, "source",
+                                                share=0.8 * len(batch) / len(frames),
+                                                start=0.1 + 0.8 * b0 / len(frames))
+            X -= inputs.origin
+            times["read_s"] += time.perf_counter() - tr
+            if solver is None:  # factor once, after the first batch was read
+                solver, times["factor_s"] = yield Work(inputs.factor, "Factoring")
+                _recheck(settings, src, tgt, n, nt)
+
+            def solve(progress, X=X, share=share):
+                t1 = time.perf_counter()
+                sub = lambda f, m="": progress(0.1 + 0.8 * (share[0] + f * share[1]) / share[2], m)  # noqa: E731
+                return solver.transfer(X, progress=sub), time.perf_counter() - t1
+            world_rel, dt = yield Work(solve, "Solving transfer")
+            times["solve_s"] += dt
+            core_timings.update(solver.timings)
+            _recheck(settings, src, tgt, n, nt)
+            world_rel = np.asarray(world_rel)
+            if not np.all(np.isfinite(world_rel)):
+                raise BlenderInputError("The transfer produced non-finite positions (degenerate meshes?)")
+            sink.write(world_rel @ inv.T)  # (world - origin) in the target's local axes
+            del world_rel, X
+    return core_timings
+
+
 def transfer_job(scene, view_layer=None, blend_filepath=""):
     """Generator: transfer the source's animation over the frame range onto the target.
 
@@ -406,7 +475,6 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
     frame becomes a key in Blender anyway) is refused up front above ``safety``'s size limit.
     Every check (linked target, transform, size, cache path) is made before reading frames.
     """
-    from ..solver import TransferSolver
     if view_layer is None:
         import bpy
         view_layer = bpy.context.view_layer
@@ -419,94 +487,23 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
         safety.check_shape_key_size(len(frames), len(tgt.data.vertices))
     path = cache_path_for(settings, blend_filepath, tgt) if output == 'POINT_CACHE' else None
     t0 = time.perf_counter()
-    from . import live
-    with live.paused():  # no live-preview solve for a FRAME reference read with frame_set
-        Vs, Fs = read_source_reference(scene, settings, src, view_layer)
-    Vt, Ft = geometry.read_rest(tgt)
-    corr = load_correspondence(scene, src, tgt, settings, Vs, Fs, Vt, Ft)
-    n = len(src.data.vertices)
-    # transfer with an edit of one source frame (issue 5; blender/editing.py): None when off
-    from . import editing
-    # issue 12: the source's motion turned and scaled into the target's frame, from the markers on
-    # the objects as they stand now (world space; a similarity's linear part ignores the origin)
-    source_map = corr.source_map(Vs, Vt)
-    target_frames = editing.transfer_target_frames(scene, src, frames, _LazyFrames(scene, view_layer, src, frames),
-                                                   Vs, Fs, Vt, Ft, corr.pairs, view_layer,
-                                                   source_map=source_map)
-    # solve relative to the target's origin: float64 throughout, and far-away objects lose nothing
-    origin = geometry.matrix_to_numpy(tgt.matrix_world)[:3, 3].copy()
-    t_read = time.perf_counter() - t0
-
-    def factor(progress):
-        t1 = time.perf_counter()
-        solver = TransferSolver(Vt - origin, Ft, corr.pairs, source_vertices=Vs - origin, source_triangles=Fs,
-                                target_frames=target_frames, backend="auto", source_map=source_map)
-        return solver, time.perf_counter() - t1
-    solver, t_factor = None, 0.0
+    inputs = _TransferInputs(scene, view_layer, settings, src, tgt, frames)
     M = geometry.matrix_to_numpy(tgt.matrix_world)
-    inv = np.linalg.inv(M[:3, :3])
-    keep = [] if output != 'POINT_CACHE' else None
-    core_timings = {}
-    t_solve = t_write = 0.0
-    stream = pointcache.Pc2Stream(path, len(frames), len(Vt), frames[0]) if output == 'POINT_CACHE' else None
-    if stream is not None:
-        stream.__enter__()
-    paused = live.paused()  # no live-preview solve for the source frames the job steps through
-    paused.__enter__()
-    try:
-        for b0 in range(0, len(frames), BATCH_FRAMES):
-            batch = frames[b0:b0 + BATCH_FRAMES]
-            share = (b0, len(batch), len(frames))
-            tr = time.perf_counter()
-            X = yield from read_frames_stepwise(scene, view_layer, src, batch, "source",
-                                                share=0.8 * len(batch) / len(frames),
-                                                start=0.1 + 0.8 * b0 / len(frames))
-            X -= origin
-            t_read += time.perf_counter() - tr
-            if solver is None:  # factor once, after the first batch was read
-                solver, t_factor = yield Work(factor, "Factoring")
-                _recheck(settings, src, tgt, n, len(Vt))
-
-            def solve(progress, X=X, share=share):
-                t1 = time.perf_counter()
-                sub = lambda f, m="": progress(0.1 + 0.8 * (share[0] + f * share[1]) / share[2], m)  # noqa: E731
-                return solver.transfer(X, progress=sub), time.perf_counter() - t1
-            world_rel, dt = yield Work(solve, "Solving transfer")
-            t_solve += dt
-            core_timings.update(solver.timings)
-            _recheck(settings, src, tgt, n, len(Vt))
-            world_rel = np.asarray(world_rel)
-            if not np.all(np.isfinite(world_rel)):
-                raise BlenderInputError("The transfer produced non-finite positions (degenerate meshes?)")
-            local = world_rel @ inv.T  # (world - origin) in the target's local axes
-            del world_rel, X
-            if stream is not None:
-                tw = time.perf_counter()
-                stream.write(local)
-                t_write += time.perf_counter() - tw
-            else:
-                keep.append(local.astype(np.float32))
-        if stream is not None:
-            tw = time.perf_counter()
-            stream.__exit__(None, None, None)
-            t_write += time.perf_counter() - tw
-    except BaseException:
-        if stream is not None:
-            stream.__exit__(*__import__("sys").exc_info())
-        raise
-    finally:
-        paused.__exit__(None, None, None)
+    times = {"read_s": time.perf_counter() - t0, "factor_s": 0.0, "solve_s": 0.0}
+    with pointcache.FrameSink(path, len(frames), len(inputs.Vt), frames[0]) as sink:
+        core_timings = yield from _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs,
+                                                    sink, times)
     # ---- the scene changes only from here on
+    from . import live
     t2 = time.perf_counter()
     warnings = []
-    local = np.concatenate(keep) if keep is not None else None
+    local = sink.frames()
     live.stop(tgt)  # Bake: a live target is restored (Live off) before the result is written
     pointcache.write_result(tgt, local, frames, output, path, warnings=warnings, pc2_written=True)
-    t_write += time.perf_counter() - t2
-    timings = {"read_s": t_read, "factor_s": t_factor, "solve_s": t_solve, "write_s": t_write,
-               "frames": len(frames)}
-    settings.transfer_timings = (f"{len(frames)} frames: read {t_read:.2f} s, factor {t_factor:.2f} s, "
-                                 f"solve {t_solve:.2f} s, write {t_write:.2f} s")
+    timings = dict(times, write_s=sink.seconds + time.perf_counter() - t2, frames=len(frames))
+    settings.transfer_timings = (f"{len(frames)} frames: read {timings['read_s']:.2f} s, factor "
+                                 f"{timings['factor_s']:.2f} s, solve {timings['solve_s']:.2f} s, write "
+                                 f"{timings['write_s']:.2f} s")
     result = {"timings": timings, "core_timings": core_timings, "frames": frames, "path": path,
               "warnings": warnings}
     if local is not None:

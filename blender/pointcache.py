@@ -5,6 +5,7 @@ Positions are in the object's local space (that is what the Mesh Cache modifier 
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 
@@ -146,6 +147,45 @@ class Pc2Stream:
         except OSError as e:
             self._fail(e)
         return False
+
+
+class FrameSink:
+    """Where a batched job puts its frames (target local space, batches ``(b, n, 3)``): streamed into
+    a PC2 file (``path`` given; :class:`Pc2Stream`, atomic) or kept in memory for the shape keys the
+    job writes at its end (``path`` None).
+
+    ``with FrameSink(path, k, n, start) as sink: sink.write(batch); ...``, then ``sink.frames()``:
+    the kept ``(k, n, 3)`` float32 frames, or None when streamed. Leaving the ``with`` by an
+    exception (a cancel included) removes the stream's temporary file. ``seconds``: time spent writing.
+    """
+
+    def __init__(self, path, n_frames, n_points, start_frame):
+        self.stream = Pc2Stream(path, n_frames, n_points, start_frame) if path is not None else None
+        self._keep = [] if path is None else None
+        self.seconds = 0.0
+
+    def __enter__(self):
+        if self.stream is not None:
+            self.stream.__enter__()
+        return self
+
+    def write(self, local):
+        if self.stream is None:
+            self._keep.append(np.asarray(local, dtype=np.float32))
+            return
+        t = time.perf_counter()
+        self.stream.write(local)
+        self.seconds += time.perf_counter() - t
+
+    def __exit__(self, *exc_info):
+        if self.stream is not None:
+            t = time.perf_counter()
+            self.stream.__exit__(*exc_info)
+            self.seconds += time.perf_counter() - t
+        return False
+
+    def frames(self):
+        return np.concatenate(self._keep) if self._keep is not None else None
 
 
 def read_pc2(path: str) -> tuple[np.ndarray, float, float]:
