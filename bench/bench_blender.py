@@ -24,28 +24,14 @@ def main():
     args = ap.parse_args()
 
     import bpy
-    import deformation_transfer as ext
-    from deformation_transfer.tooling import procedural as P
-    from deformation_transfer.blender import build, geometry, jobs, pipeline
+    from deformation_transfer.blender import jobs, pipeline
+    from scenes import creature_pair, set_pair, walking
 
-    ext.register()
-    bpy.ops.wm.read_factory_settings(use_empty=True)
     t0 = time.perf_counter()
-    cs = P.make_creature("horse", target_triangles=args.src_tris)
-    ct = P.make_creature("camel", target_triangles=args.tgt_tris, seed=1, triangulation="random")
-    anim = P.walk_cycle(cs, n_frames=args.frames)
-    src = build.creature_object(cs, "Horse", location=(1, 2, 0), rotation=(0, 0, 0.5))
-    tgt = build.creature_object(ct, "Camel", polygons="triangles", location=(-3, 0, 1),
-                                rotation=(0.1, 0, -0.8), scale=(2, 2, 2))
-    bpy.context.view_layer.update()
-    _, used = build.rig_creature(src, cs, anim, frame_start=1, weights=args.weights)
+    cs, ct, src, tgt = creature_pair(args.src_tris, args.tgt_tris)
+    used = walking(cs, src, args.frames, weights=args.weights)
     scene = bpy.context.scene
-    scene.frame_start, scene.frame_end = 1, args.frames
-    s = scene.deformation_transfer
-    s.source, s.target = src, tgt
-    for a, b in P.marker_pairs(cs, ct):
-        m = s.markers.add()
-        m.source_vertex, m.target_vertex = int(a), int(b)
+    s = set_pair(scene, cs, ct, src, tgt)
     t_scene = time.perf_counter() - t0
     t0 = time.perf_counter()
     jobs.run_sync(pipeline.fit_job(scene))
@@ -75,7 +61,6 @@ def main():
                  if kb.name.startswith("DT "))
     print(f"(after the point-cache run the target has {n_keys} DT keys and modifiers "
           f"{[m.name for m in tgt.modifiers]})")
-    del geometry
 
 
 if __name__ == "__main__":

@@ -25,27 +25,13 @@ def main():
     args = ap.parse_args()
 
     import bpy
-    import deformation_transfer as ext
-    from deformation_transfer.tooling import procedural as P
-    from deformation_transfer.blender import build, jobs, live, pipeline
+    from deformation_transfer.blender import jobs, live, pipeline
+    from scenes import creature_pair, set_pair, walking
 
-    ext.register()
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    cs = P.make_creature("horse", target_triangles=args.src_tris)
-    ct = P.make_creature("camel", target_triangles=args.tgt_tris, seed=1, triangulation="random")
-    anim = P.walk_cycle(cs, n_frames=args.frames)
-    src = build.creature_object(cs, "Horse", location=(1, 2, 0), rotation=(0, 0, 0.5))
-    tgt = build.creature_object(ct, "Camel", polygons="triangles", location=(-3, 0, 1),
-                                rotation=(0.1, 0, -0.8), scale=(2, 2, 2))
-    bpy.context.view_layer.update()
-    build.rig_creature(src, cs, anim, frame_start=1, weights="CREATURE")
+    cs, ct, src, tgt = creature_pair(args.src_tris, args.tgt_tris)
+    walking(cs, src, args.frames)
     scene = bpy.context.scene
-    scene.frame_start, scene.frame_end = 1, args.frames
-    s = scene.deformation_transfer
-    s.source, s.target = src, tgt
-    for a, b in P.marker_pairs(cs, ct):
-        m = s.markers.add()
-        m.source_vertex, m.target_vertex = int(a), int(b)
+    s = set_pair(scene, cs, ct, src, tgt)
     jobs.run_sync(pipeline.fit_job(scene))
     print(f"scene: source {len(src.data.vertices)} vertices (armature walk, {args.frames} frames), target "
           f"{len(tgt.data.vertices)} vertices / {len(ct.triangles)} triangles")

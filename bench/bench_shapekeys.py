@@ -25,18 +25,12 @@ def main():
     args = ap.parse_args()
 
     import bpy
-    import deformation_transfer as ext
+    from deformation_transfer.blender import jobs, pipeline, shapekey_transfer
     from deformation_transfer.tooling import procedural as P
-    from deformation_transfer.blender import build, jobs, pipeline, shapekey_transfer
+    from scenes import creature_pair, set_pair
 
-    ext.register()
-    bpy.ops.wm.read_factory_settings(use_empty=True)
     t0 = time.perf_counter()
-    cs = P.make_creature("horse", target_triangles=args.src_tris)
-    ct = P.make_creature("camel", target_triangles=args.tgt_tris, seed=1, triangulation="random")
-    src = build.creature_object(cs, "Template", location=(1, 2, 0), rotation=(0, 0, 0.5))
-    tgt = build.creature_object(ct, "Hero", polygons="triangles", location=(-3, 0, 1),
-                                rotation=(0.1, 0, -0.8), scale=(2, 2, 2))
+    cs, ct, src, tgt = creature_pair(args.src_tris, args.tgt_tris, names=("Template", "Hero"))
     src.shape_key_add(name="Basis", from_mix=False)
     V, F = cs.vertices, cs.triangles
     rng = np.random.default_rng(7)
@@ -56,11 +50,8 @@ def main():
         names.append(name)
     bpy.context.view_layer.update()
     scene = bpy.context.scene
-    s = scene.deformation_transfer
-    s.source, s.target, s.source_kind = src, tgt, 'SHAPE_KEYS'
-    for a, b in P.marker_pairs(cs, ct):
-        m = s.markers.add()
-        m.source_vertex, m.target_vertex = int(a), int(b)
+    s = set_pair(scene, cs, ct, src, tgt)
+    s.source_kind = 'SHAPE_KEYS'
     t_scene = time.perf_counter() - t0
     t0 = time.perf_counter()
     jobs.run_sync(pipeline.fit_job(scene))
