@@ -26,12 +26,6 @@ def _selected_vertex(obj, role):
     return sel[0]
 
 
-def _chosen_marker(op, s):
-    """The marker index an operator acts on (its ``index``, -1: the active one), or None if absent."""
-    i = op.index if op.index >= 0 else s.active_marker
-    return i if 0 <= i < len(s.markers) else None
-
-
 def _vertex_count(obj):
     if obj.mode == 'EDIT':
         import bmesh
@@ -39,7 +33,15 @@ def _vertex_count(obj):
     return len(obj.data.vertices)
 
 
-class DT_OT_marker_add_pair(bpy.types.Operator):
+class _PairOperator:
+    """An operator on the chosen source and target (Edit Mode allowed): needs both."""
+
+    @classmethod
+    def poll(cls, context):
+        return polls.source_and_target(cls, context)
+
+
+class DT_OT_marker_add_pair(_PairOperator, bpy.types.Operator):
     """Add a marker pair: the selected vertex on the source and the selected vertex on the target
     (both in multi-object Edit Mode), or explicit vertex indices"""
     bl_idname = "deformation_transfer.marker_add_pair"
@@ -50,10 +52,6 @@ class DT_OT_marker_add_pair(bpy.types.Operator):
                                description="Source vertex index (-1: the edit-mode selection)")
     target_vertex: IntProperty(name="Target vertex", default=-1, min=-1,
                                description="Target vertex index (-1: the edit-mode selection)")
-
-    @classmethod
-    def poll(cls, context):
-        return polls.source_and_target(cls, context)
 
     def execute(self, context):
         s = context.scene.deformation_transfer
@@ -79,13 +77,11 @@ class DT_OT_marker_add_pair(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class DT_OT_marker_remove(bpy.types.Operator):
-    """Remove the active marker pair"""
-    bl_idname = "deformation_transfer.marker_remove"
-    bl_label = "Remove Marker Pair"
+class _OneMarkerOperator:
+    """An operator on one marker pair: ``index`` (-1: the active one); ``apply(context, settings, i)``
+    does the work once the pair is known to exist (else ``missing`` is reported)."""
     bl_options = {'REGISTER', 'UNDO'}
-
-    index: IntProperty(default=-1, min=-1, description="Marker to remove (-1: the active one)")
+    missing = "No such marker pair"
 
     @classmethod
     def poll(cls, context):
@@ -93,10 +89,22 @@ class DT_OT_marker_remove(bpy.types.Operator):
 
     def execute(self, context):
         s = context.scene.deformation_transfer
-        i = _chosen_marker(self, s)
-        if i is None:
-            self.report({'ERROR'}, "No marker pair to remove")
+        i = self.index if self.index >= 0 else s.active_marker
+        if not 0 <= i < len(s.markers):
+            self.report({'ERROR'}, self.missing)
             return {'CANCELLED'}
+        return self.apply(context, s, i)
+
+
+class DT_OT_marker_remove(_OneMarkerOperator, bpy.types.Operator):
+    """Remove the active marker pair"""
+    bl_idname = "deformation_transfer.marker_remove"
+    bl_label = "Remove Marker Pair"
+    missing = "No marker pair to remove"
+
+    index: IntProperty(default=-1, min=-1, description="Marker to remove (-1: the active one)")
+
+    def apply(self, context, s, i):
         s.markers.remove(i)
         s.active_marker = min(i, len(s.markers) - 1) if len(s.markers) else 0
         return {'FINISHED'}
@@ -119,25 +127,15 @@ class DT_OT_marker_clear(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class DT_OT_marker_select(bpy.types.Operator):
+class DT_OT_marker_select(_OneMarkerOperator, bpy.types.Operator):
     """Make a marker pair active (highlighted) and frame it in the viewport"""
     bl_idname = "deformation_transfer.marker_select"
     bl_label = "Select Marker Pair"
-    bl_options = {'REGISTER', 'UNDO'}
 
     index: IntProperty(default=-1, min=-1)
     frame: BoolProperty(name="Frame in view", default=True)
 
-    @classmethod
-    def poll(cls, context):
-        return polls.markers(cls, context)
-
-    def execute(self, context):
-        s = context.scene.deformation_transfer
-        i = _chosen_marker(self, s)
-        if i is None:
-            self.report({'ERROR'}, "No such marker pair")
-            return {'CANCELLED'}
+    def apply(self, context, s, i):
         s.active_marker = i
         if self.frame and context.area is not None and context.area.type == 'VIEW_3D':
             from ..blender import overlay
@@ -188,7 +186,7 @@ class DT_OT_markers_mirror(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class DT_OT_markers_import(bpy.types.Operator, ImportHelper):
+class DT_OT_markers_import(_PairOperator, bpy.types.Operator, ImportHelper):
     """Read marker pairs from a text file (one 'source_vertex target_vertex' pair per line)"""
     bl_idname = "deformation_transfer.markers_import"
     bl_label = "Import Markers"
@@ -197,10 +195,6 @@ class DT_OT_markers_import(bpy.types.Operator, ImportHelper):
     filename_ext = ".txt"
     filter_glob: StringProperty(default="*.txt;*.markers", options={'HIDDEN'})
     append: BoolProperty(name="Append", default=False, description="Keep the existing markers")
-
-    @classmethod
-    def poll(cls, context):
-        return polls.source_and_target(cls, context)
 
     def execute(self, context):
         s = context.scene.deformation_transfer

@@ -44,15 +44,20 @@ def source_mesh(cls, context):
     return True
 
 
+def _listed(cls, items, message):
+    """``items`` (a collection, None without a scene) is not empty; else ``message``."""
+    if items is None:
+        return False
+    if len(items) == 0:
+        cls.poll_message_set(message)
+        return False
+    return True
+
+
 def markers(cls, context):
     """There is at least one marker pair."""
     s = transfer_settings(context)
-    if s is None:
-        return False
-    if len(s.markers) == 0:
-        cls.poll_message_set("No marker pairs")
-        return False
-    return True
+    return _listed(cls, s.markers if s is not None else None, "No marker pairs")
 
 
 def stored_correspondence(cls, context):
@@ -78,9 +83,4 @@ def any_correspondence(cls, context):
 def edited_frames(cls, context):
     """The animation-editing settings list at least one edited frame."""
     e = editing_settings(context)
-    if e is None:
-        return False
-    if len(e.edits) == 0:
-        cls.poll_message_set("No edited frames")
-        return False
-    return True
+    return _listed(cls, e.edits if e is not None else None, "No edited frames")

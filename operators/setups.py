@@ -10,15 +10,19 @@ from . import polls
 from .jobs import JobOperator
 
 
-class DT_OT_shape_keys_refresh(bpy.types.Operator):
-    """List the source's shape keys (new keys are checked; your choices are kept)"""
-    bl_idname = "deformation_transfer.shape_keys_refresh"
-    bl_label = "Refresh Shape Keys"
+class _ShapeKeyListOperator:
+    """An operator on the source's shape-key list (needs a source mesh)."""
     bl_options = {'REGISTER', 'UNDO'}
 
     @classmethod
     def poll(cls, context):
         return polls.source_mesh(cls, context)
+
+
+class DT_OT_shape_keys_refresh(_ShapeKeyListOperator, bpy.types.Operator):
+    """List the source's shape keys (new keys are checked; your choices are kept)"""
+    bl_idname = "deformation_transfer.shape_keys_refresh"
+    bl_label = "Refresh Shape Keys"
 
     def execute(self, context):
         s = polls.transfer_settings(context)
@@ -28,17 +32,12 @@ class DT_OT_shape_keys_refresh(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class DT_OT_shape_keys_select(bpy.types.Operator):
+class DT_OT_shape_keys_select(_ShapeKeyListOperator, bpy.types.Operator):
     """Check or uncheck every listed shape key that matches the filter"""
     bl_idname = "deformation_transfer.shape_keys_select"
     bl_label = "Select Shape Keys"
-    bl_options = {'REGISTER', 'UNDO'}
 
     use: BoolProperty(name="Check", default=True)
-
-    @classmethod
-    def poll(cls, context):
-        return polls.source_mesh(cls, context)
 
     def execute(self, context):
         s = polls.transfer_settings(context)

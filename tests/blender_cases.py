@@ -326,11 +326,40 @@ def case_03_linked_target_refused_override_supported(env):
 
 
 # ---------------------------------------------------------------------- case 5: size and memory
+def _editable_copy(scene, src, frame):
+    """Animation editing on ``src`` and an editable copy of its ``frame`` (made by the operator):
+    ``(editing settings, copy, its coordinates (3 n,) float32)``."""
+    import bpy
+    e = scene.deformation_editing
+    e.obj = src
+    scene.frame_set(frame)
+    ok("edit_make_copy")
+    copy = bpy.context.view_layer.objects.active
+    co = np.empty(len(copy.data.vertices) * 3, np.float32)
+    copy.data.vertices.foreach_get("co", co)
+    return e, copy, co
+
+
+def _cache_peaks(settings, operator, n, counts=(200, 2000)):
+    """Peak traced memory of the point-cache job ``operator`` over frames 1..k, for each k of
+    ``counts`` (``settings``: its PropertyGroup, output set to a point cache); checks each file's size."""
+    import tracemalloc
+    peaks = {}
+    for k in counts:
+        settings.frame_start, settings.frame_end = 1, k
+        tracemalloc.start()
+        try:
+            ok(operator)
+            peaks[k] = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert os.path.getsize(settings.cache_path) == 32 + 12 * n * k
+    return peaks
+
+
 def case_05_long_shape_key_output_refused_and_point_cache_streams(env):
     """Shape-key output of 100000 frames is refused up front (estimate + point cache) without
     reading a frame; a point-cache job's peak memory does not grow with the frame count."""
-    import tracemalloc
-
     import bpy
     scene, src, tgt = rig_pair(env, frames=(1, 100000), around=20, along=25)
     geometry = env.mod("blender.geometry")
@@ -351,16 +380,7 @@ def case_05_long_shape_key_output_refused_and_point_cache_streams(env):
     s.use_scene_range = False
     batch = env.mod("blender.pipeline").BATCH_FRAMES
     n = len(tgt.data.vertices)
-    peaks = {}
-    for k in (200, 2000):
-        s.frame_start, s.frame_end = 1, k
-        tracemalloc.start()
-        try:
-            ok("transfer")
-            peaks[k] = tracemalloc.get_traced_memory()[1]
-        finally:
-            tracemalloc.stop()
-        assert os.path.getsize(s.cache_path) == 32 + 12 * n * k
+    peaks = _cache_peaks(s, "transfer", n)
     one_batch = batch * n * 3 * 8
     grow = peaks[2000] - peaks[200]
     print(f"[blender_cases] point cache peak traced memory: 200 frames {peaks[200] / 1e6:.2f} MB, 2000 frames "
@@ -378,17 +398,9 @@ def case_05_long_shape_key_output_refused_and_point_cache_streams(env):
 def case_05b_propagate_point_cache_streams(env):
     """Propagate to a point cache: peak memory for 2000 frames exceeds 200 frames' by less than one
     batch; shape-key output of a long range is refused up front."""
-    import tracemalloc
-
     import bpy
     scene, src, tgt = rig_pair(env, frames=(1, 10), around=20, along=25)
-    e = scene.deformation_editing
-    e.obj = src
-    scene.frame_set(5)
-    ok("edit_make_copy")
-    copy = bpy.context.view_layer.objects.active
-    co = np.empty(len(copy.data.vertices) * 3, np.float32)
-    copy.data.vertices.foreach_get("co", co)
+    e, copy, co = _editable_copy(scene, src, 5)
     co[2::3] += np.float32(0.05) * (co[2::3] > 3.0)
     copy.data.vertices.foreach_set("co", co)
     copy.data.update()
@@ -398,16 +410,7 @@ def case_05b_propagate_point_cache_streams(env):
     e.output, e.cache_path = 'POINT_CACHE', os.path.join(env.tmp, "prop.pc2")
     n = len(src.data.vertices)
     one_batch = env.mod("blender.editing").BATCH_FRAMES * n * 3 * 8
-    peaks = {}
-    for k in (200, 2000):
-        e.frame_end = k
-        tracemalloc.start()
-        try:
-            ok("edit_propagate")
-            peaks[k] = tracemalloc.get_traced_memory()[1]
-        finally:
-            tracemalloc.stop()
-        assert os.path.getsize(e.cache_path) == 32 + 12 * n * k
+    peaks = _cache_peaks(e, "edit_propagate", n)
     print(f"[blender_cases] propagate point cache peak traced memory: 200 frames {peaks[200] / 1e6:.2f} MB, "
           f"2000 frames {peaks[2000] / 1e6:.2f} MB (one batch {one_batch / 1e6:.2f} MB)")
     assert peaks[2000] - peaks[200] < one_batch, (peaks, one_batch)
@@ -457,13 +460,7 @@ def case_11_messages_that_do_not_mislead(env):
     editable copy points to Transfer; renaming the objects keeps the fit."""
     import bpy
     scene, src, tgt = rig_pair(env, frames=(3, 8))
-    e = scene.deformation_editing
-    e.obj = src
-    scene.frame_set(5)
-    ok("edit_make_copy")
-    copy = bpy.context.view_layer.objects.active
-    co = np.empty(len(copy.data.vertices) * 3, np.float32)
-    copy.data.vertices.foreach_get("co", co)
+    e, copy, co = _editable_copy(scene, src, 5)
     co[4] = np.nan
     copy.data.vertices.foreach_set("co", co)
     copy.data.update()

@@ -157,16 +157,21 @@ def _main_blend(argv, stdout, stderr) -> int:
         raise
 
 
-def _add_blend_common(p):
-    p.add_argument("--blend", required=True, metavar="FILE", help=".blend file to work on")
-    p.add_argument("--source", required=True, metavar="OBJ", help="source object name")
-    p.add_argument("--target", required=True, metavar="OBJ", help="target object name")
+def add_output_arguments(p):
+    """--save, --json, --json-out and -q: what every headless command writes and prints."""
     p.add_argument("--save", action="store_true", help="save the .blend with the results")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--json-out", metavar="FILE", default=None,
                    help="write that JSON object to FILE (atomically): parse this, not stdout, "
                         "where Blender prints its own lines")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+
+
+def _add_blend_common(p):
+    p.add_argument("--blend", required=True, metavar="FILE", help=".blend file to work on")
+    p.add_argument("--source", required=True, metavar="OBJ", help="source object name")
+    p.add_argument("--target", required=True, metavar="OBJ", help="target object name")
+    add_output_arguments(p)
 
 
 def _add_frames(p):

@@ -28,7 +28,7 @@ def wants(argv) -> bool:
 
 
 def _parser():
-    from .commands import PROG
+    from .commands import PROG, add_output_arguments
     p = cli._Parser(prog=f"{PROG} transfer",
                     description="Transfer named shape keys, or run the setups stored in a .blend")
     p.add_argument("command", choices=("transfer",))
@@ -46,12 +46,7 @@ def _parser():
     p.add_argument("--overwrite-user-keys", action="store_true",
                    help="replace target keys of a chosen name that were not made by the add-on")
     p.add_argument("--correspondence", choices=("stored", "identity"), default="stored")
-    p.add_argument("--save", action="store_true", help="save the .blend with the results")
-    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    p.add_argument("--json-out", metavar="FILE", default=None,
-                   help="write that JSON object to FILE (atomically): parse this, not stdout, "
-                        "where Blender prints its own lines")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    add_output_arguments(p)
     return p
 
 
