@@ -56,7 +56,7 @@ def fcurve_collection(id_data, id_type: str, create: bool = True):
     if slot is None:
         if not create:
             return None
-        suitable = list(getattr(adt, "action_suitable_slots", []))
+        suitable = list(getattr(adt, "action_suitable_slots", []))  # (bpy API: not in every slotted version)
         slot = suitable[0] if suitable else action.slots.new(id_type=id_type, name=id_data.name)
         adt.action_slot = slot
     if not create:

@@ -23,12 +23,12 @@ SIMULATION_MODIFIERS = frozenset({'CLOTH', 'SOFT_BODY', 'FLUID', 'DYNAMIC_PAINT'
 
 def _reads_a_scene(idb) -> bool:
     """A driver of ``idb`` reads a property of a Scene (its frame would not follow the reader's)."""
-    adt = getattr(idb, "animation_data", None) if idb is not None else None
+    adt = idb.animation_data if idb is not None else None
     if adt is None:
         return False
     for fc in adt.drivers:
         for var in fc.driver.variables:
-            if any(getattr(t, "id_type", None) == 'SCENE' for t in var.targets):
+            if any(t.id_type == 'SCENE' for t in var.targets):
                 return True
     return False
 
@@ -36,12 +36,12 @@ def _reads_a_scene(idb) -> bool:
 def can_isolate(obj) -> bool:
     """Whether ``obj``'s frames can be read in the temporary scene: no simulation of its own and
     no driver of the object, its mesh or its shape keys reading a scene's properties."""
-    if getattr(obj, "rigid_body", None) is not None:
+    if obj.rigid_body is not None:
         return False
     if any(m.type in SIMULATION_MODIFIERS for m in obj.modifiers):
         return False
     data = obj.data
-    return not (_reads_a_scene(obj) or _reads_a_scene(data) or _reads_a_scene(getattr(data, "shape_keys", None)))
+    return not (_reads_a_scene(obj) or _reads_a_scene(data) or _reads_a_scene(data.shape_keys))
 
 
 @contextlib.contextmanager
