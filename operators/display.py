@@ -4,7 +4,7 @@ from __future__ import annotations
 import bpy
 
 from ..blender import colors, geometry, pipeline, storage
-from . import polls
+from . import polls, reports
 
 
 def _stored(context):
@@ -38,9 +38,8 @@ class DT_OT_show_fitted(bpy.types.Operator):
             if len(like.data.vertices) != len(corr.fitted_vertices):
                 raise ValueError("The stored fitted mesh no longer matches the "
                                  f"{corr.fitted} object: Fit again")
-        except ValueError as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+        except reports.USER_ERRORS as exc:
+            return reports.cancelled(self, exc)
         ob = colors.make_preview(context.scene.collection, like, corr.fitted_vertices, scene=context.scene)
         self.report({'INFO'}, f"Preview object '{ob.name}' ({corr.fitted} fitted onto the other mesh)")
         return {'FINISHED'}
@@ -101,9 +100,8 @@ class DT_OT_color_correspondence(bpy.types.Operator):
             Vs = geometry.apply_matrix(geometry.matrix_to_numpy(src.matrix_world), geometry.rest_vertices(src))
             Fs, src_t2p = geometry.mesh_triangles(src.data)
             Ft, tgt_t2p = geometry.mesh_triangles(tgt.data)
-        except ValueError as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+        except reports.USER_ERRORS as exc:
+            return reports.cancelled(self, exc)
         st = colors.source_triangle_colors(Vs, Fs)
         tt = colors.target_triangle_colors(st, corr.pairs, len(Ft))
         colors.write_corner_colors(src, colors.polygon_colors(st, src_t2p, len(src.data.polygons)))

@@ -5,7 +5,7 @@ import bpy
 from bpy.props import BoolProperty, IntProperty
 
 from ..blender import editing
-from . import polls
+from . import polls, reports
 from .jobs import JobOperator
 
 
@@ -42,9 +42,8 @@ class DT_OT_edit_make_copy(bpy.types.Operator):
                 if s.obj is None:
                     raise editing.BlenderInputError("Choose the animated object first")
                 copy = editing.make_editable_copy(context, s.obj)
-        except ValueError as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+        except reports.USER_ERRORS as exc:
+            return reports.cancelled(self, exc)
         for ob in context.view_layer.objects:
             ob.select_set(False)
         copy.select_set(True)

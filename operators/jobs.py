@@ -7,7 +7,7 @@ import bpy
 from ..blender import pipeline, pointcache
 from ..blender.errors import Cancelled
 from ..blender.jobs import ModalRunner, run_sync
-from . import polls
+from . import polls, reports
 
 
 # While a job runs, only view navigation reaches the rest of Blender: undo/redo, deleting
@@ -28,7 +28,7 @@ def tick_outcome(runner):
     """
     try:
         res = runner.tick()
-    except ValueError as exc:
+    except reports.USER_ERRORS as exc:
         return {'CANCELLED'}, 'ERROR', str(exc), None
     except ReferenceError:
         return {'CANCELLED'}, 'ERROR', REMOVED_MESSAGE, None
@@ -57,9 +57,8 @@ class JobOperator:
         except Cancelled:
             self.report({'WARNING'}, "Cancelled")
             return {'CANCELLED'}
-        except ValueError as exc:  # all user-facing input errors are ValueError subclasses
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+        except reports.USER_ERRORS as exc:  # one-line input errors (operators/reports.py)
+            return reports.cancelled(self, exc)
         except ReferenceError:
             self.report({'ERROR'}, REMOVED_MESSAGE)
             return {'CANCELLED'}

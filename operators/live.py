@@ -5,7 +5,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from ..blender import live, pipeline
-from . import polls
+from . import polls, reports
 
 
 class DT_OT_live(bpy.types.Operator):
@@ -41,9 +41,8 @@ class DT_OT_live(bpy.types.Operator):
                     self.report({'WARNING'}, "Live is not on for this target")
                     return {'CANCELLED'}
                 self.report({'INFO'}, f"Live off: '{tgt.name}' restored")
-        except ValueError as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+        except reports.USER_ERRORS as exc:
+            return reports.cancelled(self, exc)
         return {'FINISHED'}
 
 

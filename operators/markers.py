@@ -9,7 +9,7 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 from ..blender import pipeline
 from ..blender.errors import BlenderInputError
 from ..fileio.markers import read_markers, write_markers
-from . import polls
+from . import polls, reports
 
 
 def _selected_vertex(obj, role):
@@ -67,9 +67,8 @@ class DT_OT_marker_add_pair(_PairOperator, bpy.types.Operator):
             for i, m in enumerate(s.markers):
                 if m.source_vertex == a and m.target_vertex == b:
                     raise BlenderInputError(f"The pair ({a}, {b}) is already marker {i + 1}")
-        except ValueError as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+        except reports.USER_ERRORS as exc:
+            return reports.cancelled(self, exc)
         m = s.markers.add()
         m.source_vertex, m.target_vertex = a, b
         s.active_marker = len(s.markers) - 1
@@ -173,9 +172,8 @@ class DT_OT_markers_mirror(bpy.types.Operator):
             pipeline.check_markers(markers, src, tgt)
             res = mirror_markers(rest_vertices(src), rest_vertices(tgt), markers, axis=s.mirror_axis,
                                  tolerance=s.mirror_tolerance)
-        except ValueError as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+        except reports.USER_ERRORS as exc:
+            return reports.cancelled(self, exc)
         # everything is decided above; the list changes only here, all pairs at once
         for a, b in res.added:
             m = s.markers.add()
@@ -203,9 +201,8 @@ class DT_OT_markers_import(_PairOperator, bpy.types.Operator, ImportHelper):
             # always a path (never marker text); '//' is relative to the .blend
             path = bpy.path.abspath(self.filepath)
             pairs = read_markers(path, len(src.data.vertices), len(tgt.data.vertices))
-        except (ValueError, OSError) as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+        except reports.FILE_ERRORS as exc:
+            return reports.cancelled(self, exc)
         if not self.append:
             s.markers.clear()
         for a, b in pairs:
@@ -237,9 +234,8 @@ class DT_OT_markers_export(bpy.types.Operator, ExportHelper):
             if s.source is not None and s.target is not None:
                 comment = f"source {s.source.name} -> target {s.target.name}"
             write_markers(self.filepath, pairs, comment)
-        except (ValueError, OSError) as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+        except reports.FILE_ERRORS as exc:
+            return reports.cancelled(self, exc)
         self.report({'INFO'}, f"Wrote {len(pairs)} marker pairs to {self.filepath}")
         return {'FINISHED'}
 

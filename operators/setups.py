@@ -6,7 +6,7 @@ import bpy
 from bpy.props import BoolProperty
 
 from ..blender import setups, shapekey_transfer
-from . import polls
+from . import polls, reports
 from .jobs import JobOperator
 
 
@@ -85,9 +85,8 @@ class DT_OT_setup_remove(bpy.types.Operator):
     def execute(self, context):
         try:
             setups.remove(context.scene)
-        except ValueError as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+        except reports.USER_ERRORS as exc:
+            return reports.cancelled(self, exc)
         return {'FINISHED'}
 
 
