@@ -583,10 +583,6 @@ def _solve_entry(entry, scene, depsgraph):
 
 
 # ----------------------------------------------------------------------------------- handlers
-def _persistent(fn):
-    return bpy.app.handlers.persistent(fn) if bpy is not None else fn
-
-
 def _of_scene(entry, scene):
     """The entry belongs to ``scene`` (or its scene was renamed/removed: any scene showing it)."""
     if entry.scene_name == scene.name:
@@ -618,7 +614,7 @@ def render_refusal(scene, entry, depsgraph, background=None):
     return ""
 
 
-@_persistent
+@bpy.app.handlers.persistent
 def on_frame_change(scene, depsgraph=None):
     if _state["guard"] or _state["paused"] or not _registry:
         return
@@ -638,12 +634,12 @@ def on_frame_change(scene, depsgraph=None):
         _solve_entry(entry, scene, depsgraph)
 
 
-@_persistent
+@bpy.app.handlers.persistent
 def on_render_init(*_args):
     _state["render_refused"].clear()
 
 
-@_persistent
+@bpy.app.handlers.persistent
 def on_depsgraph_update(scene, depsgraph=None):
     """Solve again when the source's evaluated shape changed at the same frame (a bone rotated, a
     shape-key value changed), the edited source copy changed (build again), the target moved, or
@@ -698,18 +694,18 @@ def _needs_solve(entry, scene, changed, moved, scene_updated):
     return False
 
 
-@_persistent
+@bpy.app.handlers.persistent
 def on_load_pre(*_args):
     _registry.clear()
     _state["paused"] = _state["guard"] = 0  # a job that never closed cannot keep Live paused
 
 
-@_persistent
+@bpy.app.handlers.persistent
 def on_load_post(*_args):
     rearm(solve_now=False)
 
 
-@_persistent
+@bpy.app.handlers.persistent
 def on_undo_redo(*_args):
     rearm(solve_now=True)
 
