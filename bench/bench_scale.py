@@ -83,7 +83,7 @@ def child_transfer(size, mode, corr_path, frames, floor):
     from deformation_transfer.correspondence import Correspondence
     from deformation_transfer.procedural import linear_blend_skin, walk_cycle
     from deformation_transfer.solver import TransferSolver
-    from deformation_transfer.solver.backends import RHS_BLOCK
+    from deformation_transfer.solver.sparse import RHS_BLOCK
     src, tgt, _ = _creatures(size, mode)
     corr = Correspondence.load(corr_path)
     anim = walk_cycle(src, frames)
@@ -111,8 +111,8 @@ def child_transfer(size, mode, corr_path, frames, floor):
            "place": solver.timings.get("place", 0.0) / frames,
            "transfer_peak": _peak_bytes(), "unknowns": int(solver.system_size)}
     if floor:
-        from deformation_transfer.correspondence.multifrontal import MultifrontalCholesky
-        L = solver._L_ff
+        from deformation_transfer.solver.multifrontal import MultifrontalCholesky
+        L = solver._split.K_ff
         mf = MultifrontalCholesky(L, tgt.vertices[solver._free])
         nnz = sum((p1 - p0) * (p1 - p0 + 1) // 2 + (p1 - p0) * st.size
                   for (p0, p1, *_), st in zip(mf.nodes, mf.structs))

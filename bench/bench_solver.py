@@ -92,7 +92,7 @@ def main(argv=None):
     ap.add_argument("--sizes", default="lion,camel")
     ap.add_argument("--torus", action="store_true", help="tori instead of creatures")
     args = ap.parse_args(argv)
-    backends = ["superlu"] + (["cholespy"] if cholespy_available() else [])
+    backends = ["superlu", "multifrontal"] + (["cholespy"] if cholespy_available() else [])
     for name in args.sizes.split(","):
         if args.torus:
             tgt, src = {"lion": ((100, 50), (84, 50)), "camel": ((200, 110), (120, 70))}[name]

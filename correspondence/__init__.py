@@ -10,7 +10,8 @@ See docs/ARCHITECTURE.md ("correspondence/ API") for shapes and behaviour.
 
 from .errors import (CorrespondenceError, MarkerError, CorrespondenceFileError,
                      StaleCorrespondenceError)
-from .geometry import closest_points, SurfaceIndex, vertex_normals, triangle_normals
+from ..solver.mesh import triangle_normals, vertex_normals
+from .geometry import closest_points, SurfaceIndex
 from .pairing import pair_triangles
 from .store import Correspondence, mesh_fingerprint
 from .fitting import FitSettings, fit_correspondence, parse_markers, similarity_from_markers

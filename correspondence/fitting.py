@@ -35,19 +35,15 @@ from dataclasses import dataclass, asdict
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
+from ..solver.gradients import invert_frames, triangle_frames
+from ..solver.mesh import bounding_box_diagonal, degenerate_triangles, triangle_centroids, vertex_normals
+from ..solver.sparse import BACKENDS, FixedFreeSplit, cholespy_available, factorize, with_stored_diagonal
 from .errors import CorrespondenceError, MarkerError
-from .geometry import as_mesh, bbox_diagonal, degenerate_triangles, vertex_normals, SurfaceIndex
+from .geometry import as_mesh, SurfaceIndex
 from .pairing import pair_triangles
-from .multifrontal import MultifrontalCholesky
 
-try:  # optional CHOLMOD backend
-    import cholespy as _cholespy
-except Exception:  # pragma: no cover - depends on the environment
-    _cholespy = None
-
-__all__ = ["FitSettings", "fit_correspondence", "parse_markers", "similarity_from_markers"]
+__all__ = ["FitSettings", "fit_correspondence", "fitted_markers", "parse_markers", "similarity_from_markers"]
 
 _TIKHONOV = 1e-9
 
@@ -65,9 +61,9 @@ class FitSettings:
     fitted: "auto" (the mesh with fewer triangles; the source on ties), "source" or "target".
     max_normal_angle_deg: largest angle between normals for closest points and pairs.
     align: pre-map the fitted reference by the marker similarity (see module docstring).
-    backend: sparse Cholesky for the fitting system: "auto" (= "multifrontal", numpy/LAPACK
-        fronts on a geometric nested dissection, see multifrontal.py), "multifrontal",
-        "cholespy" (CHOLMOD, when importable) or "superlu".
+    backend: sparse Cholesky for the fitting system, one of ``solver.sparse.BACKENDS``; "auto"
+        follows the one rule of ``solver.sparse.resolve_backend`` (the fitting refactors its
+        matrix every weight step: multifrontal).
     orient: automatic orientation: the transfer expresses the source's deformation in the
         target's frame using the marker similarity (orientation.py); the markers must then fix
         a rotation (>= 3 pairs, not on one line), else MarkerError. False: the two are known to
@@ -115,11 +111,10 @@ class FitSettings:
         if self.fitted not in ("auto", "source", "target"):
             raise CorrespondenceError(
                 f"fitted must be 'auto', 'source' or 'target', got {self.fitted!r}")
-        if self.backend not in ("auto", "multifrontal", "cholespy", "superlu"):
+        if self.backend not in BACKENDS:
             raise CorrespondenceError(
-                "backend must be 'auto', 'multifrontal', 'cholespy' or 'superlu', "
-                f"got {self.backend!r}")
-        if self.backend == "cholespy" and _cholespy is None:
+                f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        if self.backend == "cholespy" and not cholespy_available():
             raise CorrespondenceError("backend 'cholespy' requested but cholespy is not installed")
         tol = self.settle_tolerance
         if not (isinstance(tol, (int, float, np.floating, np.integer)) and math.isfinite(float(tol))
@@ -205,14 +200,48 @@ def similarity_from_markers(X, Y):
     return s, R, t
 
 
+def _gradient_operator(Vref, Fv):
+    """G (3m, n+m) CSR: row 3j+k of triangle j's deformation gradient ``T_j = Ṽ_j V_j^-1`` in terms
+    of the unknowns (v1, v2, v3 of the triangle and its fourth vertex, column n + j), the same
+    operator for each coordinate. Vref (n, 3), Fv (m, 3) usable triangles. Also returns the
+    reference fourth vertices (m, 3)."""
+    n, m = Vref.shape[0], Fv.shape[0]
+    frames = triangle_frames(Vref, Fv)                  # (m, 3, 3) columns e1, e2, e4
+    Vinv, _ = invert_frames(frames)                     # (m, 3, 3)
+    coef = np.empty((m, 3, 4))
+    coef[:, :, 1] = Vinv[:, 0, :]
+    coef[:, :, 2] = Vinv[:, 1, :]
+    coef[:, :, 3] = Vinv[:, 2, :]
+    coef[:, :, 0] = -Vinv.sum(axis=1)
+    cols = np.empty((m, 4), dtype=np.int64)
+    cols[:, :3] = Fv
+    cols[:, 3] = n + np.arange(m)
+    rows = np.repeat(np.arange(3 * m), 4)
+    colr = np.repeat(cols[:, None, :], 3, axis=1).ravel()
+    G = sp.csr_matrix((coef.ravel(), (rows, colr)), shape=(3 * m, n + m))
+    return G, Vref[Fv[:, 0]] + frames[:, :, 2]
+
+
+def _adjacency_laplacian(Fv, n):
+    """Graph Laplacian (m, m) of the triangles' adjacency (sharing >= 1 vertex)."""
+    m = Fv.shape[0]
+    T2V = sp.csr_matrix((np.ones(3 * m), (np.repeat(np.arange(m), 3), Fv.ravel())), shape=(m, n))
+    Adj = (T2V @ T2V.T).tocsr()
+    Adj.setdiag(0)
+    Adj.eliminate_zeros()
+    Adj.data[:] = 1.0
+    degree = np.asarray(Adj.sum(axis=1)).ravel()
+    return sp.diags(degree) - Adj
+
+
 class _FitSystem:
     """The constant part of the fitting system for one reference mesh (normalised units).
 
     Vref: (n, 3) reference vertices (already aligned and normalised); F: (m, 3).
-    fixed: (q,) unique vertex indices held by markers.
+    fixed: (q,) unique vertex indices held by markers. backend: a ``solver.sparse`` backend name.
     """
 
-    def __init__(self, Vref, F, fixed, w_smooth, w_identity):
+    def __init__(self, Vref, F, fixed, w_smooth, w_identity, backend="auto"):
         n = Vref.shape[0]
         self.n = n
         deg = degenerate_triangles(Vref, F)
@@ -226,76 +255,38 @@ class _FitSystem:
         self.m = m
         N = n + m
         self.N = N
-        a = Vref[Fv[:, 0]]
-        e1 = Vref[Fv[:, 1]] - a
-        e2 = Vref[Fv[:, 2]] - a
-        c = np.cross(e1, e2)
-        e4 = c / np.sqrt(np.linalg.norm(c, axis=1))[:, None]
-        self.v4_ref = a + e4
-        self.centroids = (a + Vref[Fv[:, 1]] + Vref[Fv[:, 2]]) / 3.0
         self.Vref = Vref
-        self._mf = None
-        Vm = np.stack([e1, e2, e4], axis=2)            # (m, 3, 3) columns
-        Vinv = np.linalg.inv(Vm)                        # (m, 3, 3)
-        # G: rows 3j+k, columns (v1, v2, v3, v4_j)
-        coef = np.empty((m, 3, 4))
-        coef[:, :, 1] = Vinv[:, 0, :]
-        coef[:, :, 2] = Vinv[:, 1, :]
-        coef[:, :, 3] = Vinv[:, 2, :]
-        coef[:, :, 0] = -Vinv.sum(axis=1)
-        cols = np.empty((m, 4), dtype=np.int64)
-        cols[:, :3] = Fv
-        cols[:, 3] = n + np.arange(m)
-        rows = np.repeat(np.arange(3 * m), 4)
-        colr = np.repeat(cols[:, None, :], 3, axis=1).ravel()
-        G = sp.csr_matrix((coef.ravel(), (rows, colr)), shape=(3 * m, N))
-        # triangle adjacency (sharing >= 1 vertex) and its Laplacian
-        T2V = sp.csr_matrix((np.ones(3 * m), (np.repeat(np.arange(m), 3), Fv.ravel())),
-                            shape=(m, n))
-        Adj = (T2V @ T2V.T).tocsr()
-        Adj.setdiag(0)
-        Adj.eliminate_zeros()
-        Adj.data[:] = 1.0
-        degree = np.asarray(Adj.sum(axis=1)).ravel()
-        Lap = sp.diags(degree) - Adj
-        L3 = sp.kron(Lap, sp.eye(3), format="csr")
+        self.centroids = triangle_centroids(Vref, Fv)
+        self.backend = backend
+        self._factor = None
+        G, self.v4_ref = _gradient_operator(Vref, Fv)
+        L3 = sp.kron(_adjacency_laplacian(Fv, n), sp.eye(3), format="csr")
         GT = G.T.tocsr()
         K = (2.0 * w_smooth) * (GT @ (L3 @ G)) + w_identity * (GT @ G)
-        K = K.tocsc()
         # E_I right-hand side: b_c has ones at rows 3j+c
         bI = np.zeros((3 * m, 3))
         for cc in range(3):
             bI[cc::3, cc] = 1.0
         self.rhs_I = w_identity * (GT @ bI)             # (N, 3)
-        # free / fixed split (fixed = marker vertices)
+        # free / fixed split (fixed = marker vertices); every free diagonal entry stored, so
+        # each weight step only rewrites the diagonal
         is_fixed = np.zeros(N, dtype=bool)
         is_fixed[fixed] = True
-        self.free = np.flatnonzero(~is_fixed)
-        self.fixed = np.asarray(fixed, dtype=np.int64)
-        Kf = K[self.free, :]
-        self.K_fc = Kf[:, self.fixed].tocsr()
-        K_ff = Kf[:, self.free].tocsc()
-        K_ff.sort_indices()
-        # make sure every diagonal entry is stored (tiny explicit value), and remember where
+        self.split = FixedFreeSplit(K.tocsc(), np.flatnonzero(~is_fixed), np.asarray(fixed, dtype=np.int64))
+        self.free, self.fixed = self.split.free, self.split.fixed
         nf = self.free.size
-        K_ff = K_ff + sp.csc_matrix((np.full(nf, 1e-300), (np.arange(nf), np.arange(nf))),
-                                    shape=(nf, nf))
-        K_ff.sort_indices()
-        self.K_ff = K_ff
-        colidx = np.repeat(np.arange(nf), np.diff(K_ff.indptr))
-        self.diag_pos = np.flatnonzero(K_ff.indices == colidx)
-        assert self.diag_pos.size == nf
-        self.diag_base = K_ff.data[self.diag_pos].copy()
+        self.K_ff, self.diag_pos = with_stored_diagonal(self.split.K_ff)
+        self.diag_base = self.K_ff.data[self.diag_pos].copy()
         self.eps = _TIKHONOV * float(np.mean(np.abs(self.diag_base))) if nf else 0.0
         # mask of free unknowns that are fitted-mesh vertices (not fourth vertices)
         self.free_is_vertex = self.free < n
         self.free_vertex_ids = self.free[self.free_is_vertex]
 
-    def solve(self, x_prev, fixed_pos, w_c, targets, has_target, backend, reuse_factor=False):
+    def solve(self, x_prev, fixed_pos, w_c, targets, has_target, reuse_factor=False):
         """One weight step. x_prev: (N, 3) previous unknowns (for the Tikhonov term);
         fixed_pos: (q, 3); targets: (n, 3) closest points; has_target: (n,) bool.
         reuse_factor: the matrix equals the previous call's (same w_c and has_target): keep the
-        multifrontal factor and only solve. Returns (x (N, 3), factor_seconds, solve_seconds)."""
+        factor and only solve. Returns (x (N, 3), factor_seconds, solve_seconds)."""
         nf = self.free.size
         d_extra = np.full(nf, self.eps)
         rhs = self.rhs_I[self.free] + self.eps * x_prev[self.free]
@@ -305,51 +296,65 @@ class _FitSystem:
             pos = np.flatnonzero(self.free_is_vertex)[sel]
             d_extra[pos] += w_c
             rhs[pos] += w_c * targets[fv[sel]]
-        if self.fixed.size:
-            rhs -= self.K_fc @ fixed_pos
-        A = self.K_ff.copy()
-        A.data[self.diag_pos] = self.diag_base + d_extra
+        rhs = np.ascontiguousarray(self.split.reduce(rhs, fixed_pos))
+        data = self.K_ff.data.copy()
+        data[self.diag_pos] = self.diag_base + d_extra
         t0 = time.perf_counter()
-        rhs = np.ascontiguousarray(rhs)
-        if backend == "multifrontal":
-            if self._mf is None:
-                pos = np.vstack([self.Vref, self.centroids])[self.free]
-                self._mf = MultifrontalCholesky(A, pos)
-                reuse_factor = False
-            if not reuse_factor:
-                self._mf.factor(A.data)
-            t1 = time.perf_counter()
-            xf = self._mf.solve(rhs)
-        elif backend == "cholespy":
-            solver = _cholespy.CholeskySolverD(
-                nf, A.indptr.astype(np.int32), A.indices.astype(np.int32),
-                np.ascontiguousarray(A.data), _cholespy.MatrixType.CSC)
-            t1 = time.perf_counter()
-            xf = np.zeros_like(rhs)
-            solver.solve(rhs, xf)
-        else:
-            lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A",
-                           options=dict(SymmetricMode=True), diag_pivot_thresh=0.0)
-            t1 = time.perf_counter()
-            xf = lu.solve(rhs)
+        if self._factor is None:
+            A = sp.csc_matrix((data, self.K_ff.indices, self.K_ff.indptr), shape=self.K_ff.shape)
+            positions = np.vstack([self.Vref, self.centroids])[self.free]
+            self._factor = factorize(A, self.backend, positions, refactored=True)
+        elif not reuse_factor:
+            self._factor.refactor(data)
+        t1 = time.perf_counter()
+        xf = self._factor.solve(rhs)
         t2 = time.perf_counter()
-        x = x_prev.copy()
-        x[self.free] = xf
-        x[self.fixed] = fixed_pos
-        return x, t1 - t0, t2 - t1
+        return self.split.scatter(xf, fixed_pos, x_prev.copy()), t1 - t0, t2 - t1
 
 
-def _resolve_markers(M, fitted):
-    """Split deduplicated markers into fitted-vertex ids and partner ids; check conflicts."""
+def fitted_markers(M, fitted, Vo):
+    """(fv, ov): the fitted mesh's marker vertices (sorted, unique) and their partners on the other
+    mesh Vo (n_o, 3), from the deduplicated markers M (q, 2) (``fitted``: "source" | "target").
+    Raises MarkerError when one fitted vertex has partners at different positions."""
     fcol, ocol = (0, 1) if fitted == "source" else (1, 0)
-    fv = M[:, fcol]
-    ov = M[:, ocol]
-    order = np.argsort(fv, kind="stable")
-    fv, ov = fv[order], ov[order]
-    return fv, ov
+    order = np.argsort(M[:, fcol], kind="stable")
+    fv, ov = M[order, fcol], M[order, ocol]
+    if fv.size <= 1:
+        return fv, ov
+    same = fv[1:] == fv[:-1]
+    diag_o = max(bounding_box_diagonal(Vo), 1e-300)
+    dpos = np.linalg.norm(Vo[ov[1:]] - Vo[ov[:-1]], axis=1)
+    bad = same & (dpos > 1e-9 * diag_o)
+    if bad.any():
+        r = int(np.flatnonzero(bad)[0])
+        other = "target" if fitted == "source" else "source"
+        raise MarkerError(
+            f"conflicting markers: {fitted} vertex {int(fv[r])} is paired with {other} "
+            f"vertices {int(ov[r])} and {int(ov[r + 1])} (the fitted {fitted} mesh "
+            f"can follow only one partner per vertex)")
+    keep = np.concatenate([[True], ~same])
+    return fv[keep], ov[keep]
 
 
-def _settle(system, surface, x, partner, Ff, n, settings, backend, targets, has_target,
+def _closest_step(surface, x, Ff, n, max_angle, hint):
+    """Closest points of the current fit's vertices x[:n] on the other surface: (targets (n, 3),
+    tri (n,), seconds)."""
+    t0 = time.perf_counter()
+    Xv = x[:n]
+    targets, tri, _ = surface.query(Xv, vertex_normals(Xv, Ff), max_angle, hint=hint)
+    return targets, tri, time.perf_counter() - t0
+
+
+def _checked_step(system, x, partner, wc, targets, has_target, reuse=False):
+    """One solve of the weight step wc; non-finite positions are a CorrespondenceError."""
+    x, tf, ts = system.solve(x, partner, wc, targets, has_target, reuse_factor=reuse)
+    if not np.all(np.isfinite(x)):
+        raise CorrespondenceError(
+            "fitting produced non-finite positions (the fitting system is singular)")
+    return x, tf, ts
+
+
+def _settle(system, surface, x, partner, Ff, n, settings, targets, has_target,
             last_tri, n_without, timings):
     """Repeat the schedule's last weight until the closest points stop moving.
 
@@ -366,12 +371,8 @@ def _settle(system, surface, x, partner, Ff, n, settings, backend, targets, has_
     passes = 0
     for p in range(settings.settle_passes):
         t_it = time.perf_counter()
-        t0 = time.perf_counter()
-        Xv = x[:n]
-        nrm = vertex_normals(Xv, Ff)
-        new_targets, tri, _ = surface.query(Xv, nrm, settings.max_normal_angle_deg, hint=last_tri)
+        new_targets, tri, tc = _closest_step(surface, x, Ff, n, settings.max_normal_angle_deg, last_tri)
         new_has = tri >= 0
-        tc = time.perf_counter() - t0
         t_closest += tc
         both = new_has & has_target
         moved = np.linalg.norm(new_targets[both] - targets[both], axis=1) if both.any() else np.zeros(1)
@@ -380,13 +381,9 @@ def _settle(system, surface, x, partner, Ff, n, settings, backend, targets, has_
         if changed == 0 and movement < settings.settle_tolerance:
             timings[f"settle_closest_points_{p}"] = tc
             break
-        reuse = changed == 0 and backend == "multifrontal" and system._mf is not None
         targets, has_target, last_tri = new_targets, new_has, tri
         n_without = int(n - has_target.sum())
-        x, tf, ts = system.solve(x, partner, wc, targets, has_target, backend, reuse_factor=reuse)
-        if not np.all(np.isfinite(x)):
-            raise CorrespondenceError(
-                "fitting produced non-finite positions (the fitting system is singular)")
+        x, tf, ts = _checked_step(system, x, partner, wc, targets, has_target, reuse=changed == 0)
         passes += 1
         timings[f"settle_{p}"] = time.perf_counter() - t_it
         timings[f"settle_closest_points_{p}"] = tc
@@ -448,10 +445,10 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None, co
     units, which mesh was fitted, coverage statistics, phase timings in seconds).
     Raises CorrespondenceError / MarkerError (ValueError) on bad input.
     """
-    from .store import Correspondence, mesh_fingerprint
+    from . import multiresolution                    # issue 14: production-size meshes
+    from .orientation import orientation_record
 
     t_start = time.perf_counter()
-    timings = {}
     settings = (settings or FitSettings()).validated()
 
     def report(frac, msg):
@@ -459,84 +456,100 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None, co
             progress(float(frac), msg)
 
     report(0.0, "checking meshes")
-    Vs, Fs = as_mesh(Vs, Fs, "source")
-    Vt, Ft = as_mesh(Vt, Ft, "target")
-    M = parse_markers(markers, Vs.shape[0], Vt.shape[0])
-    fitted = settings.fitted
-    if fitted == "auto":
-        fitted = "source" if Fs.shape[0] <= Ft.shape[0] else "target"
-    if fitted == "source":
-        Vf, Ff, Vo, Fo = Vs, Fs, Vt, Ft
-    else:
-        Vf, Ff, Vo, Fo = Vt, Ft, Vs, Fs
-    fv, ov = _resolve_markers(M, fitted)
-    # conflicts: the same fitted vertex with partners at different positions
-    if fv.size > 1:
-        same = fv[1:] == fv[:-1]
-        if same.any():
-            diag_o = max(bbox_diagonal(Vo), 1e-300)
-            dpos = np.linalg.norm(Vo[ov[1:]] - Vo[ov[:-1]], axis=1)
-            bad = same & (dpos > 1e-9 * diag_o)
-            if bad.any():
-                r = int(np.flatnonzero(bad)[0])
-                other = "target" if fitted == "source" else "source"
-                raise MarkerError(
-                    f"conflicting markers: {fitted} vertex {int(fv[r])} is paired with {other} "
-                    f"vertices {int(ov[r])} and {int(ov[r + 1])} (the fitted {fitted} mesh "
-                    f"can follow only one partner per vertex)")
-            keep = np.concatenate([[True], ~same])
-            fv, ov = fv[keep], ov[keep]
-    if degenerate_triangles(Vf, Ff).all():  # before the marker checks: the plainer reason
-        raise CorrespondenceError("the fitted mesh has no usable triangle (all are degenerate)")
-    from .orientation import check_orientable, marker_similarity
-    similarity = (check_orientable if settings.orient else marker_similarity)(Vs, Vt, M)
-    diag_o = bbox_diagonal(Vo)
-    if not diag_o > 0:
-        raise CorrespondenceError(f"the {'target' if fitted == 'source' else 'source'} "
-                                  "mesh has zero size (all vertices coincide)")
-    if not bbox_diagonal(Vf) > 0:
-        raise CorrespondenceError(f"the {fitted} mesh has zero size (all vertices coincide)")
-    timings["validate"] = time.perf_counter() - t_start
-
-    from . import multiresolution                    # issue 14: production-size meshes
-    proxy = multiresolution.proxy_size(Ff.shape[0], coarse)
+    fit = _FitInputs(Vs, Fs, Vt, Ft, markers, settings)
+    fit.timings["validate"] = time.perf_counter() - t_start
+    proxy = multiresolution.proxy_size(fit.Ff.shape[0], coarse)
     if proxy:
-        corr = multiresolution.fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy,
-                                                  progress, t_start)
+        corr = multiresolution.fit_coarse_to_fine(fit.Vs, fit.Fs, fit.Vt, fit.Ft, fit.M, settings, fit.fitted,
+                                                  proxy, progress, t_start)
         # the orientation is the full meshes' (the proxy fit's own is of the proxies)
-        from .orientation import orientation_record
-        orientation_stats, corr.orientation = orientation_record(similarity, Vs, M, settings.orient)
+        orientation_stats, corr.orientation = orientation_record(fit.similarity, fit.Vs, fit.M, settings.orient)
         corr.stats.update(orientation_stats)
         return corr
-
-    # ---- alignment and normalisation
-    t0 = time.perf_counter()
-    center = 0.5 * (Vo.max(0) + Vo.min(0))
-    L = diag_o
-    Vo_n = (Vo - center) / L
-    partner = Vo_n[ov]                                   # (q, 3)
-    Vf_n0 = Vf / L
-    if settings.align:
-        s, R, t = similarity_from_markers(Vf_n0[fv], partner)
-    else:
-        s, R, t = 1.0, np.eye(3), -center / L
-    Vref = s * (Vf_n0 @ R.T) + t
-    timings["align"] = time.perf_counter() - t0
-
+    fit.normalise()
     report(0.05, "building the fitting system")
+    fit.build()
+    x, state = _run_schedule(fit, report)
+    report(0.87, "pairing triangles")
     t0 = time.perf_counter()
-    system = _FitSystem(Vref, Ff, fv, settings.w_smooth, settings.w_identity)
-    timings["build"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    surface = SurfaceIndex(Vo_n, Fo)
-    timings["surface_index"] = time.perf_counter() - t0
+    pairs = pair_fitted(x[:fit.n], fit.Vo_n, fit.fitted, fit.Vs, fit.Fs, fit.Vt, fit.Ft, settings)
+    fit.timings["pairing"] = time.perf_counter() - t0
+    report(0.95, "measuring the fit")
+    corr = _measured_correspondence(fit, x[:fit.n], pairs, state, t_start)
+    report(1.0, "done")
+    return corr
 
-    backend = settings.backend
-    if backend == "auto":
-        backend = "multifrontal"
 
-    n = Vf.shape[0]
-    x = np.vstack([Vref, system.v4_ref])                # (N, 3) unknowns
+class _FitInputs:
+    """The checked inputs of one direct fit and what is derived from them step by step.
+
+    After ``__init__``: meshes (Vs, Fs, Vt, Ft float64/int64), M (q, 2) deduplicated markers,
+    ``fitted`` "source" | "target", Vf/Ff the fitted mesh, Vo/Fo the other, fv/ov (p,) marker
+    vertices and partners, ``similarity`` (orientation.py), ``timings``. ``normalise()`` adds
+    center (3,), L (the other mesh's diagonal), Vo_n, partner (p, 3), Vref (n, 3) in the fit's
+    normalised units; ``build()`` adds ``system`` (_FitSystem) and ``surface`` (SurfaceIndex).
+    """
+
+    def __init__(self, Vs, Fs, Vt, Ft, markers, settings):
+        from .orientation import check_orientable, marker_similarity
+        self.settings = settings
+        self.timings = {}
+        self.Vs, self.Fs = as_mesh(Vs, Fs, "source")
+        self.Vt, self.Ft = as_mesh(Vt, Ft, "target")
+        self.M = parse_markers(markers, self.Vs.shape[0], self.Vt.shape[0])
+        fitted = settings.fitted
+        if fitted == "auto":
+            fitted = "source" if self.Fs.shape[0] <= self.Ft.shape[0] else "target"
+        self.fitted = fitted
+        if fitted == "source":
+            self.Vf, self.Ff, self.Vo, self.Fo = self.Vs, self.Fs, self.Vt, self.Ft
+        else:
+            self.Vf, self.Ff, self.Vo, self.Fo = self.Vt, self.Ft, self.Vs, self.Fs
+        self.n = self.Vf.shape[0]
+        self.fv, self.ov = fitted_markers(self.M, fitted, self.Vo)
+        if degenerate_triangles(self.Vf, self.Ff).all():  # before the marker checks: the plainer reason
+            raise CorrespondenceError("the fitted mesh has no usable triangle (all are degenerate)")
+        self.similarity = (check_orientable if settings.orient else marker_similarity)(self.Vs, self.Vt, self.M)
+        if not bounding_box_diagonal(self.Vo) > 0:
+            raise CorrespondenceError(f"the {'target' if fitted == 'source' else 'source'} "
+                                      "mesh has zero size (all vertices coincide)")
+        if not bounding_box_diagonal(self.Vf) > 0:
+            raise CorrespondenceError(f"the {fitted} mesh has zero size (all vertices coincide)")
+
+    def normalise(self):
+        """Alignment and normalisation (module docstring): the other mesh centred and divided by
+        its diagonal L; the fitted reference mapped by the marker similarity (``settings.align``)."""
+        t0 = time.perf_counter()
+        Vo = self.Vo
+        self.center = 0.5 * (Vo.max(0) + Vo.min(0))
+        self.L = L = bounding_box_diagonal(Vo)
+        self.Vo_n = (Vo - self.center) / L
+        self.partner = self.Vo_n[self.ov]                   # (p, 3)
+        Vf_n0 = self.Vf / L
+        if self.settings.align:
+            s, R, t = similarity_from_markers(Vf_n0[self.fv], self.partner)
+        else:
+            s, R, t = 1.0, np.eye(3), -self.center / L
+        self.Vref = s * (Vf_n0 @ R.T) + t
+        self.timings["align"] = time.perf_counter() - t0
+
+    def build(self):
+        """The fitting system of the normalised reference and the other surface's index."""
+        st = self.settings
+        t0 = time.perf_counter()
+        self.system = _FitSystem(self.Vref, self.Ff, self.fv, st.w_smooth, st.w_identity, st.backend)
+        self.timings["build"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        self.surface = SurfaceIndex(self.Vo_n, self.Fo)
+        self.timings["surface_index"] = time.perf_counter() - t0
+
+
+def _run_schedule(fit, report):
+    """The weight schedule (one solve per ``w_closest`` entry, closest points before each
+    non-zero one), then the settle passes. Returns (x (N, 3) unknowns, state dict: last_tri,
+    n_without, settle_info)."""
+    settings, system, timings, n = fit.settings, fit.system, fit.timings, fit.n
+    x = np.vstack([fit.Vref, system.v4_ref])            # (N, 3) unknowns
     targets = np.zeros((n, 3))
     has_target = np.zeros(n, dtype=bool)
     n_steps = len(settings.w_closest)
@@ -548,20 +561,12 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None, co
         t_it = time.perf_counter()
         tc = 0.0
         if wc > 0:
-            t0 = time.perf_counter()
-            Xv = x[:n]
-            nrm = vertex_normals(Xv, Ff)
-            targets, tri, _ = surface.query(Xv, nrm, settings.max_normal_angle_deg,
-                                            hint=None if it == 0 or last_tri is None else last_tri)
-            last_tri = tri
-            has_target = tri >= 0
+            targets, last_tri, tc = _closest_step(fit.surface, x, fit.Ff, n, settings.max_normal_angle_deg,
+                                                  None if it == 0 else last_tri)
+            has_target = last_tri >= 0
             n_without = int(n - has_target.sum())
-            tc = time.perf_counter() - t0
             t_closest_total += tc
-        x, tf, ts = system.solve(x, partner, wc, targets, has_target, backend)
-        if not np.all(np.isfinite(x)):
-            raise CorrespondenceError(
-                "fitting produced non-finite positions (the fitting system is singular)")
+        x, tf, ts = _checked_step(system, x, fit.partner, wc, targets, has_target)
         timings[f"iteration_{it}"] = time.perf_counter() - t_it
         timings[f"closest_points_{it}"] = tc
         timings[f"factor_{it}"] = tf
@@ -570,43 +575,43 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None, co
     if settings.settle and settings.settle_passes > 0 and settings.w_closest[-1] > 0:
         report(0.85, "fitting: settling")
         x, last_tri, targets, has_target, n_without, t_c, settle_info = _settle(
-            system, surface, x, partner, Ff, n, settings, backend, targets, has_target,
+            system, fit.surface, x, fit.partner, fit.Ff, n, settings, targets, has_target,
             last_tri, n_without, timings)
         t_closest_total += t_c
     timings["closest_points"] = t_closest_total
+    return x, {"last_tri": last_tri, "n_without": n_without, "settle_info": settle_info}
 
-    report(0.87, "pairing triangles")
-    t0 = time.perf_counter()
-    Xn = x[:n]
-    pairs = pair_fitted(Xn, Vo_n, fitted, Vs, Fs, Vt, Ft, settings)
-    timings["pairing"] = time.perf_counter() - t0
 
-    report(0.95, "measuring the fit")
+def _measured_correspondence(fit, Xn, pairs, state, t_start):
+    """The Correspondence of a direct fit: fitted vertices Xn (n, 3) (normalised units) back in the
+    other mesh's units, the statistics (distances of the fitted surface to the other surface),
+    the orientation record and the timings."""
+    from .orientation import orientation_record
+    from .store import Correspondence, mesh_fingerprint
+    settings, system, timings, n = fit.settings, fit.system, fit.timings, fit.n
+    last_tri, settle_info = state["last_tri"], state["settle_info"]
     t0 = time.perf_counter()
     # the fitted surface: vertices of the fitted mesh's usable triangles (loose vertices and
     # ones only on degenerate triangles never move and are not part of the fit)
     on_surface = np.zeros(n, dtype=bool)
     on_surface[system.F_valid.ravel()] = True
-    dist = surface.query(Xn[on_surface], None,
-                         hint=None if last_tri is None else last_tri[on_surface])[2]
-    fitted_vertices = Xn * L + center
-    stats = fit_stats(pairs, Vs, Fs, Vt, Ft, M, dist, L, n_markers=fv.size,
-                      n_degenerate_fitted=system.n_degenerate, n_without_closest_point=n_without,
+    dist = fit.surface.query(Xn[on_surface], None,
+                             hint=None if last_tri is None else last_tri[on_surface])[2]
+    stats = fit_stats(pairs, fit.Vs, fit.Fs, fit.Vt, fit.Ft, fit.M, dist, fit.L, n_markers=fit.fv.size,
+                      n_degenerate_fitted=system.n_degenerate, n_without_closest_point=state["n_without"],
                       n_unknowns=system.free.size, n_measured_vertices=on_surface.sum())
     stats["settle_passes"] = int(settle_info["settle_passes"])
-    from .orientation import orientation_record
-    orientation_stats, orientation = orientation_record(similarity, Vs, M, settings.orient)
+    orientation_stats, orientation = orientation_record(fit.similarity, fit.Vs, fit.M, settings.orient)
     stats.update(orientation_stats)
     if settle_info["settle_movement"] is not None:
         stats["settle_movement_relative"] = float(settle_info["settle_movement"])
     timings["stats"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
-    report(1.0, "done")
     corr = Correspondence(
-        pairs=pairs, fitted_vertices=fitted_vertices, fitted=fitted, stats=stats,
-        timings=timings, source_fingerprint=mesh_fingerprint(Vs, Fs),
-        target_fingerprint=mesh_fingerprint(Vt, Ft), settings=settings.to_dict(),
-        markers=M, orientation=orientation)
+        pairs=pairs, fitted_vertices=Xn * fit.L + fit.center, fitted=fit.fitted, stats=stats,
+        timings=timings, source_fingerprint=mesh_fingerprint(fit.Vs, fit.Fs),
+        target_fingerprint=mesh_fingerprint(fit.Vt, fit.Ft), settings=settings.to_dict(),
+        markers=fit.M, orientation=orientation)
     # transient (not saved): each fitted vertex's distance to the other surface, fraction of the
     # other diagonal (NaN off the fitted surface); quality.fit_quality reuses it (issue 12)
     corr.fitted_gaps = np.full(n, np.nan)

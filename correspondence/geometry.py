@@ -11,18 +11,11 @@ from .errors import CorrespondenceError
 
 __all__ = [
     "as_mesh",
-    "bbox_diagonal",
-    "triangle_normals",
-    "vertex_normals",
     "closest_points_on_triangles",
     "SurfaceIndex",
     "closest_points",
 ]
 
-# A triangle whose doubled area |(v2-v1)x(v3-v1)| is below this fraction of its longest
-# squared edge (or of the squared bounding-box diagonal) counts as degenerate.
-_DEGENERATE_SHAPE = 1e-10
-_DEGENERATE_SIZE = 1e-18
 # cKDTree query threads (more threads were slower here: small batches, shared cores)
 _WORKERS = 1
 
@@ -59,60 +52,6 @@ def as_mesh(V, F, name="mesh"):
             f"{name}: triangle index out of range (mesh has {V.shape[0]} vertices, "
             f"indices span {int(F.min())}..{int(F.max())})")
     return V, F
-
-
-def bbox_diagonal(V):
-    """Length of the axis-aligned bounding-box diagonal of points V (k, 3); 0 for one point."""
-    V = np.asarray(V, dtype=np.float64)
-    return float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
-
-
-def _cross_areas(V, F):
-    """Unnormalised triangle normals c = (v2-v1)x(v3-v1), (m, 3), and the edge vectors."""
-    a = V[F[:, 0]]
-    e1 = V[F[:, 1]] - a
-    e2 = V[F[:, 2]] - a
-    return np.cross(e1, e2), e1, e2
-
-
-def degenerate_triangles(V, F, scale=None):
-    """Boolean (m,) mask of zero-area or sliver triangles (see module constants).
-
-    scale: reference length (default the bounding-box diagonal of V).
-    """
-    c, e1, e2 = _cross_areas(V, F)
-    cn = np.linalg.norm(c, axis=1)
-    e3 = e2 - e1
-    longest = np.maximum(np.maximum((e1 * e1).sum(1), (e2 * e2).sum(1)), (e3 * e3).sum(1))
-    if scale is None:
-        scale = bbox_diagonal(V)
-    return (cn <= _DEGENERATE_SHAPE * longest) | (cn <= _DEGENERATE_SIZE * scale * scale)
-
-
-def triangle_normals(V, F):
-    """Unit triangle normals (m, 3); zero rows for zero-area triangles."""
-    c, _, _ = _cross_areas(V, F)
-    n = np.linalg.norm(c, axis=1, keepdims=True)
-    out = np.zeros_like(c)
-    ok = n[:, 0] > 0
-    out[ok] = c[ok] / n[ok]
-    return out
-
-
-def vertex_normals(V, F):
-    """Area-weighted unit vertex normals (n, 3); zero rows for vertices with no area around."""
-    c, _, _ = _cross_areas(V, F)
-    n = V.shape[0]
-    acc = np.zeros((n, 3))
-    idx = F.ravel()
-    for d in range(3):
-        w = np.repeat(c[:, d], 3)
-        acc[:, d] = np.bincount(idx, weights=w, minlength=n)
-    ln = np.linalg.norm(acc, axis=1, keepdims=True)
-    ok = ln[:, 0] > 0
-    acc[ok] /= ln[ok]
-    acc[~ok] = 0.0
-    return acc
 
 
 def closest_points_on_triangles(P, A, B, C):

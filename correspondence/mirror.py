@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import MarkerError
-from .geometry import bbox_diagonal
+from ..solver.mesh import bounding_box_diagonal
 
 __all__ = ["MirrorResult", "mirror_markers", "DEFAULT_TOLERANCE"]
 
@@ -56,7 +56,7 @@ def _mirror_vertices(V, idx, axis, tolerance):
     P = V[idx].copy()
     P[:, axis] = -P[:, axis]
     d, j = cKDTree(V).query(P)
-    tol = tolerance * max(bbox_diagonal(V), 1e-300)
+    tol = tolerance * max(bounding_box_diagonal(V), 1e-300)
     return np.where(d <= tol, j, -1).astype(np.int64)
 
 

@@ -47,7 +47,8 @@ import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
 from .errors import CorrespondenceError
-from .geometry import SurfaceIndex, bbox_diagonal, degenerate_triangles, vertex_normals
+from ..solver.mesh import bounding_box_diagonal, degenerate_triangles, triangle_quality, vertex_normals
+from .geometry import SurfaceIndex
 
 __all__ = ["COARSE_ABOVE", "PROXY_TRIANGLES", "proxy_size", "cluster_decimate",
            "interpolation", "fit_coarse_to_fine"]
@@ -137,7 +138,7 @@ def cluster_decimate(V, F, proxy_triangles, keep=None):
     want = max(int(proxy_triangles) // 2, 4)          # proxy vertices (closed surface: T/2)
     h = math.sqrt(max(area, 1e-300) / want)
     if not h > 0:
-        h = bbox_diagonal(V) / max(want, 1) ** 0.5 or 1.0
+        h = bounding_box_diagonal(V) / max(want, 1) ** 0.5 or 1.0
     for _ in range(3):                                 # the count depends on h ~ 1/h^2
         cid, count = _clusters(V, nrm, comp, h)
         got = max(int(np.unique(cid[used]).size), 1)
@@ -189,15 +190,6 @@ def cluster_decimate(V, F, proxy_triangles, keep=None):
 _MIN_QUALITY = 0.1
 
 
-def _quality(V, F):
-    """Triangle shape quality (m,): 4 sqrt(3) area / sum of squared edges (1 = equilateral,
-    0 = degenerate)."""
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    den = ((b - a) ** 2).sum(1) + ((c - b) ** 2).sum(1) + ((a - c) ** 2).sum(1)
-    return 2.0 * math.sqrt(3.0) * area2 / np.maximum(den, 1e-300)
-
-
 def _frames(V, F):
     """Sumner frames (m, 3, 3): columns e1, e2, c / sqrt(|c|)."""
     a = V[F[:, 0]]
@@ -241,7 +233,7 @@ def interpolation(V, F, Vc, Fc, fallback_linear):
     W = np.stack([1.0 - l1 - l2, l1, l2], axis=1)            # (n, 3) barycentric
     offset = V - Q                                            # (n, 3)
     Rf = _frames(Vc, Fc)
-    poor = _quality(Vc, Fc) < _MIN_QUALITY       # slivers: an ill-conditioned gradient
+    poor = triangle_quality(Vc, Fc) < _MIN_QUALITY       # slivers: an ill-conditioned gradient
     Rf[poor] = np.eye(3)
     Rinv = np.linalg.inv(Rf)
     corners = Fc[tri]                                         # (n, 3) proxy vertex ids
@@ -253,7 +245,7 @@ def interpolation(V, F, Vc, Fc, fallback_linear):
         T = _frames(Xc, Fc) @ Rinv                            # (mc, 3, 3)
         # proxy triangles poorly shaped before or after the fit, or stretched far beyond
         # the markers' similarity, carry their offsets by that similarity instead
-        bad = poor | (_quality(Xc, Fc) < _MIN_QUALITY) | ~np.isfinite(T).all(axis=(1, 2))
+        bad = poor | (triangle_quality(Xc, Fc) < _MIN_QUALITY) | ~np.isfinite(T).all(axis=(1, 2))
         bad |= np.linalg.norm(np.where(np.isfinite(T), T, 0.0), axis=(1, 2)) > 4.0 * lin_norm
         T[bad] = lin
         X = np.einsum("nk,nkd->nd", W, Xc[corners])
@@ -314,7 +306,7 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
     its validation: meshes checked (float64 / int64), M (q,2) deduplicated markers, settings
     validated, fitted "source" | "target", proxy_triangles > 0. Returns a Correspondence.
     """
-    from .fitting import fit_correspondence, fit_stats, pair_fitted, similarity_from_markers, _resolve_markers
+    from .fitting import fit_correspondence, fit_stats, fitted_markers, pair_fitted, similarity_from_markers
     from .store import Correspondence, mesh_fingerprint
 
     t_start = time.perf_counter() if t_start is None else t_start
@@ -328,9 +320,7 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
         Vf, Ff, Vo, Fo = Vs, Fs, Vt, Ft
     else:
         Vf, Ff, Vo, Fo = Vt, Ft, Vs, Fs
-    fv, ov = _resolve_markers(M, fitted)
-    keepv = np.r_[True, fv[1:] != fv[:-1]] if fv.size else np.zeros(0, bool)
-    fv, ov = fv[keepv], ov[keepv]
+    fv, ov = fitted_markers(M, fitted, Vo)
 
     report(0.0, "coarse-to-fine: building the proxy")
     t0 = time.perf_counter()
@@ -375,7 +365,7 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
     # refinement and pairing in the normalised frame (as in the direct fit)
     t0 = time.perf_counter()
     center = 0.5 * (Vo.max(0) + Vo.min(0))
-    L = bbox_diagonal(Vo)
+    L = bounding_box_diagonal(Vo)
     Vo_n = (Vo - center) / L
     surface = SurfaceIndex(Vo_n, Fo)
     timings["surface_index"] = time.perf_counter() - t0

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import MarkerError
-from .geometry import bbox_diagonal
+from ..solver.mesh import bounding_box_diagonal
 
 __all__ = ["MarkerSimilarity", "marker_similarity", "check_orientable", "source_map",
            "MIN_MARKER_SPREAD", "RESIDUAL_WARNING"]
@@ -152,7 +152,7 @@ def marker_similarity(Vs, Vt, markers):
             if math.isfinite(s_u) and s_u > 0:
                 s = s_u
         t = my - s * (R @ mx)
-    diag = max(bbox_diagonal(np.asarray(Vt, dtype=np.float64)), 1e-300)
+    diag = max(bounding_box_diagonal(np.asarray(Vt, dtype=np.float64)), 1e-300)
     if X.shape[0]:
         r = np.linalg.norm(s * X @ R.T + t - Y, axis=1) / diag
         rms, mx_r = float(np.sqrt((r ** 2).mean())), float(r.max())

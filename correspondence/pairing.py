@@ -13,7 +13,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import CorrespondenceError
-from .geometry import as_mesh, bbox_diagonal, triangle_normals
+from ..solver.mesh import bounding_box_diagonal, triangle_normals
+from .geometry import as_mesh
 
 __all__ = ["pair_triangles", "nearest_compatible"]
 
@@ -77,7 +78,7 @@ def pair_triangles(Vs, Fs, Vt, Ft, threshold=0.05, max_normal_angle_deg=90.0,
     threshold = float(threshold)
     if not np.isfinite(threshold) or threshold < 0:
         raise CorrespondenceError(f"pair threshold must be a finite number >= 0, got {threshold}")
-    radius = threshold * bbox_diagonal(Vs[np.unique(Fs)]) if relative else threshold
+    radius = threshold * bounding_box_diagonal(Vs[np.unique(Fs)]) if relative else threshold
     cos_min = float(np.cos(np.radians(max_normal_angle_deg)))
     if max_normal_angle_deg == 90.0:
         cos_min = 0.0

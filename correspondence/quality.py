@@ -16,7 +16,8 @@ import numpy as np
 
 from scipy.spatial import cKDTree
 
-from .geometry import as_mesh, bbox_diagonal, closest_points_on_triangles
+from ..solver.mesh import bounding_box_diagonal
+from .geometry import as_mesh, closest_points_on_triangles
 
 __all__ = ["FitQuality", "fit_quality", "gap_colors", "coverage_sentence", "describe_regions",
            "UNPAIRED_COLOR", "GAP_FULL_SCALE", "GAP_COLORS"]
@@ -106,7 +107,7 @@ def fit_quality(corr, Vs, Fs, Vt, Ft, markers=None, n_regions=5):
     X = corr.fitted_vertices
     if X.shape[0] != (Vs.shape[0] if corr.fitted == "source" else Vt.shape[0]):
         raise ValueError("fit_quality: the correspondence was made for other meshes")
-    diag = max(bbox_diagonal(Vo), 1e-300)
+    diag = max(bounding_box_diagonal(Vo), 1e-300)
     used = np.zeros(X.shape[0], dtype=bool)
     used[Ff.ravel()] = True
     own = getattr(corr, "fitted_gaps", None)

@@ -27,7 +27,8 @@ import os
 import numpy as np
 
 from .errors import CorrespondenceFileError, StaleCorrespondenceError, CorrespondenceError
-from .geometry import as_mesh, bbox_diagonal
+from ..solver.mesh import bounding_box_diagonal
+from .geometry import as_mesh
 
 __all__ = ["Correspondence", "mesh_fingerprint", "FORMAT_NAME", "FORMAT_VERSION"]
 
@@ -81,7 +82,7 @@ def _compare_fingerprint(fp, V, F, which):
     now = mesh_fingerprint(V, F)
     if now["triangles_hash"] != fp["triangles_hash"]:
         return f"the {which} mesh's triangles (connectivity) differ from the ones it was made for"
-    diag = max(bbox_diagonal(V), 1e-300)
+    diag = max(bounding_box_diagonal(V), 1e-300)
     a = np.asarray(fp["signature"], dtype=np.float64)
     b = now["signature"]
     if a.shape != b.shape:
@@ -236,7 +237,7 @@ class Correspondence:
         stats = {"target_paired_fraction": 1.0, "source_paired_fraction": 1.0,
                  "mean_distance": 0.0, "max_distance": 0.0,
                  "mean_distance_relative": 0.0, "max_distance_relative": 0.0,
-                 "other_diagonal": bbox_diagonal(V), "n_pairs": int(m), "n_markers": 0}
+                 "other_diagonal": bounding_box_diagonal(V), "n_pairs": int(m), "n_markers": 0}
         return cls(np.repeat(np.arange(m, dtype=np.int64)[:, None], 2, axis=1), V.copy(),
                    "source", stats, {}, fp, {k: (v.copy() if isinstance(v, np.ndarray) else v)
                                              for k, v in fp.items()})

@@ -4,6 +4,8 @@ All functions are vectorised over a leading triangle axis: matrices ``(m, 3, 3)`
 """
 import numpy as np
 
+from ..solver.rotations import matrix_to_quaternion, quaternion_to_matrix
+
 # Singular values below this fraction of the largest are clamped by :func:`regularised_inverse`.
 REGULARISE = 1e-8
 
@@ -54,30 +56,6 @@ def polar(E):
     Q = U @ Wt
     H = np.einsum("mji,mj,mjk->mik", Wt, s, Wt)
     return Q, 0.5 * (H + np.transpose(H, (0, 2, 1)))
-
-
-def matrix_to_quaternion(Q):
-    """Unit quaternions (m, 4) wxyz of rotations Q (m, 3, 3) (Shepperd's method, sign w >= 0 not
-    enforced)."""
-    from scipy.spatial.transform import Rotation
-    xyzw = Rotation.from_matrix(Q).as_quat()
-    return np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1)
-
-
-def quaternion_to_matrix(q):
-    """Rotations (m, 3, 3) of unit quaternions (m, 4) wxyz."""
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    R = np.empty((len(q), 3, 3))
-    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    R[:, 0, 1] = 2 * (x * y - w * z)
-    R[:, 0, 2] = 2 * (x * z + w * y)
-    R[:, 1, 0] = 2 * (x * y + w * z)
-    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    R[:, 1, 2] = 2 * (y * z - w * x)
-    R[:, 2, 0] = 2 * (x * z - w * y)
-    R[:, 2, 1] = 2 * (y * z + w * x)
-    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
 
 
 def polar_parts(E):

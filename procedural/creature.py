@@ -23,6 +23,7 @@ import math
 
 import numpy as np
 
+from ..solver.mesh import bounding_box_diagonal, vertex_normals
 from .errors import ProceduralError
 from .rig import bone_rest_matrices
 from .subdivision import catmull_clark, chord_refine, limit_positions, quad_edges, triangulate_quads
@@ -397,7 +398,7 @@ class Creature:
     @property
     def diagonal(self) -> float:
         """Bounding-box diagonal of the rest vertices."""
-        return float(np.linalg.norm(self.vertices.max(0) - self.vertices.min(0)))
+        return bounding_box_diagonal(self.vertices)
 
     def normals(self) -> np.ndarray:
         """Area-weighted unit vertex normals ``(n,3)`` of the rest mesh."""
@@ -417,18 +418,6 @@ class Creature:
             return self.landmarks[name]
         except KeyError:
             raise ProceduralError(f"unknown landmark {name!r}") from None
-
-
-def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals ``(n,3)``; vertices in no triangle get (0,0,0)."""
-    V = np.asarray(vertices, dtype=np.float64)
-    F = np.asarray(triangles, dtype=np.int64)
-    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    N = np.zeros_like(V)
-    for c in range(3):
-        N[:, c] = np.bincount(F.ravel(), weights=np.repeat(fn[:, c], 3), minlength=len(V))
-    ln = np.linalg.norm(N, axis=1, keepdims=True)
-    return np.divide(N, ln, out=np.zeros_like(N), where=ln > 0)
 
 
 def place(points: np.ndarray, scale: float = 1.0, rotation_z: float = 0.0, location=(0.0, 0.0, 0.0)):

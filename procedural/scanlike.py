@@ -21,6 +21,7 @@ still name the same surface points) exactly where they are:
 
 import numpy as np
 
+from ..solver.mesh import bounding_box_diagonal, vertex_normals
 from .errors import ProceduralError
 
 __all__ = ["scanlike", "scanlike_creature"]
@@ -30,14 +31,6 @@ __all__ = ["scanlike", "scanlike_creature"]
 # triangulation (measured on the 2-core machine), like the real meshes of issue 12.
 THIN = 0.7
 LEGS = 1.0
-
-
-def _vertex_normals(V, F):
-    c = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    N = np.zeros_like(V)
-    for i in range(3):
-        np.add.at(N, F[:, i], c)
-    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-300)
 
 
 def _mean_edge(V, F):
@@ -56,7 +49,7 @@ def _patches(V, F, fraction, rng):
     chosen = np.zeros(m, dtype=bool)
     if want <= 0:
         return chosen
-    diag = float(np.linalg.norm(V.max(0) - V.min(0)))
+    diag = bounding_box_diagonal(V)
     from scipy.spatial import cKDTree
     tree = cKDTree(C)
     while chosen.sum() < want:
@@ -115,12 +108,12 @@ def scanlike(V, F, n_keep=0, seed=0, split_fraction=0.45, jitter=0.35, noise=1e-
         raise ProceduralError("n_keep must be between 0 and the vertex count")
     rng = np.random.default_rng(seed)
     free = np.arange(len(V)) >= int(n_keep)
-    N = _vertex_normals(V, F)
+    N = vertex_normals(V, F)
     d = rng.normal(size=V.shape)
     d -= (d * N).sum(1, keepdims=True) * N            # tangential direction
     d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
     amount = jitter * _mean_edge(V, F) * rng.uniform(0.0, 1.0, size=len(V))
-    diag = float(np.linalg.norm(V.max(0) - V.min(0)))
+    diag = bounding_box_diagonal(V)
     X = V + free[:, None] * (amount[:, None] * d + (noise * diag * rng.normal(size=len(V)))[:, None] * N)
     if not (len(sliver) == 2 and 0 < sliver[0] <= sliver[1] < 1):
         raise ProceduralError(f"sliver must be a range (lo, hi) in (0, 1), got {sliver!r}")

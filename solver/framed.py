@@ -147,27 +147,3 @@ class FramedTransferSolver(TransferSolver):
             if progress is not None:
                 progress(min(1.0, (start + kb) / len(X)), f"solved frame {start + kb} of {len(X)}")
         return Y[0] if single else Y
-
-    def _solve_unplaced(self, b, kb):
-        """(n, 3 kb) solution with the internal pins at their reference positions and unsupported
-        vertices at the reference: each component is off by a translation (the caller places it;
-        ``solve_framed``'s callers do, e.g. editing's least-squares placement)."""
-        t0 = time.perf_counter()
-        V = self.target_vertices
-        x_fixed = np.tile(V[self._fixed], (1, kb))
-        if len(self._fixed):
-            b = b - self._L_fx @ x_fixed
-        x_free = self._factor.solve(b)
-        t1 = time.perf_counter()
-        out = np.empty((self.n, 3 * kb))
-        if self._free_is_prefix:
-            out[:len(self._free)] = x_free
-        else:
-            out[self._free] = x_free
-        out[self._fixed] = x_fixed
-        loose = ~self.supported
-        if loose.any():
-            out[loose] = np.tile(V[loose], (1, kb))
-        self.timings["solve"] = self.timings.get("solve", 0.0) + (t1 - t0)
-        self.timings["place"] = self.timings.get("place", 0.0) + time.perf_counter() - t1
-        return out

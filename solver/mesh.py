@@ -1,4 +1,5 @@
-"""Mesh utilities: validation, triangulation, areas, quality, connected components.
+"""Mesh primitives (their one home): validation, triangulation, areas, quality, the degenerate-triangle
+rule, normals, bounding-box diagonal, connected components.
 
 All functions are vectorised over triangles. ``V`` is ``(n, 3)`` float64, ``F`` is ``(m, 3)`` int64.
 """
@@ -75,18 +76,74 @@ def triangle_areas(V, F):
     return 0.5 * np.linalg.norm(triangle_normals_raw(V, F), axis=-1)
 
 
-def triangle_quality(V, F):
-    """Shape quality in ``[0, 1]``: 1 for equilateral, 0 for zero-area or sliver triangles.
-
-    ``q = 4 sqrt(3) area / (|e1|^2 + |e2|^2 + |e3|^2)``.
-    """
-    V = np.asarray(V)
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    s = ((b - a) ** 2).sum(1) + ((c - b) ** 2).sum(1) + ((a - c) ** 2).sum(1)
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+def edge_quality(e1, e2):
+    """Shape quality ``(m,)`` in ``[0, 1]`` of the triangles with edge vectors ``e1 = v2 - v1`` and
+    ``e2 = v3 - v1`` (each ``(m, 3)``): ``q = 4 sqrt(3) area / (|e1|^2 + |e2|^2 + |e2 - e1|^2)``,
+    1 for equilateral, 0 for zero-area or sliver triangles (and for non-finite input)."""
+    s = (e1 ** 2).sum(1) + (e2 ** 2).sum(1) + ((e2 - e1) ** 2).sum(1)
+    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         q = np.where(s > 0, 4.0 * np.sqrt(3.0) * area / np.where(s > 0, s, 1.0), 0.0)
-    return q
+    return np.where(np.isfinite(q), q, 0.0)
+
+
+def triangle_quality(V, F):
+    """Shape quality in ``[0, 1]`` per triangle ``(m,)`` (see :func:`edge_quality`)."""
+    V = np.asarray(V)
+    a = V[F[:, 0]]
+    return edge_quality(V[F[:, 1]] - a, V[F[:, 2]] - a)
+
+
+# The one rule for "degenerate triangle", shared by the fitting (excluded from its energies, never
+# paired) and the transfer (zero weight): shape quality at most DEGENERATE_QUALITY (slivers and
+# zero-area triangles), or doubled area at most DEGENERATE_SIZE times the squared bounding-box
+# diagonal of the mesh (specks far below the mesh's scale, whose gradients are ill-conditioned).
+DEGENERATE_QUALITY = 1e-8
+DEGENERATE_SIZE = 1e-18
+
+
+def degenerate_edges(e1, e2, scale):
+    """(m,) bool: the triangles with edge vectors e1, e2 ``(m, 3)`` are degenerate (see
+    DEGENERATE_QUALITY) in a mesh whose bounding-box diagonal is ``scale``."""
+    doubled_area = np.linalg.norm(np.cross(e1, e2), axis=1)
+    return (edge_quality(e1, e2) <= DEGENERATE_QUALITY) | ~(doubled_area > DEGENERATE_SIZE * scale * scale)
+
+
+def degenerate_triangles(V, F, scale=None):
+    """(m,) bool mask of the degenerate triangles of the mesh V (n, 3), F (m, 3) (the shared rule,
+    see DEGENERATE_QUALITY); scale: the reference length, default the bounding-box diagonal of V."""
+    V = np.asarray(V, dtype=np.float64)
+    a = V[F[:, 0]]
+    return degenerate_edges(V[F[:, 1]] - a, V[F[:, 2]] - a,
+                            bounding_box_diagonal(V) if scale is None else scale)
+
+
+def triangle_normals(V, F):
+    """Unit triangle normals (m, 3); zero rows for zero-area triangles."""
+    c = triangle_normals_raw(V, F)
+    n = np.linalg.norm(c, axis=1, keepdims=True)
+    out = np.zeros_like(c)
+    ok = n[:, 0] > 0
+    out[ok] = c[ok] / n[ok]
+    return out
+
+
+def vertex_normals(V, F):
+    """Area-weighted unit vertex normals (n, 3) of V (n, 3), F (m, 3); zero rows for vertices with
+    no area around them (in no triangle, or only in zero-area ones)."""
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    c = triangle_normals_raw(V, F)
+    n = V.shape[0]
+    acc = np.zeros((n, 3))
+    idx = F.ravel()
+    for d in range(3):
+        acc[:, d] = np.bincount(idx, weights=np.repeat(c[:, d], 3), minlength=n)
+    ln = np.linalg.norm(acc, axis=1, keepdims=True)
+    ok = ln[:, 0] > 0
+    acc[ok] /= ln[ok]
+    acc[~ok] = 0.0
+    return acc
 
 
 def triangle_centroids(V, F):
@@ -96,8 +153,8 @@ def triangle_centroids(V, F):
 
 
 def bounding_box_diagonal(V):
-    """Length of the axis-aligned bounding box diagonal of ``V`` (n, 3)."""
-    V = np.asarray(V)
+    """Length of the axis-aligned bounding box diagonal of ``V`` (n, 3); 0 for one point."""
+    V = np.asarray(V, dtype=np.float64)
     return float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
 
 

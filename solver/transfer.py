@@ -21,24 +21,15 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from .backends import factorize
 from .errors import CorrespondenceError, MeshError
 from .gradients import invert_frames, triangle_frames
-from .mesh import as_triangles, as_vertices, triangle_areas, triangle_quality, vertex_components
+from .mesh import (as_triangles, as_vertices, bounding_box_diagonal, degenerate_edges, degenerate_triangles,
+                   triangle_areas, triangle_centroids, vertex_components)
+from .sparse import FixedFreeSplit, factorize
 
 # Frames per right-hand-side batch: bounds memory on long shots (k x K x 3 x 3 doubles per batch).
 FRAME_BATCH = 16
 _OFFSET_CHUNK = 1 << 14      # (triangle, frame) entries per chunk of fourth-vertex offsets
-
-
-def _frame_quality(frames):
-    """Quality in [0, 1] of the triangles spanned by the first two columns of ``frames`` (m, 3, 2+)."""
-    e1, e2 = frames[:, :, 0], frames[:, :, 1]
-    s = (e1 ** 2).sum(1) + (e2 ** 2).sum(1) + ((e2 - e1) ** 2).sum(1)
-    area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        q = np.where(s > 0, 4.0 * np.sqrt(3.0) * area / np.where(s > 0, s, 1.0), 0.0)
-    return np.where(np.isfinite(q), q, 0.0)
 
 
 def _in_plane_basis(E):
@@ -134,7 +125,7 @@ class _TransferSystem:
 
     def __init__(self, target_vertices, target_triangles, pairs=None, *, source_vertices=None,
                  source_triangles=None, target_frames=None, pinned=None, backend="auto",
-                 min_quality=1e-8, motion_scale=1.0, source_map=None):
+                 motion_scale=1.0, source_map=None):
         t0 = time.perf_counter()
         self.timings = {}
         if not (np.isfinite(motion_scale) and motion_scale > 0):
@@ -145,21 +136,41 @@ class _TransferSystem:
         F = as_triangles(target_triangles, len(V), "target")
         self.target_vertices, self.target_triangles = V, F
         self.n, self.m = len(V), len(F)
+        ok_source = self._setup_source(source_vertices, source_triangles)
+        self._frames = self._setup_frames(target_frames)
+        self._setup_pairs(pairs, ok_source)
+        self._setup_components()
+        self._setup_pins(pinned)
+        self._build_system()
+        self.timings["build"] = time.perf_counter() - t0
+        self._backend = backend
+        t1 = time.perf_counter()
+        self._factor = factorize(self._split.K_ff, backend, self._unknown_positions()[self._free])
+        self.backend = self._factor.name
+        self.timings["factor"] = time.perf_counter() - t1
+        self._source_rhs_ready = False
+        self._work = _Workspace()
 
-        self.source_vertices = self.source_triangles = None
-        ok_source = None
-        if source_vertices is not None or source_triangles is not None:
-            if source_vertices is None or source_triangles is None:
-                raise MeshError("source: give both vertices and triangles")
-            Vs = as_vertices(source_vertices, "source")
-            Fs = as_triangles(source_triangles, len(Vs), "source")
-            if self.source_map is not None:  # the source expressed in the target's frame
-                Vs = Vs @ self.source_map.T
-            self.source_vertices, self.source_triangles = Vs, Fs
-            ok_source = triangle_quality(Vs, Fs) > min_quality
-        self.m_source = None if self.source_triangles is None else len(self.source_triangles)
+    # ----------------------------------------------------------------- inputs
+    def _setup_source(self, source_vertices, source_triangles):
+        """Check and store the source reference mesh (mapped by ``source_map``); returns its (m_s,)
+        usable-triangle mask, or None without a source."""
+        self.source_vertices = self.source_triangles = self.m_source = None
+        if source_vertices is None and source_triangles is None:
+            return None
+        if source_vertices is None or source_triangles is None:
+            raise MeshError("source: give both vertices and triangles")
+        Vs = as_vertices(source_vertices, "source")
+        Fs = as_triangles(source_triangles, len(Vs), "source")
+        if self.source_map is not None:  # the source expressed in the target's frame
+            Vs = Vs @ self.source_map.T
+        self.source_vertices, self.source_triangles, self.m_source = Vs, Fs, len(Fs)
+        return ~degenerate_triangles(Vs, Fs)
 
-        # Target reference frames: from the mesh, or per triangle (animation editing).
+    def _setup_frames(self, target_frames):
+        """Target reference frames (m, 3, 3|2): from the mesh, or per triangle (animation editing).
+        Sets ``ok_triangles`` (the shared degenerate-triangle rule on the frames' edge columns)."""
+        V, F = self.target_vertices, self.target_triangles
         if target_frames is None:
             frames = triangle_frames(V, F)
         else:
@@ -168,67 +179,60 @@ class _TransferSystem:
                 raise MeshError(f"target_frames must have shape ({self.m}, 3, 3), got {frames.shape}")
             if not np.isfinite(frames).all():
                 raise MeshError("target_frames contain non-finite values")
-        ok = _frame_quality(frames) > min_quality
+        ok = ~degenerate_edges(frames[:, :, 0], frames[:, :, 1], bounding_box_diagonal(V))
         self.ok_triangles = ok
         self.n_degenerate = int((~ok).sum())
         if not ok.any():
             raise MeshError("target: every triangle has zero area; the mesh cannot be used")
+        return frames
 
-        # Pairs (source_tri, target_tri): deduplicated, range-checked, degenerate ones dropped.
+    def _checked_pairs(self, pairs):
+        """Pairs (K, 2) int64 (source_tri, target_tri), range-checked and deduplicated (sorted);
+        None = the identity correspondence."""
         if pairs is None:
             if self.m_source is not None and self.m_source != self.m:
                 raise CorrespondenceError(
                     f"identity correspondence needs the same triangle count (source {self.m_source}, target {self.m})")
-            pairs = np.stack([np.arange(self.m), np.arange(self.m)], axis=1)
+            return np.stack([np.arange(self.m), np.arange(self.m)], axis=1)
         pairs = np.asarray(pairs)
         if pairs.size == 0:
-            pairs = np.zeros((0, 2), dtype=np.int64)
+            return np.zeros((0, 2), dtype=np.int64)
         if pairs.ndim != 2 or pairs.shape[1] != 2:
             raise CorrespondenceError(f"triangle pairs must have shape (K, 2), got {pairs.shape}")
         if not np.issubdtype(pairs.dtype, np.integer) and not np.all(np.mod(pairs, 1) == 0):
             raise CorrespondenceError("triangle pairs must be integer triangle indices")
         pairs = pairs.astype(np.int64)
-        if len(pairs):
-            bad_t = pairs[:, 1][(pairs[:, 1] < 0) | (pairs[:, 1] >= self.m)]
-            if len(bad_t):
-                raise CorrespondenceError(f"a triangle pair names target triangle {int(bad_t[0])}, "
-                                          f"but the target has {self.m} triangles")
-            limit = self.m_source if self.m_source is not None else np.inf
-            bad_s = pairs[:, 0][(pairs[:, 0] < 0) | (pairs[:, 0] >= limit)]
-            if len(bad_s):
-                has = f"the source has {self.m_source} triangles" if self.m_source is not None \
-                    else "triangle indices cannot be negative"
-                raise CorrespondenceError(f"a triangle pair names source triangle {int(bad_s[0])}, but {has}")
-            # deduplicate through a 1-D key: much faster than np.unique(axis=0)
-            width = self.m
-            key = np.unique(pairs[:, 0] * width + pairs[:, 1])
-            pairs = np.stack([key // width, key % width], axis=1)
+        bad_t = pairs[:, 1][(pairs[:, 1] < 0) | (pairs[:, 1] >= self.m)]
+        if len(bad_t):
+            raise CorrespondenceError(f"a triangle pair names target triangle {int(bad_t[0])}, "
+                                      f"but the target has {self.m} triangles")
+        limit = self.m_source if self.m_source is not None else np.inf
+        bad_s = pairs[:, 0][(pairs[:, 0] < 0) | (pairs[:, 0] >= limit)]
+        if len(bad_s):
+            has = f"the source has {self.m_source} triangles" if self.m_source is not None \
+                else "triangle indices cannot be negative"
+            raise CorrespondenceError(f"a triangle pair names source triangle {int(bad_s[0])}, but {has}")
+        # deduplicate through a 1-D key: much faster than np.unique(axis=0)
+        width = self.m
+        key = np.unique(pairs[:, 0] * width + pairs[:, 1])
+        return np.stack([key // width, key % width], axis=1)
+
+    def _setup_pairs(self, pairs, ok_source):
+        """``pairs`` without degenerate triangles, per target triangle its weight (number of pairs;
+        1 for unpaired ones, which keep the identity gradient, thesis) and ``unpaired``."""
+        ok = self.ok_triangles
+        pairs = self._checked_pairs(pairs)
         keep = ok[pairs[:, 1]]
         if ok_source is not None:
             keep &= ok_source[pairs[:, 0]]
-            self.n_degenerate_source = int((~ok_source).sum())
-        else:
-            self.n_degenerate_source = 0
+        self.n_degenerate_source = 0 if ok_source is None else int((~ok_source).sum())
         self.pairs = pairs[keep]
         counts = np.bincount(self.pairs[:, 1], minlength=self.m).astype(np.float64)
         self.unpaired = ok & (counts == 0)  # identity gradient (thesis)
         self.weights = np.where(self.unpaired, 1.0, counts) * ok
 
-        self._setup_components(min_quality)
-        self._setup_pins(pinned)
-        self._frames = frames
-        self._build_system()
-        self.timings["build"] = time.perf_counter() - t0 - self.timings.get("factor", 0.0)
-        self._backend = backend
-        t1 = time.perf_counter()
-        self._factor = factorize(self._L_ff, backend)
-        self.backend = self._factor.name
-        self.timings["factor"] = time.perf_counter() - t1
-        self._source_rhs_ready = False
-        self._work = _Workspace()
-
     # ----------------------------------------------------------------- topology
-    def _setup_components(self, min_quality):
+    def _setup_components(self):
         V, F, ok = self.target_vertices, self.target_triangles, self.ok_triangles
         n_comp, labels = vertex_components(F, self.n, ok)
         supported = np.zeros(self.n, dtype=bool)
@@ -290,6 +294,10 @@ class _TransferSystem:
     def _n_unknowns(self):
         raise NotImplementedError
 
+    def _unknown_positions(self):
+        """(N, 3) a reference position per unknown (for the factorization's ordering)."""
+        raise NotImplementedError
+
     def _build_system(self):
         F, m, n = self.target_triangles, self.m, self.n
         coef, P = self._operators(self._frames)
@@ -321,13 +329,8 @@ class _TransferSystem:
         fixed = np.zeros(N, dtype=bool)
         fixed[self.user_pinned] = True
         fixed[self.internal_pinned] = True
-        free = used & ~fixed
-        self._free = np.nonzero(free)[0]
-        self._fixed = np.nonzero(fixed)[0]
-        self._free_is_prefix = bool(len(self._free) == 0 or self._free[-1] == len(self._free) - 1)
-        L_f = L[self._free]
-        self._L_ff = L_f[:, self._free].tocsc()
-        self._L_fx = L_f[:, self._fixed].tocsr()
+        self._split = FixedFreeSplit(L, np.nonzero(used & ~fixed)[0], np.nonzero(fixed)[0])
+        self._free, self._fixed = self._split.free, self._split.fixed
         self._At_f = A.T.tocsr()[self._free]  # (Nf, m*nj)
         # Identity right-hand side of unpaired triangles: S = I, so target columns are P itself.
         c0 = np.zeros((m, nj, 3))
@@ -430,21 +433,23 @@ class _TransferSystem:
             X[where] = uniq.transpose(1, 0, 2).reshape(len(self.user_pinned), 3 * k)
         return X
 
-    def _solve_rhs(self, b, k, pinned_positions, displacements, loose_displacement, out=None):
-        """Solve for right-hand sides b (Nf, 3k); returns (k, n, 3), written into ``out`` if given."""
+    def _solve_unplaced(self, b, k, pinned_positions=None):
+        """(n, 3k) solution for right-hand sides b (Nf, 3k): the fixed unknowns (user and internal
+        pins) at their values, loose vertices at the reference, each component right up to a
+        translation (not placed). Adds its time to ``timings["solve"]``."""
         t0 = time.perf_counter()
         x_fixed = self._pinned_values(pinned_positions, k)
-        if len(self._fixed):
-            b = b - self._L_fx @ x_fixed
-        x_free = self._factor.solve(b)
+        x_free = self._factor.solve(self._split.reduce(b, x_fixed))
+        X = self._split.scatter(x_free, x_fixed, np.empty((self._n_unknowns(), 3 * k)))[: self.n]
+        if len(self._loose):
+            X[self._loose] = np.tile(self.target_vertices[self._loose], (1, k))
+        self.timings["solve"] = self.timings.get("solve", 0.0) + (time.perf_counter() - t0)
+        return X
+
+    def _solve_rhs(self, b, k, pinned_positions, displacements, loose_displacement, out=None):
+        """Solve for right-hand sides b (Nf, 3k); returns (k, n, 3), written into ``out`` if given."""
+        X = self._solve_unplaced(b, k, pinned_positions)
         t1 = time.perf_counter()
-        X = np.empty((self._n_unknowns(), 3 * k))
-        if self._free_is_prefix:
-            X[:len(self._free)] = x_free
-        else:
-            X[self._free] = x_free
-        X[self._fixed] = x_fixed
-        X = X[: self.n]
         # Place each free-floating component: area-weighted centroid at reference + displacement.
         target = np.tile(self.reference_centroids, (1, k))
         if displacements is not None:
@@ -455,14 +460,11 @@ class _TransferSystem:
             X += shift[0]  # the common case: one piece, a broadcast instead of a gather
         else:
             X += np.vstack([shift, np.zeros((1, 3 * k))])[self._shift_index]
-        if len(self._loose):
-            X[self._loose] = np.tile(self.target_vertices[self._loose], (1, k))
-            if loose_displacement is not None:
-                X[self._loose] += np.asarray(loose_displacement, dtype=np.float64).reshape(1, 3 * k)
+        if len(self._loose) and loose_displacement is not None:  # loose vertices: never shifted above
+            X[self._loose] += np.asarray(loose_displacement, dtype=np.float64).reshape(1, 3 * k)
         if out is None:
             out = np.empty((k, self.n, 3))
         out[...] = X.reshape(self.n, k, 3).transpose(1, 0, 2)
-        self.timings["solve"] = self.timings.get("solve", 0.0) + (t1 - t0)
         self.timings["place"] = self.timings.get("place", 0.0) + time.perf_counter() - t1
         return out
 
@@ -588,6 +590,9 @@ class TransferSolver(_TransferSystem):
     def _n_unknowns(self):
         return self.n
 
+    def _unknown_positions(self):
+        return self.target_vertices
+
     def _operators(self, frames):
         U, UtE = _in_plane_basis(frames[:, :, :2])
         # Inverse of the upper-triangular [[l1, p], [0, l2]] in closed form; zero for degenerate.
@@ -605,6 +610,9 @@ class FullTransferSolver(_TransferSystem):
 
     def _n_unknowns(self):
         return self.n + self.m
+
+    def _unknown_positions(self):
+        return np.vstack([self.target_vertices, triangle_centroids(self.target_vertices, self.target_triangles)])
 
     def _operators(self, frames):
         if frames.shape[2] != 3:

@@ -7,7 +7,7 @@ from deformation_transfer.correspondence import (
     FitSettings, fit_correspondence, closest_points, MarkerError, CorrespondenceError,
     Correspondence)
 from deformation_transfer.correspondence.fitting import similarity_from_markers
-from deformation_transfer.correspondence.geometry import vertex_normals
+from deformation_transfer.solver.mesh import vertex_normals
 from deformation_transfer.correspondence._shapes import blob_pair, icosphere, blob
 from deformation_transfer.procedural import make_creature, marker_pairs
 

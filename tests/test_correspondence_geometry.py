@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from deformation_transfer.correspondence import closest_points, SurfaceIndex
-from deformation_transfer.correspondence.geometry import (
-    closest_points_on_triangles, vertex_normals, triangle_normals)
+from deformation_transfer.correspondence.geometry import closest_points_on_triangles
+from deformation_transfer.solver.mesh import triangle_normals, vertex_normals
 from deformation_transfer.correspondence._shapes import icosphere, uv_sphere, blob
 
 

@@ -2,7 +2,7 @@
 import numpy as np
 
 from deformation_transfer.correspondence import pair_triangles
-from deformation_transfer.correspondence.geometry import triangle_normals
+from deformation_transfer.solver.mesh import triangle_normals
 from deformation_transfer.correspondence._shapes import icosphere, uv_sphere, blob
 
 

@@ -4,8 +4,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import pytest
 
-from deformation_transfer.correspondence.multifrontal import MultifrontalCholesky
-from deformation_transfer.correspondence import CorrespondenceError
+from deformation_transfer.solver.multifrontal import MultifrontalCholesky
+from deformation_transfer.solver import MeshError
 from deformation_transfer.correspondence._shapes import icosphere
 
 
@@ -48,7 +48,7 @@ def test_not_positive_definite_is_a_clear_error():
     A, pos = _mesh_spd(1, 1.0, 0)
     A = A.copy()
     A.setdiag(-A.diagonal())
-    with pytest.raises(CorrespondenceError, match="positive definite"):
+    with pytest.raises(MeshError, match="positive definite"):
         MultifrontalCholesky(A, pos).factor(A.data)
 
 
@@ -96,7 +96,7 @@ def test_pattern_stored_on_one_side_only(keep_upper, small_update, monkeypatch):
     entries. small_update=0 scatters every child update by column runs (the path of the
     large fronts that crashed; small ones silently wrote to the wrong entry).
     Truth: scipy's sparse LU of the symmetric matrix."""
-    from deformation_transfer.correspondence import multifrontal
+    from deformation_transfer.solver import multifrontal
     monkeypatch.setattr(multifrontal, "_SMALL_UPDATE", small_update)
     A, pos = _mesh_spd(3, 1e-2, 4)
     B = _one_sided(A, keep_upper, 5)

@@ -1,4 +1,4 @@
-"""A small multifrontal sparse Cholesky for the fitting system (numpy + LAPACK/BLAS).
+"""A small multifrontal sparse Cholesky (numpy + LAPACK/BLAS); chosen through ``sparse.factorize``.
 
 Why: the fitting matrix (fitted vertices + fourth vertices, neighbours sharing a vertex) is
 refactored five times per fit. SuperLU and the bundled cholespy (reference BLAS) spend most
@@ -8,37 +8,21 @@ every front is factored with numpy's optimised dense Cholesky / triangular solve
 The symbolic analysis is done once per sparsity pattern; ``factor(values)`` is numeric only.
 
 Shapes: the matrix is (N, N) SPD given as scipy CSC with sorted indices; positions (N, 3).
+The BLAS thread limit (one thread: the fronts are small) is the caller's: ``sparse.MultifrontalFactor``.
 """
-
-import contextlib
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.linalg.blas import dsyrk, dtrsm
 from scipy.linalg.lapack import dpotrf
 
-try:  # optional: small dense kernels are much faster without BLAS threading overhead
-    from threadpoolctl import threadpool_limits as _threadpool_limits
-except Exception:  # pragma: no cover - depends on the environment
-    _threadpool_limits = None
+from .errors import MeshError
 
-from .errors import CorrespondenceError
-
-__all__ = ["nested_dissection", "MultifrontalCholesky", "single_threaded_blas"]
+__all__ = ["nested_dissection", "MultifrontalCholesky"]
 
 # child updates up to this size are scattered in one fancy-indexing call, larger ones one
 # contiguous column run at a time (fewer Python calls vs. less memory traffic)
 _SMALL_UPDATE = 100
-
-
-def single_threaded_blas():
-    """Context manager limiting BLAS to one thread (no-op without threadpoolctl)."""
-    if _threadpool_limits is None:
-        return contextlib.nullcontext()
-    try:
-        return _threadpool_limits(limits=1, user_api="blas")
-    except Exception:  # pragma: no cover
-        return contextlib.nullcontext()
 
 
 def nested_dissection(pos, rows, cols, leaf=64, axes="best"):
@@ -279,8 +263,8 @@ class MultifrontalCholesky:
             npv = p1 - p0
             L11, info = dpotrf(F[:npv, :npv], lower=1, clean=1, overwrite_a=0)
             if info != 0:
-                raise CorrespondenceError(
-                    "fitting system is not positive definite (numerically singular)")
+                raise MeshError("the system is not positive definite (numerically singular); "
+                                "check for unpaired loose geometry")
             if f > npv:
                 L21 = dtrsm(1.0, L11, F[npv:, :npv], side=1, lower=1, trans_a=1)
                 updates[i] = dsyrk(-1.0, L21, beta=1.0, c=F[npv:, npv:], lower=1, overwrite_c=1)
@@ -297,15 +281,14 @@ class MultifrontalCholesky:
         factors = [None] * len(self.nodes)
         if not hasattr(self, "_plan"):
             self._plan = self._parallel_plan()
-        with single_threaded_blas():
-            if threads > 1 and self._plan:
-                from concurrent.futures import ThreadPoolExecutor
-                with ThreadPoolExecutor(max_workers=len(self._plan)) as ex:
-                    futs = [ex.submit(self._factor_range, lo, hi, vals, updates, factors)
-                            for lo, hi in self._plan]
-                    for fu in futs:
-                        fu.result()
-            self._factor_range(0, len(self.nodes), vals, updates, factors)
+        if threads > 1 and self._plan:
+            from concurrent.futures import ThreadPoolExecutor
+            with ThreadPoolExecutor(max_workers=len(self._plan)) as ex:
+                futs = [ex.submit(self._factor_range, lo, hi, vals, updates, factors)
+                        for lo, hi in self._plan]
+                for fu in futs:
+                    fu.result()
+        self._factor_range(0, len(self.nodes), vals, updates, factors)
         self._factors = factors
         return self
 
@@ -316,8 +299,7 @@ class MultifrontalCholesky:
         b = np.asarray(b, dtype=np.float64)
         one = b.ndim == 1
         y = (b[:, None] if one else b)[self.perm].copy()
-        with single_threaded_blas():
-            self._substitute(y)
+        self._substitute(y)
         x = np.empty_like(y)
         x[self.perm] = y
         return x[:, 0] if one else x

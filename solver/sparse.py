@@ -1,0 +1,246 @@
+"""The one entry for sparse symmetric positive-definite solves (transfer, fitting, editing).
+
+This module owns:
+
+* the factorization backends, by name (:data:`BACKENDS`): ``"multifrontal"`` (numpy/LAPACK fronts
+  on a geometric nested dissection, :mod:`.multifrontal`; always available, needs the unknowns'
+  positions), ``"cholespy"`` (CHOLMOD through the optional cholespy package) and ``"superlu"``
+  (scipy's SuperLU in symmetric mode, always available);
+* the ``"auto"`` rule (:func:`resolve_backend`), one rule for every caller;
+* the BLAS thread limit (:func:`single_threaded_blas`), applied around every factor and solve;
+* the split of the unknowns into free and fixed ones (:class:`FixedFreeSplit`).
+
+Every factor has ``name``, ``solve(B)`` for B (N,) or (N, k) -> same shape, and
+``refactor(data)`` for new values on the same sparsity pattern (``data`` aligned with the CSC
+``A.data`` the factor was made from; the multifrontal backend keeps its symbolic analysis).
+"""
+import contextlib
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .errors import MeshError
+
+#: every name ``backend=`` / ``--backend`` accepts, in every front end and core entry point
+BACKENDS = ("auto", "multifrontal", "cholespy", "superlu")
+
+# Right-hand-side columns per back-substitution call for SuperLU and CHOLMOD. Small blocks keep
+# the dense block in cache while the factor streams past: on a 22k-vertex target 12 columns at a
+# time are ~3x faster per column than 144 (measured for both backends).
+RHS_BLOCK = 12
+
+_blas_controller = None
+
+
+def single_threaded_blas():
+    """Context limiting BLAS to one thread, if threadpoolctl is available (else a no-op).
+
+    The factor kernels here call BLAS on small blocks (SuperLU's supernodes, the multifrontal
+    fronts), where threads only add synchronisation: on two cores one thread is about three
+    times faster. The controller (library discovery) is made once.
+    """
+    global _blas_controller
+    if _blas_controller is None:
+        try:
+            from threadpoolctl import ThreadpoolController
+            _blas_controller = ThreadpoolController()
+        except Exception:  # absent in some Blender installs
+            _blas_controller = False
+    if _blas_controller is False:
+        return contextlib.nullcontext()
+    return _blas_controller.limit(limits=1, user_api="blas")
+
+
+def cholespy_available():
+    try:
+        import cholespy  # noqa: F401
+    except Exception:
+        return False
+    return True
+
+
+def resolve_backend(backend, refactored=False):
+    """The backend for ``backend`` (one of :data:`BACKENDS`, or None = "auto"); raises ValueError
+    (one line) for an unknown name or an unavailable cholespy.
+
+    The "auto" rule, the same for every caller: a matrix that is **refactored** with new values
+    on the same pattern (the fitting: once per weight step) gets "multifrontal", whose symbolic
+    analysis is reused and whose fronts run on numpy's optimised LAPACK; a matrix **factored
+    once** and solved for many right-hand sides (transfer, editing, live preview) gets "cholespy"
+    when it is importable, else "superlu". Measured on the 2-core development machine (min of 3,
+    bench/bench_solver.py and bench/bench_correspondence.py): transfer build+factor / per frame,
+    camel 22k v: cholespy 0.29 s / 4.2 ms, multifrontal 0.33 s / 4.4 ms, superlu 0.24 s / 5.4 ms;
+    lion 5k v: cholespy 0.06 s / 0.95 ms, multifrontal 0.08 s / 1.3 ms; whole horse->camel fit:
+    multifrontal 2.6 s, cholespy 4.5 s (the bundled cholespy wheel ships reference BLAS, slow in
+    the fitting's repeated numeric factorizations).
+    """
+    if backend in (None, "auto"):
+        if refactored:
+            return "multifrontal"
+        return "cholespy" if cholespy_available() else "superlu"
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown solver backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    if backend == "cholespy" and not cholespy_available():
+        raise ValueError("solver backend 'cholespy' was requested but the cholespy package is not installed")
+    return backend
+
+
+class SuperLUFactor:
+    """SuperLU on a symmetric matrix: symmetric ordering, no pivoting off the diagonal."""
+
+    name = "superlu"
+
+    def __init__(self, A):
+        self._A = sp.csc_matrix(A)
+        self.refactor(self._A.data)
+
+    def refactor(self, data):
+        A = sp.csc_matrix((np.asarray(data, dtype=np.float64), self._A.indices, self._A.indptr),
+                          shape=self._A.shape)
+        try:
+            self._lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                 options=dict(SymmetricMode=True))
+        except RuntimeError as exc:  # "Factor is exactly singular"
+            raise MeshError(f"the system is singular ({exc}); check for unpaired loose geometry") from exc
+        return self
+
+    def solve(self, B):
+        B = np.asarray(B, dtype=np.float64)
+        with single_threaded_blas():
+            if B.ndim == 1:
+                return self._lu.solve(B)
+            X = np.empty(B.shape)  # C order, like the other backends: callers copy rows of it
+            for start in range(0, B.shape[1], RHS_BLOCK):
+                X[:, start:start + RHS_BLOCK] = self._lu.solve(np.asfortranarray(B[:, start:start + RHS_BLOCK]))
+            return X
+
+
+class CholespyFactor:
+    """CHOLMOD supernodal Cholesky via cholespy; right-hand sides solved in blocks."""
+
+    name = "cholespy"
+
+    def __init__(self, A):
+        self._A = sp.csc_matrix(A)
+        self.n = self._A.shape[0]
+        self.refactor(self._A.data)
+
+    def refactor(self, data):
+        from cholespy import CholeskySolverD, MatrixType
+        A = self._A
+        try:
+            self._solver = CholeskySolverD(self.n, A.indptr.astype(np.int32), A.indices.astype(np.int32),
+                                           np.ascontiguousarray(data, dtype=np.float64), MatrixType.CSC)
+        except Exception as exc:
+            raise MeshError(f"the system could not be factored ({exc})") from exc
+        return self
+
+    def solve(self, B):
+        B = np.asarray(B, dtype=np.float64)
+        vector = B.ndim == 1
+        B2 = B.reshape(self.n, -1)
+        X = np.empty_like(B2)
+        for start in range(0, B2.shape[1], RHS_BLOCK):
+            b = np.ascontiguousarray(B2[:, start:start + RHS_BLOCK])
+            x = np.empty_like(b)
+            self._solver.solve(b, x)
+            X[:, start:start + RHS_BLOCK] = x
+        return X[:, 0] if vector else X
+
+
+class MultifrontalFactor:
+    """:class:`.multifrontal.MultifrontalCholesky` behind the common interface; the symbolic
+    analysis (nested dissection of ``positions`` (N, 3)) is made once, ``refactor`` is numeric."""
+
+    name = "multifrontal"
+
+    def __init__(self, A, positions):
+        from .multifrontal import MultifrontalCholesky
+        A = sp.csc_matrix(A)
+        A.sort_indices()
+        if positions is None or np.shape(positions) != (A.shape[0], 3):
+            raise ValueError(f"the multifrontal backend needs ({A.shape[0]}, 3) positions of the unknowns")
+        with single_threaded_blas():
+            self._mf = MultifrontalCholesky(A, np.asarray(positions, dtype=np.float64))
+        self.refactor(A.data)
+
+    def refactor(self, data):
+        with single_threaded_blas():
+            self._mf.factor(data)
+        return self
+
+    def solve(self, B):
+        with single_threaded_blas():
+            return self._mf.solve(B)
+
+
+class _EmptyFactor:
+    name = "none"
+
+    def refactor(self, data):
+        return self
+
+    def solve(self, B):
+        return np.asarray(B, dtype=np.float64).copy()
+
+
+def factorize(A, backend="auto", positions=None, refactored=False):
+    """Factor the SPD sparse matrix ``A`` (N, N) with the chosen backend (see :data:`BACKENDS`).
+
+    positions: (N, 3) a position per unknown (vertex, fourth vertex or triangle centroid), used by
+    the multifrontal backend's nested dissection. refactored: the caller will ``refactor`` with
+    new values (it picks "auto"'s backend, :func:`resolve_backend`). Returns a factor (``name``,
+    ``solve(B)``, ``refactor(data)``). Raises MeshError (one line) when it cannot be factored.
+    """
+    backend = resolve_backend(backend, refactored)
+    if A.shape[0] == 0:
+        return _EmptyFactor()
+    if backend == "multifrontal":
+        return MultifrontalFactor(A, positions)
+    return CholespyFactor(A) if backend == "cholespy" else SuperLUFactor(A)
+
+
+class FixedFreeSplit:
+    """A symmetric system ``K x = b`` (N unknowns) with some unknowns fixed (their values given).
+
+    free (f,), fixed (q,): disjoint sorted int64 index arrays (unknowns in neither take no part:
+    loose vertices, fourth vertices of skipped triangles). ``K_ff`` (f, f) CSC (sorted indices) is
+    what gets factored; ``K_fx`` (f, q) CSR moves the fixed values to the right-hand side.
+    """
+
+    def __init__(self, K, free, fixed):
+        self.free = np.asarray(free, dtype=np.int64)
+        self.fixed = np.asarray(fixed, dtype=np.int64)
+        self.free_is_prefix = bool(len(self.free) == 0 or self.free[-1] == len(self.free) - 1)
+        K_f = sp.csr_matrix(K)[self.free]
+        self.K_ff = K_f[:, self.free].tocsc()
+        self.K_ff.sort_indices()
+        self.K_fx = K_f[:, self.fixed].tocsr()
+
+    def reduce(self, b, x_fixed):
+        """Right-hand side of the free unknowns: b (f, c) minus K_fx @ x_fixed (q, c)."""
+        return b - self.K_fx @ x_fixed if len(self.fixed) else b
+
+    def scatter(self, x_free, x_fixed, out):
+        """Write x_free (f, c) and x_fixed (q, c) into ``out`` (N', c), N' >= max index + 1; other
+        rows are left as they are. Returns ``out``."""
+        if self.free_is_prefix:
+            out[:len(self.free)] = x_free
+        else:
+            out[self.free] = x_free
+        out[self.fixed] = x_fixed
+        return out
+
+
+def with_stored_diagonal(A):
+    """(A', diag_pos): the CSC matrix A (n, n) with every diagonal entry stored (a 1e-300 added
+    where the pattern lacks one, so the diagonal can be changed in place) and the (n,) positions of
+    the diagonal entries in ``A'.data``."""
+    n = A.shape[0]
+    A = sp.csc_matrix(A) + sp.csc_matrix((np.full(n, 1e-300), (np.arange(n), np.arange(n))), shape=(n, n))
+    A.sort_indices()
+    colidx = np.repeat(np.arange(n), np.diff(A.indptr))
+    diag_pos = np.flatnonzero(A.indices == colidx)
+    assert diag_pos.size == n
+    return A, diag_pos
