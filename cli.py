@@ -32,6 +32,8 @@ import sys
 import tempfile
 import time
 
+from .solver.sparse import BACKENDS
+
 PROG = "deformation-transfer"
 EXIT_OK, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 2, 130
 
@@ -507,8 +509,9 @@ def _add_correspond_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-settle", action="store_true",
                    help="stop after the closest-point schedule (the thesis's fixed schedule); by "
                         "default its last weight repeats until the closest points stop moving")
-    p.add_argument("--backend", choices=("auto", "multifrontal", "superlu", "cholespy"), default=None,
-                   help="sparse Cholesky for the fitting (default auto = multifrontal)")
+    p.add_argument("--backend", choices=BACKENDS, default=None,
+                   help="sparse Cholesky for the fitting (default auto: multifrontal, the fitting "
+                        "refactors its matrix every step; see solver/sparse.py)")
     p.add_argument("--coarse", default="auto", metavar="auto|off|N",
                    help="coarse-to-fine fitting through a proxy of N triangles (default auto: "
                         "a 30,000-triangle proxy when the fitted mesh has more than 60,000)")
@@ -642,8 +645,9 @@ def _add_transfer_arguments(p: argparse.ArgumentParser) -> None:
                    help="frame of the first PC2 sample (default 1)")
     p.add_argument("--pc2-rate", type=float, default=1.0, metavar="FRAMES",
                    help="frames between PC2 samples (default 1)")
-    p.add_argument("--backend", choices=("auto", "superlu", "cholespy"), default="auto",
-                   help="sparse factorization backend (default auto)")
+    p.add_argument("--backend", choices=BACKENDS, default="auto",
+                   help="sparse factorization backend (default auto: cholespy if installed, else "
+                        "superlu; see solver/sparse.py)")
     p.add_argument("--batch-frames", type=int, default=None, metavar="N",
                    help="poses read, solved and written per batch (default: as many as fit in "
                         f"about {STREAM_BUDGET_BYTES >> 20} MiB); memory does not grow with "

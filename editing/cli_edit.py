@@ -1,7 +1,7 @@
 """``deformation-transfer edit`` (animation editing) and the ``--edit`` option of ``transfer``; no bpy.
 
     deformation-transfer edit --reference REF.obj --edit POSE_K.obj=EDITED_K.obj [--edit ...]
-        [--mode posed|reference] [--backend auto|superlu|cholespy] --out OUT_DIR POSE_1.obj ...
+        [--mode posed|reference] [--backend auto|multifrontal|cholespy|superlu] --out OUT_DIR POSE_1.obj ...
 
 rebuilds every pose with the edit(s), one OBJ per pose in OUT_DIR named after it (faces of
 REF.obj). ``transfer ... --edit SOURCE_POSE.obj=EDITED.obj`` transfers with the edit of that source
@@ -15,6 +15,7 @@ import os
 
 from ..cli import StagedOutputs, check_output_path, output_names, read_mesh, read_poses
 from ..fileio import FileFormatError
+from ..solver.sparse import BACKENDS
 
 
 def _parse_edit(spec: str):
@@ -55,8 +56,9 @@ def add_arguments(p) -> None:
     p.add_argument("--mode", choices=("posed", "reference"), default="posed",
                    help="posed (default): the edited frame is reproduced exactly; reference: the "
                         "thesis's edit in the reference pose's space")
-    p.add_argument("--backend", choices=("auto", "superlu", "cholespy"), default="auto",
-                   help="sparse factorization backend (default auto)")
+    p.add_argument("--backend", choices=BACKENDS, default="auto",
+                   help="sparse factorization backend (default auto: cholespy if installed, else "
+                        "superlu; see solver/sparse.py)")
     p.add_argument("--out", required=True, metavar="OUT_DIR",
                    help="directory for one OBJ per pose, named after the pose file")
     p.add_argument("poses", nargs="+", metavar="POSE.obj",

@@ -21,6 +21,7 @@ Notation: reference pose P (n, 3), frames P_y (k, n, 3), triangles F (m, 3), edi
 import time
 
 import numpy as np
+import scipy.sparse as sparse
 
 from ..solver.errors import DeformationTransferError
 from ..solver.framed import FramedTransferSolver
@@ -117,86 +118,77 @@ class EditPropagator:
             raise EditError(f"unknown formulation {formulation!r}; choose auto, frames or folded")
         P = as_vertices(reference, "reference")
         F = as_triangles(triangles, len(P), "reference")
-        n = len(P)
         self.reference, self.triangles, self.mode = P, F, mode
-        self.frames = None
-        if frames is not None:
-            fr = np.asarray(frames, dtype=np.float64)
-            if fr.ndim != 3 or fr.shape[1:] != (n, 3):
-                raise EditError(f"frames must have shape (k, {n}, 3), got {fr.shape}")
-            if not np.isfinite(fr).all():
-                raise EditError("frames contain non-finite coordinates")
-            self.frames = fr
-        if not edits:
-            raise EditError("no edited frame given")
-        keys, originals, editeds = [], [], []
-        for x in sorted(edits):
-            if isinstance(x, (bool, np.bool_)) or int(x) != x:
-                raise EditError(f"edited frame {x!r} is not a frame index")
-            x = int(x)
-            value = edits[x]
-            if self.frames is not None:
-                if not 0 <= x < len(self.frames):
-                    raise EditError(f"edited frame {x} is outside the animation (frames 0..{len(self.frames) - 1})")
-                orig, ed = self.frames[x], value
-            else:
-                if not (isinstance(value, (tuple, list)) and len(value) == 2):
-                    raise EditError(f"without frames, edit {x} must be a pair (original, edited)")
-                orig, ed = value
-                orig = _as_pose(orig, n, f"original frame {x}")
-            keys.append(x)
-            originals.append(np.asarray(orig, dtype=np.float64))
-            editeds.append(_as_pose(ed, n, f"edited frame {x}"))
+        self.frames = _checked_frames(frames, len(P))
+        keys, originals, editeds = _collected_edits(edits, self.frames, len(P))
         self.keys = keys
         if formulation == "auto":
             formulation = "frames" if len(keys) == 1 else "folded"
         if formulation == "frames" and len(keys) != 1:
             raise EditError("the 'frames' formulation takes exactly one edit; use 'folded' for several")
         self.formulation = formulation
-
-        t0 = time.perf_counter()
-        diag = bounding_box_diagonal(P)
-        self.diagonal = diag
-        moved = [moved_vertices(o, e, diag, tolerance) for o, e in zip(originals, editeds)]
-        self.moved = np.logical_or.reduce(moved)
-        self.subset = edited_triangles(F, self.moved)
-        sub = self.subset
-        Fs = F[sub]
-        Os = np.stack(originals)
-        # Gradients of every edit, restricted to the edited triangles, batched over the edits.
-        if len(sub):
-            S_x = deformation_gradients(P, Fs, Os)                          # (j, s, 3, 3)
-            E = deformation_gradients(Os.reshape(-1, 3), _stack_faces(Fs, n, len(keys)),
-                                      np.stack(editeds).reshape(-1, 3)).reshape(len(keys), len(sub), 3, 3)
-        else:
-            S_x = E = np.zeros((len(keys), 0, 3, 3))
-        self.timings["gradients"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        if mode == "posed" and len(sub):
-            E = np.stack([regularised_inverse(S_x[j]) @ E[j] @ S_x[j] for j in range(len(keys))])
-        self.edit_gradients = E  # (j, s, 3, 3) E' per key, subset triangles
         self._loose_disp = [e - o for o, e in zip(originals, editeds)]
-
-        target_frames = None
-        solver_subset = None
-        if formulation == "frames":
-            if len(sub):
-                target_frames = triangle_frames(P, F)
-                target_frames[sub] = E[0] @ target_frames[sub]
-        else:
-            solver_subset = sub
-            inv_sub, _ = invert_frames(triangle_frames(P, Fs))
-            self._inv_sub = inv_sub
-            parts = [polar_parts(E[j]) for j in range(len(keys))] if len(keys) > 1 else []
-            self._blends = [PolarPair(E[j], E[j + 1], parts[j], parts[j + 1]) for j in range(len(keys) - 1)]
-        self.timings["edit"] = time.perf_counter() - t0
-        self.solver = FramedTransferSolver(P, F, target_frames=target_frames, subset=solver_subset,
+        self._setup_edit_gradients(originals, editeds, tolerance)
+        t0 = time.perf_counter()
+        target_frames = self._setup_formulation()
+        self.timings["edit"] += time.perf_counter() - t0
+        self.solver = FramedTransferSolver(P, F, target_frames=target_frames,
+                                           subset=self.subset if formulation == "folded" else None,
                                            backend=backend)
         st = self.solver.timings
         self.timings["build"] = st.get("build", 0.0) + st.get("framed_setup", 0.0)
         self.timings["factor"] = st.get("factor", 0.0)
         self.backend = self.solver.backend
-        # Placement operator: per component, the mean over its unmoved vertices (all if none).
+        self._setup_placement()
+        self.timings["setup"] = time.perf_counter() - t_start
+        self.solver.timings.pop("rhs", None)
+
+    def _setup_edit_gradients(self, originals, editeds, tolerance):
+        """``moved`` (n,) (any edit), ``subset`` (s,) edited triangles, ``edit_gradients`` E' (j, s,
+        3, 3) per key (pulled back to the reference in "posed" mode); timings gradients, edit."""
+        P, F, n = self.reference, self.triangles, len(self.reference)
+        t0 = time.perf_counter()
+        diag = bounding_box_diagonal(P)
+        self.diagonal = diag
+        moved = [moved_vertices(o, e, diag, tolerance) for o, e in zip(originals, editeds)]
+        self.moved = np.logical_or.reduce(moved)
+        self.subset = sub = edited_triangles(F, self.moved)
+        j = len(self.keys)
+        # Gradients of every edit, restricted to the edited triangles, batched over the edits.
+        if len(sub):
+            Fs = F[sub]
+            Os = np.stack(originals)
+            S_x = deformation_gradients(P, Fs, Os)                          # (j, s, 3, 3)
+            E = deformation_gradients(Os.reshape(-1, 3), _stack_faces(Fs, n, j),
+                                      np.stack(editeds).reshape(-1, 3)).reshape(j, len(sub), 3, 3)
+        else:
+            S_x = E = np.zeros((j, 0, 3, 3))
+        self.timings["gradients"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if self.mode == "posed" and len(sub):
+            E = np.stack([regularised_inverse(S_x[i]) @ E[i] @ S_x[i] for i in range(j)])
+        self.edit_gradients = E  # (j, s, 3, 3) E' per key, subset triangles
+        self.timings["edit"] = time.perf_counter() - t0
+
+    def _setup_formulation(self):
+        """"frames": the target reference frames R = E' V (returned); "folded": the subset's plain
+        operators and the keyframe blends (returns None: the mesh's own frames)."""
+        P, F, sub, E = self.reference, self.triangles, self.subset, self.edit_gradients
+        if self.formulation == "frames":
+            if not len(sub):
+                return None
+            target_frames = triangle_frames(P, F)
+            target_frames[sub] = E[0] @ target_frames[sub]
+            return target_frames
+        self._inv_sub, _ = invert_frames(triangle_frames(P, F[sub]))
+        j = len(self.keys)
+        parts = [polar_parts(E[i]) for i in range(j)] if j > 1 else []
+        self._blends = [PolarPair(E[i], E[i + 1], parts[i], parts[i + 1]) for i in range(j - 1)]
+        return None
+
+    def _setup_placement(self):
+        """Placement operator: per component, the mean over its unmoved vertices (all if none)."""
+        n = len(self.reference)
         comp = self.solver.components
         self.components = comp
         nc = self.solver.n_components
@@ -204,13 +196,10 @@ class EditPropagator:
         unmoved_per_comp = np.bincount(comp[sup & ~self.moved], minlength=nc)
         use = sup & (~self.moved | (unmoved_per_comp[np.maximum(comp, 0)] == 0))
         counts = np.bincount(comp[use], minlength=nc).astype(np.float64)
-        import scipy.sparse as sparse
         idx = np.nonzero(use)[0]
         self._place_op = sparse.csr_matrix((1.0 / counts[comp[idx]], (comp[idx], idx)), shape=(nc, n))
         self._loose = np.nonzero(~sup)[0]
         self._w1 = (self._place_op.toarray().ravel() if nc == 1 and not len(self._loose) else None)
-        self.timings["setup"] = time.perf_counter() - t_start
-        self.solver.timings.pop("rhs", None)
 
     # ------------------------------------------------------------------ blending
     def edit_at(self, y):
@@ -289,6 +278,44 @@ class EditPropagator:
                 w = self._key_weights(y + offset)
                 Y[y, L] += sum(wj * d[L] for wj, d in zip(w, self._loose_disp) if wj)
         return Y
+
+
+def _checked_frames(frames, n):
+    """None, or the animation (k, n, 3) float64 checked (shape, finite)."""
+    if frames is None:
+        return None
+    fr = np.asarray(frames, dtype=np.float64)
+    if fr.ndim != 3 or fr.shape[1:] != (n, 3):
+        raise EditError(f"frames must have shape (k, {n}, 3), got {fr.shape}")
+    if not np.isfinite(fr).all():
+        raise EditError("frames contain non-finite coordinates")
+    return fr
+
+
+def _collected_edits(edits, frames, n):
+    """(keys, originals, editeds): the edits ``{frame index: edited (n, 3)}`` (or, without frames,
+    ``{index: (original, edited)}``) checked and sorted by frame index; each pose (n, 3) float64."""
+    if not edits:
+        raise EditError("no edited frame given")
+    keys, originals, editeds = [], [], []
+    for x in sorted(edits):
+        if isinstance(x, (bool, np.bool_)) or int(x) != x:
+            raise EditError(f"edited frame {x!r} is not a frame index")
+        x = int(x)
+        value = edits[x]
+        if frames is not None:
+            if not 0 <= x < len(frames):
+                raise EditError(f"edited frame {x} is outside the animation (frames 0..{len(frames) - 1})")
+            orig, ed = frames[x], value
+        else:
+            if not (isinstance(value, (tuple, list)) and len(value) == 2):
+                raise EditError(f"without frames, edit {x} must be a pair (original, edited)")
+            orig, ed = value
+            orig = _as_pose(orig, n, f"original frame {x}")
+        keys.append(x)
+        originals.append(np.asarray(orig, dtype=np.float64))
+        editeds.append(_as_pose(ed, n, f"edited frame {x}"))
+    return keys, originals, editeds
 
 
 def _stack_faces(Fs, n, j):
