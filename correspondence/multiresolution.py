@@ -306,8 +306,7 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
     its validation: meshes checked (float64 / int64), M (q,2) deduplicated markers, settings
     validated, fitted "source" | "target", proxy_triangles > 0. Returns a Correspondence.
     """
-    from .fitting import fit_correspondence, fit_stats, fitted_markers, pair_fitted, similarity_from_markers
-    from .store import Correspondence, mesh_fingerprint
+    from .fitting import fitted_markers, pair_fitted
 
     t_start = time.perf_counter() if t_start is None else t_start
     timings = {}
@@ -321,13 +320,50 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
     else:
         Vf, Ff, Vo, Fo = Vt, Ft, Vs, Fs
     fv, ov = fitted_markers(M, fitted, Vo)
+    meshes = (Vs, Fs, Vt, Ft)
+    X, cc, (Vc, Fc) = _proxy_fit(meshes, M, settings, fitted, proxy_triangles, fv, ov, report, timings)
 
+    # refinement and pairing in the normalised frame (as in the direct fit)
+    t0 = time.perf_counter()
+    center = 0.5 * (Vo.max(0) + Vo.min(0))
+    L = bounding_box_diagonal(Vo)
+    Vo_n = (Vo - center) / L
+    surface = SurfaceIndex(Vo_n, Fo)
+    timings["surface_index"] = time.perf_counter() - t0
+    x = (X - center) / L
+    x, tri, ptimes = _refine(
+        x, Ff, fv, Vo_n[ov], surface, settings.max_normal_angle_deg, REFINE_PASSES,
+        lambda p, P: report(0.65 + 0.2 * p / P, f"coarse-to-fine: full-resolution pass {p + 1}/{P}"))
+    for i, t in enumerate(ptimes):
+        timings[f"refine_{i}"] = t
+    if not np.all(np.isfinite(x)):
+        raise CorrespondenceError("coarse-to-fine fitting produced non-finite positions")
+
+    report(0.87, "pairing triangles")
+    t0 = time.perf_counter()
+    pairs = pair_fitted(x, Vo_n, fitted, Vs, Fs, Vt, Ft, settings)
+    timings["pairing"] = time.perf_counter() - t0
+
+    report(0.95, "measuring the fit")
+    corr = _coarse_correspondence(meshes, M, settings, fitted, x, tri, surface, (center, L), pairs,
+                                  fv, cc, (Vc, Fc), timings, t_start)
+    report(1.0, "done")
+    return corr
+
+
+def _proxy_fit(meshes, M, settings, fitted, proxy_triangles, fv, ov, report, timings):
+    """The direct fit of the fitted mesh's proxy (and of the other mesh's, when that is dense),
+    interpolated to the full fitted mesh. Returns (X (n_f, 3) in the other mesh's frame and units,
+    the proxy fit's Correspondence, (Vc, Fc) the fitted proxy)."""
+    from .fitting import fit_correspondence, similarity_from_markers
+    Vs, Fs, Vt, Ft = meshes
+    col = 0 if fitted == "source" else 1
+    Vf, Ff, Vo, Fo = (Vs, Fs, Vt, Ft) if fitted == "source" else (Vt, Ft, Vs, Fs)
     report(0.0, "coarse-to-fine: building the proxy")
     t0 = time.perf_counter()
     rep, cid, Fc = cluster_decimate(Vf, Ff, proxy_triangles, keep=fv)
     Vc = Vf[rep]
     Mc = M.copy()
-    col = 0 if fitted == "source" else 1
     Mc[:, col] = cid[M[:, col]]
     timings["proxy"] = time.perf_counter() - t0
 
@@ -336,7 +372,7 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
 
     # a dense other mesh gets a proxy too: the proxy fit's closest points then cost what a
     # proxy-size fit costs (far from the surface a query's work grows with the surface's
-    # density); the full-resolution passes below use the full other surface
+    # density); the full-resolution passes use the full other surface
     ocol = 1 - col
     if Fo.shape[0] > OTHER_PROXY_ABOVE:
         orep, ocid, Foc = cluster_decimate(Vo, Fo, OTHER_PROXY_TRIANGLES, keep=ov)
@@ -361,31 +397,22 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
     apply, _ = interpolation(Vf, Ff, Vc, Fc, s_ * R_)
     X = apply(cc.fitted_vertices)                      # other mesh's frame and units
     timings["interpolate"] = time.perf_counter() - t0
+    return X, cc, (Vc, Fc)
 
-    # refinement and pairing in the normalised frame (as in the direct fit)
+
+def _coarse_correspondence(meshes, M, settings, fitted, x, tri, surface, frame, pairs, fv, cc, proxy,
+                           timings, t_start):
+    """The Correspondence of a coarse-to-fine fit: x (n_f, 3) the refined fit in the normalised
+    frame ``frame`` = (center (3,), L), tri (n_f,) its last closest triangles, statistics as the
+    direct fit's plus the proxy's."""
+    from .fitting import fit_stats
+    from .store import Correspondence, mesh_fingerprint
+    Vs, Fs, Vt, Ft = meshes
+    Vf, Ff = (Vs, Fs) if fitted == "source" else (Vt, Ft)
+    center, L = frame
+    Vc, Fc = proxy
     t0 = time.perf_counter()
-    center = 0.5 * (Vo.max(0) + Vo.min(0))
-    L = bounding_box_diagonal(Vo)
-    Vo_n = (Vo - center) / L
-    surface = SurfaceIndex(Vo_n, Fo)
-    timings["surface_index"] = time.perf_counter() - t0
-    x = (X - center) / L
-    x, tri, ptimes = _refine(
-        x, Ff, fv, Vo_n[ov], surface, settings.max_normal_angle_deg, REFINE_PASSES,
-        lambda p, P: report(0.65 + 0.2 * p / P, f"coarse-to-fine: full-resolution pass {p + 1}/{P}"))
-    for i, t in enumerate(ptimes):
-        timings[f"refine_{i}"] = t
     n_without = int((tri < 0).sum()) if tri is not None else 0
-    if not np.all(np.isfinite(x)):
-        raise CorrespondenceError("coarse-to-fine fitting produced non-finite positions")
-
-    report(0.87, "pairing triangles")
-    t0 = time.perf_counter()
-    pairs = pair_fitted(x, Vo_n, fitted, Vs, Fs, Vt, Ft, settings)
-    timings["pairing"] = time.perf_counter() - t0
-
-    report(0.95, "measuring the fit")
-    t0 = time.perf_counter()
     deg_f = degenerate_triangles(Vf, Ff)
     on_surface = np.zeros(Vf.shape[0], dtype=bool)
     on_surface[Ff[~deg_f].ravel()] = True
@@ -400,7 +427,6 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
     })
     timings["stats"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
-    report(1.0, "done")
     return Correspondence(
         pairs=pairs, fitted_vertices=x * L + center, fitted=fitted, stats=stats,
         timings=timings, source_fingerprint=mesh_fingerprint(Vs, Fs),
