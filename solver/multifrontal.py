@@ -25,6 +25,88 @@ __all__ = ["nested_dissection", "MultifrontalCholesky"]
 _SMALL_UPDATE = 100
 
 
+def _undirected_edges(rows, cols, N):
+    """Each undirected edge once (int32 rows < cols), whichever direction(s) the caller stored: a
+    pattern that is symmetric in value but not in structure (scipy's sparse products drop entries
+    that sum to exactly 0.0, which happens on one side of the diagonal only) must still be
+    separated. Self-loops are dropped."""
+    rows = np.asarray(rows, np.int64)
+    cols = np.asarray(cols, np.int64)
+    lo, hi = np.minimum(rows, cols), np.maximum(rows, cols)
+    ekey = np.unique(lo[lo != hi] * N + hi[lo != hi])
+    return (ekey // N).astype(np.int32), (ekey % N).astype(np.int32)
+
+
+def _active_parts(label, active, leaf):
+    """The active nodes grouped by label: (idx (a,) sorted by label, part (a,) part number, small
+    (a,) bool: in a part of at most ``leaf`` nodes)."""
+    idx = np.flatnonzero(active)
+    idx = idx[np.argsort(label[idx], kind="stable")]
+    lab = label[idx]
+    starts = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])
+    cnt = np.diff(np.r_[starts, idx.size])
+    part = np.repeat(np.arange(starts.size), cnt)
+    return idx, part, cnt[part] <= leaf
+
+
+def _best_split(pos, idx, part, rows, cols, N, axes):
+    """Split every part (nodes idx (a,) in contiguous groups ``part``) at a
+    coordinate median; keep per part the split whose one-sided separator is smallest.
+    Returns (side (a,) 0|1 per node, sep (N,) bool: separator nodes)."""
+    starts = np.flatnonzero(np.r_[True, part[1:] != part[:-1]])
+    cnt = np.diff(np.r_[starts, idx.size])
+    part = np.repeat(np.arange(starts.size), cnt)       # renumbered 0..p-1
+    P = pos[idx]
+    nparts = starts.size
+    best_size = np.full(nparts, np.iinfo(np.int64).max)
+    best_side = np.zeros(idx.size, np.int64)
+    best_sep = np.zeros(N, bool)
+    side = np.full(N, -1, np.int8)
+    for a in range(3 if axes == "best" else 1):
+        if axes == "best":
+            coord = P[:, a]
+        else:
+            lo = np.minimum.reduceat(P, starts, axis=0)
+            hi = np.maximum.reduceat(P, starts, axis=0)
+            coord = P[np.arange(idx.size), np.argmax(hi - lo, axis=1)[part]]
+        o = np.lexsort((coord, part))
+        rank = np.empty(idx.size, np.int64)
+        rank[o] = np.arange(idx.size) - starts[part[o]]
+        side_local = (rank >= cnt[part] // 2).astype(np.int64)
+        side[idx] = side_local
+        sr = side[rows]
+        cross = np.flatnonzero(sr != side[cols])
+        cr, cc, scr = rows[cross], cols[cross], sr[cross]
+        for want in (0, 1):                  # one-sided separator from either half
+            cand = np.zeros(N, bool)
+            cand[cr[scr == want]] = True
+            cand[cc[scr != want]] = True
+            size = np.bincount(part, weights=cand[idx], minlength=nparts)
+            better = size < best_size
+            if better.any():
+                best_size[better] = size[better]
+                bp = better[part]
+                best_side[bp] = side_local[bp]
+                nodes = idx[bp]
+                best_sep[nodes] = cand[nodes]
+    return best_side, best_sep
+
+
+def _tree_order(label, depth):
+    """(order (N,) elimination order, node (N,) tree-node id in post-order) from the dissection's
+    labels and depths."""
+    N = label.shape[0]
+    D = int(depth.max()) + 1
+    key = (label << (D - depth)) | ((np.int64(1) << (D - depth)) - 1)
+    order = np.lexsort((-depth, key))
+    # tree-node id per node: (key, depth) groups, numbered in post-order
+    ks, ds = key[order], depth[order]
+    newnode = np.r_[True, (ks[1:] != ks[:-1]) | (ds[1:] != ds[:-1])]
+    node = np.empty(N, np.int64)
+    node[order] = np.cumsum(newnode) - 1
+    return order, node
+
+
 def nested_dissection(pos, rows, cols, leaf=64, axes="best"):
     """Geometric nested dissection of a graph whose nodes have positions.
 
@@ -33,82 +115,26 @@ def nested_dissection(pos, rows, cols, leaf=64, axes="best"):
     or z axis, whichever gives the smallest separator; "longest": the longest bounding-box
     axis); the nodes of one half adjacent to the other half form the separator (the
     smaller of the two one-sided separators).
-    Returns (order (N,) permutation, node_key (N,) int64 tree-node id in post-order rank).
+    Returns (order (N,) permutation, node (N,) int64 tree-node id in post-order rank,
+    depth (N,), label (N,)).
     """
     N = pos.shape[0]
-    # each undirected edge once, whichever direction(s) the caller stored: a pattern that is
-    # symmetric in value but not in structure (scipy's sparse products drop entries that sum
-    # to exactly 0.0, which happens on one side of the diagonal only) must still be separated
-    rows = np.asarray(rows, np.int64)
-    cols = np.asarray(cols, np.int64)
-    lo, hi = np.minimum(rows, cols), np.maximum(rows, cols)
-    ekey = np.unique(lo[lo != hi] * N + hi[lo != hi])
-    rows = (ekey // N).astype(np.int32)
-    cols = (ekey % N).astype(np.int32)
-    del lo, hi, ekey
+    rows, cols = _undirected_edges(rows, cols, N)
     label = np.zeros(N, np.int64)
     depth = np.zeros(N, np.int64)
     active = np.ones(N, bool)
     d = 0
-    while True:
-        idx = np.flatnonzero(active)
-        if idx.size == 0:
-            break
-        o = np.argsort(label[idx], kind="stable")
-        idx = idx[o]
-        lab = label[idx]
-        starts = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])
-        cnt = np.diff(np.r_[starts, idx.size])
-        part = np.repeat(np.arange(starts.size), cnt)
-        small = cnt[part] <= leaf
-        stop = idx[small]
-        active[stop] = False
-        depth[stop] = d
+    while active.any():
+        idx, part, small = _active_parts(label, active, leaf)
+        active[idx[small]] = False
+        depth[idx[small]] = d
         if small.all():
             break
-        keep = ~small
-        idx, part = idx[keep], part[keep]
-        # renumber parts
-        starts = np.flatnonzero(np.r_[True, part[1:] != part[:-1]])
-        cnt = np.diff(np.r_[starts, idx.size])
-        part = np.repeat(np.arange(starts.size), cnt)
-        P = pos[idx]
-        nparts = starts.size
-        best_size = np.full(nparts, np.iinfo(np.int64).max)
-        best_side = np.zeros(idx.size, np.int64)
-        best_sep = np.zeros(N, bool)
-        side = np.full(N, -1, np.int8)
-        for a in range(3 if axes == "best" else 1):
-            if axes == "best":
-                coord = P[:, a]
-            else:
-                lo = np.minimum.reduceat(P, starts, axis=0)
-                hi = np.maximum.reduceat(P, starts, axis=0)
-                coord = P[np.arange(idx.size), np.argmax(hi - lo, axis=1)[part]]
-            o = np.lexsort((coord, part))
-            rank = np.empty(idx.size, np.int64)
-            rank[o] = np.arange(idx.size) - starts[part[o]]
-            side_local = (rank >= cnt[part] // 2).astype(np.int64)
-            side[idx] = side_local
-            sr = side[rows]
-            cross = np.flatnonzero(sr != side[cols])
-            cr, cc, scr = rows[cross], cols[cross], sr[cross]
-            for want in (0, 1):                  # one-sided separator from either half
-                cand = np.zeros(N, bool)
-                cand[cr[scr == want]] = True
-                cand[cc[scr != want]] = True
-                size = np.bincount(part, weights=cand[idx], minlength=nparts)
-                better = size < best_size
-                if better.any():
-                    best_size[better] = size[better]
-                    bp = better[part]
-                    best_side[bp] = side_local[bp]
-                    nodes = idx[bp]
-                    best_sep[nodes] = cand[nodes]
-        side_local = best_side
+        idx, part = idx[~small], part[~small]
+        side_local, best_sep = _best_split(pos, idx, part, rows, cols, N, axes)
         sep = idx[best_sep[idx]]
         # edges that stay inside one part of the next level (the others never matter again)
-        side[:] = -1
+        side = np.full(N, -1, np.int8)
         side[idx] = side_local
         side[sep] = -1
         sr = side[rows]
@@ -124,16 +150,49 @@ def nested_dissection(pos, rows, cols, leaf=64, axes="best"):
             active[rest] = False
             depth[rest] = d
             break
-    D = int(depth.max()) + 1
-    key = (label << (D - depth)) | ((np.int64(1) << (D - depth)) - 1)
-    order = np.lexsort((-depth, key))
-    # tree-node id per node: (key, depth) groups, numbered in post-order
-    ks, ds = key[order], depth[order]
-    newnode = np.r_[True, (ks[1:] != ks[:-1]) | (ds[1:] != ds[:-1])]
-    node_sorted = np.cumsum(newnode) - 1
-    node = np.empty(N, np.int64)
-    node[order] = node_sorted
+    order, node = _tree_order(label, depth)
     return order, node, depth, label
+
+
+def _permuted_lower(pr, pc, N):
+    """The lower triangle of the permuted matrix over the union of the stored pattern and its
+    transpose (an entry stored on one side only is mirrored). pr, pc: (nnz,) permuted row and
+    column of each stored entry (CSC order). Returns (src (e,) index of each lower entry's value in
+    the stored data -- for an entry stored on both sides the permuted-lower one --, prow (e,),
+    pcol (e,)) sorted by column, then row."""
+    upper = pr < pc
+    prow = np.where(upper, pc, pr)
+    pcol = np.where(upper, pr, pc)
+    ekey = pcol * N + prow                      # column-major: by column, then row
+    o = np.lexsort((upper, ekey))
+    ekey = ekey[o]
+    first = np.r_[True, ekey[1:] != ekey[:-1]] if ekey.size else np.zeros(0, bool)
+    src = o[first]
+    return src, prow[src], pcol[src]
+
+
+def _elimination_tree(nd_sorted, dep_sorted, lab_sorted):
+    """The dissection tree: nodes are contiguous ranges of the permuted order (node ids
+    ``nd_sorted`` (N,) in that order, with their depths and labels). Returns (bounds (t+1,),
+    parent (t,) int64 (-1 at the root), children: list of t lists)."""
+    n_nodes = int(nd_sorted[-1]) + 1
+    bounds = np.searchsorted(nd_sorted, np.arange(n_nodes + 1))
+    dep = dep_sorted[bounds[:-1]]
+    lab = lab_sorted[bounds[:-1]]
+    ids = {(int(a), int(b)): i for i, (a, b) in enumerate(zip(dep, lab))}
+    parent = np.full(n_nodes, -1, np.int64)
+    for i in range(n_nodes):
+        dd, ll = int(dep[i]), int(lab[i])
+        for up in range(1, dd + 1):
+            j = ids.get((dd - up, ll >> up))
+            if j is not None:
+                parent[i] = j
+                break
+    children = [[] for _ in range(n_nodes)]
+    for i in range(n_nodes):
+        if parent[i] >= 0:
+            children[parent[i]].append(i)
+    return bounds, parent, children
 
 
 class MultifrontalCholesky:
@@ -155,43 +214,18 @@ class MultifrontalCholesky:
         self.perm = order
         inv = np.empty(N, np.int64)
         inv[order] = np.arange(N)
-        # lower triangle of the permuted matrix over the union of the stored pattern and its
-        # transpose (an entry stored on one side only is mirrored), remembering where each
-        # entry's value comes from (an entry stored on both sides: the permuted-lower one)
-        pr, pc = inv[arow], inv[acol]
+        self._src, prow, pcol = _permuted_lower(inv[arow], inv[acol], N)
         del arow, acol
-        upper = pr < pc
-        prow = np.where(upper, pc, pr)
-        pcol = np.where(upper, pr, pc)
-        del pr, pc
-        ekey = pcol * N + prow                      # column-major: by column, then row
-        o = np.lexsort((upper, ekey))
-        ekey = ekey[o]
-        first = np.r_[True, ekey[1:] != ekey[:-1]] if ekey.size else np.zeros(0, bool)
-        del ekey, upper
-        self._src = o[first]
-        prow, pcol = prow[self._src], pcol[self._src]
-        del o, first
-        # tree nodes (contiguous ranges in the permuted order)
-        nd_sorted = node[order]
-        n_nodes = int(nd_sorted[-1]) + 1
-        bounds = np.searchsorted(nd_sorted, np.arange(n_nodes + 1))
-        dep = depth[order][bounds[:-1]]
-        lab = label[order][bounds[:-1]]
-        ids = {(int(a), int(b)): i for i, (a, b) in enumerate(zip(dep, lab))}
-        parent = np.full(n_nodes, -1, np.int64)
-        for i in range(n_nodes):
-            dd, ll = int(dep[i]), int(lab[i])
-            for up in range(1, dd + 1):
-                j = ids.get((dd - up, ll >> up))
-                if j is not None:
-                    parent[i] = j
-                    break
-        children = [[] for _ in range(n_nodes)]
-        for i in range(n_nodes):
-            if parent[i] >= 0:
-                children[parent[i]].append(i)
-        # entry ranges per column (lower part, permuted): entries sorted by column
+        bounds, self.parent, children = _elimination_tree(node[order], depth[order], label[order])
+        self._setup_fronts(prow, pcol, bounds, children)
+        self._factors = None
+
+    def _setup_fronts(self, prow, pcol, bounds, children):
+        """Per tree node (post-order) its front: the node's columns p0:p1 plus the rows below
+        (``structs``), where its matrix entries go (``flat``) and how its children's updates map
+        into it. prow/pcol: the permuted lower entries sorted by column."""
+        N = self.N
+        n_nodes = len(children)
         col_ptr = np.searchsorted(pcol, np.arange(N + 1))
         structs = [None] * n_nodes
         self.nodes = []
@@ -213,8 +247,6 @@ class MultifrontalCholesky:
             self.nodes.append((p0, p1, f, flat, np.arange(e0, e1), child_maps, kids))
             loc[f_idx] = -1
         self.structs = structs
-        self.parent = parent
-        self._factors = None
 
     @staticmethod
     def _runs(cm):
