@@ -32,7 +32,7 @@ import sys
 import tempfile
 import time
 
-from .solver.sparse import BACKENDS
+from ..solver.sparse import BACKENDS
 
 PROG = "deformation-transfer"
 EXIT_OK, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 2, 130

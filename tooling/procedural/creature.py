@@ -23,7 +23,7 @@ import math
 
 import numpy as np
 
-from ..solver.mesh import bounding_box_diagonal, vertex_normals
+from ...solver.mesh import bounding_box_diagonal, vertex_normals
 from .errors import ProceduralError
 from .rig import bone_rest_matrices
 from .subdivision import catmull_clark, chord_refine, limit_positions, quad_edges, triangulate_quads

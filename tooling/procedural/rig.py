@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..solver.rotations import matrix_to_quaternion as matrix_to_quat
-from ..solver.rotations import quaternion_to_matrix as quat_to_matrix
+from ...solver.rotations import matrix_to_quaternion as matrix_to_quat
+from ...solver.rotations import quaternion_to_matrix as quat_to_matrix
 
 from .errors import ProceduralError
 

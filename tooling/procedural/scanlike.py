@@ -21,7 +21,7 @@ still name the same surface points) exactly where they are:
 
 import numpy as np
 
-from ..solver.mesh import bounding_box_diagonal, vertex_normals
+from ...solver.mesh import bounding_box_diagonal, vertex_normals
 from .errors import ProceduralError
 
 __all__ = ["scanlike", "scanlike_creature"]
