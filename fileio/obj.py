@@ -322,6 +322,16 @@ def _read_obj_fast(data: bytes):
     fa, ffirst = _lines_bytes(data, buf, starts, ends, fl)
     nv_before = np.cumsum(isv)[fl]               # v lines before each f line
     del buf, starts, ends, isv, isf
+    corners = _fast_face_corners(fa, ffirst)
+    if corners is None:
+        return None
+    return (V,) + corners + (nv_before,)
+
+
+def _fast_face_corners(fa, ffirst):
+    """(counts (P,), raw corner indices (L,)) of the 'f' lines' bytes ``fa`` (uint8, each line
+    starting at ``ffirst`` with its 'f', ending in a newline), or None for a layout the fast
+    reader leaves to the per-line one."""
     # "f" + single-space separated corners: spaces per line = corners; anything else
     # (tabs, double or trailing spaces, an empty face) goes to the per-line reader
     sp_ = fa == 32
@@ -353,7 +363,7 @@ def _read_obj_fast(data: bytes):
     raw = fromstring_checked(fa.tobytes(), np.int64)
     if raw is None or raw.size != stride * n_corners:
         return None
-    return V, counts, (raw[::stride] if stride > 1 else raw), nv_before
+    return counts, (raw[::stride] if stride > 1 else raw)
 
 
 def read_obj(path, what: str = "OBJ file") -> ObjMesh:
@@ -365,25 +375,40 @@ def read_obj(path, what: str = "OBJ file") -> ObjMesh:
     naming the file and line.
     """
     path = os.fspath(path)
-    where = f"{what} '{path}'"
     data = read_bytes(path, what)
     fast = _read_obj_fast(data)
     if fast is not None:
-        V, counts, raw, nv_before = fast
-        idx = raw - 1
-        neg = raw < 0
-        if neg.any():
-            face_of_corner = np.repeat(np.arange(counts.size, dtype=np.int64), counts)
-            idx = np.where(neg, nv_before[face_of_corner] + raw, idx)
-        nv = V.shape[0]
-        if not ((counts.size and counts.min() < 3)
-                or ((raw == 0) | (idx < 0) | (idx >= nv)).any()):
-            loop_start = np.cumsum(counts) - counts
-            F, tri_to_poly = triangulate_fan(loop_start, counts, idx)
-            return ObjMesh(vertices=np.ascontiguousarray(V), loop_start=loop_start,
-                           loop_total=counts, corner_verts=idx, triangles=F,
-                           tri_to_poly=tri_to_poly, path=path)
+        mesh = _mesh_if_valid(*fast, path)
+        if mesh is not None:
+            return mesh
         # an error: the per-line reader below finds its line and words it
+    return _read_obj_lines(data, path, f"{what} '{path}'")
+
+
+def _mesh(V, counts, idx, path):
+    """The ObjMesh of vertices V (n, 3), polygon sizes counts (P,) and 0-based corners idx (L,)."""
+    loop_start = np.cumsum(counts) - counts
+    F, tri_to_poly = triangulate_fan(loop_start, counts, idx)
+    return ObjMesh(vertices=np.ascontiguousarray(V, dtype=np.float64), loop_start=loop_start,
+                   loop_total=counts, corner_verts=idx, triangles=F, tri_to_poly=tri_to_poly, path=path)
+
+
+def _mesh_if_valid(V, counts, raw, nv_before, path):
+    """The fast reader's result as an ObjMesh, or None when a face is invalid (fewer than 3
+    corners, an index 0 or out of range): the per-line reader then words the error."""
+    idx = raw - 1
+    neg = raw < 0
+    if neg.any():
+        face_of_corner = np.repeat(np.arange(counts.size, dtype=np.int64), counts)
+        idx = np.where(neg, nv_before[face_of_corner] + raw, idx)
+    nv = V.shape[0]
+    if (counts.size and counts.min() < 3) or ((raw == 0) | (idx < 0) | (idx >= nv)).any():
+        return None
+    return _mesh(V, counts, idx, path)
+
+
+def _read_obj_lines(data, path, where):
+    """The per-line reader (any layout); every error names its line."""
     text = decode_text(data)
     del data
     if "\\\n" in text:                      # line continuations
@@ -391,24 +416,8 @@ def read_obj(path, what: str = "OBJ file") -> ObjMesh:
     lines = text.split("\n")
     if "\n " in text or "\n\t" in text or text[:1] in (" ", "\t"):
         lines = [ln.lstrip() for ln in lines]
-
-    vb = [ln[2:] for ln in lines if ln[:2] in _V]
+    V = _vertices_of_lines(lines, where)
     fb = [ln[2:] for ln in lines if ln[:2] in _F]
-    nv = len(vb)
-    if nv == 0:
-        raise FileFormatError(f"{where} has no vertices ('v' lines)")
-
-    vals = fromstring_checked(" ".join(vb), np.float64)
-    if vals is not None and vals.size == 3 * nv:
-        V = vals.reshape(nv, 3)
-    else:
-        V = _parse_vertices_slow(vb, lines, where)
-    finite = np.isfinite(V).all(axis=1)
-    if not finite.all():
-        k = int(np.flatnonzero(~finite)[0])
-        raise FileFormatError(
-            f"{where}, line {_line_number(lines, _V, k)}: non-finite vertex coordinate")
-
     if fb:
         parsed = _parse_corners_fast(fb)
         if parsed is None:
@@ -421,12 +430,38 @@ def read_obj(path, what: str = "OBJ file") -> ObjMesh:
         k = int(np.flatnonzero(counts < 3)[0])
         raise FileFormatError(f"{where}, line {_line_number(lines, _F, k)}: "
                               f"a face needs at least 3 corners, got {int(counts[k])}")
+    return _mesh(V, counts, _checked_corners(lines, counts, raw, len(V), where), path)
+
+
+def _vertices_of_lines(lines, where):
+    """(n, 3) float64 vertices of the 'v' lines; no vertices or a non-finite one is an error."""
+    vb = [ln[2:] for ln in lines if ln[:2] in _V]
+    nv = len(vb)
+    if nv == 0:
+        raise FileFormatError(f"{where} has no vertices ('v' lines)")
+    vals = fromstring_checked(" ".join(vb), np.float64)
+    if vals is not None and vals.size == 3 * nv:
+        V = vals.reshape(nv, 3)
+    else:
+        V = _parse_vertices_slow(vb, lines, where)
+    finite = np.isfinite(V).all(axis=1)
+    if not finite.all():
+        k = int(np.flatnonzero(~finite)[0])
+        raise FileFormatError(
+            f"{where}, line {_line_number(lines, _V, k)}: non-finite vertex coordinate")
+    return V
+
+
+def _checked_corners(lines, counts, raw, nv, where):
+    """0-based corner indices (L,) of the raw OBJ indices (negative: relative to the vertices
+    before their face line); an index 0 or out of range is an error naming its line."""
+    n_faces = counts.size
     face_of_corner = None
     idx = raw - 1
     neg = raw < 0
     if neg.any():
         # vertices defined before each face line (negative indices are relative to it)
-        nv_before = np.empty(len(fb), dtype=np.int64)
+        nv_before = np.empty(n_faces, dtype=np.int64)
         nvs = k = 0
         for ln in lines:
             head = ln[:2]
@@ -435,24 +470,18 @@ def read_obj(path, what: str = "OBJ file") -> ObjMesh:
             elif head in _F:
                 nv_before[k] = nvs
                 k += 1
-        face_of_corner = np.repeat(np.arange(len(fb), dtype=np.int64), counts)
+        face_of_corner = np.repeat(np.arange(n_faces, dtype=np.int64), counts)
         idx = np.where(neg, nv_before[face_of_corner] + raw, idx)
     bad = (raw == 0) | (idx < 0) | (idx >= nv)
     if bad.any():
         c = int(np.flatnonzero(bad)[0])
         if face_of_corner is None:
-            face_of_corner = np.repeat(np.arange(len(fb), dtype=np.int64), counts)
+            face_of_corner = np.repeat(np.arange(n_faces, dtype=np.int64), counts)
         line = _line_number(lines, _F, int(face_of_corner[c]))
         raise FileFormatError(
             f"{where}, line {line}: face vertex index {int(raw[c])} is out of range "
             f"(the file has {nv} vertices; OBJ indices start at 1)")
-
-    loop_total = counts
-    loop_start = np.cumsum(counts) - counts
-    F, tri_to_poly = triangulate_fan(loop_start, loop_total, idx)
-    return ObjMesh(vertices=np.ascontiguousarray(V, dtype=np.float64), loop_start=loop_start,
-                   loop_total=loop_total, corner_verts=idx, triangles=F,
-                   tri_to_poly=tri_to_poly, path=path)
+    return idx
 
 
 # ----------------------------------------------------------------------------- writing
