@@ -73,52 +73,11 @@ def read_npz(path) -> dict:
         _fail(path, exc.strerror or type(exc).__name__)
     with zf:
         infos = zf.infolist()
-        if not infos:
-            _fail(path, "the file holds no arrays")
-        if len(infos) > MAX_MEMBERS:
-            _fail(path, f"it holds {len(infos)} members (at most {MAX_MEMBERS} expected)")
-        limit = max(MIN_LIMIT_BYTES, MAX_RATIO * size)
-        total = 0
-        for info in infos:
-            if not info.filename.endswith(".npy") or "/" in info.filename:
-                _fail(path, f"unexpected member '{info.filename[:80]}'")
-            if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
-                _fail(path, f"member '{info.filename[:80]}' uses an unsupported compression")
-            if info.flag_bits & 0x1:
-                _fail(path, "encrypted members are not supported")
-            total += info.file_size
-        if total > limit:
-            _fail(path, f"its arrays would take {total / 2**20:.0f} MiB once decompressed "
-                        f"(the file has {size / 2**20:.1f} MiB; more than {limit / 2**20:.0f} MiB "
-                        "is refused: not a correspondence, or a zip bomb)")
+        _check_directory(path, infos, size)
         out = {}
         try:
             for info in infos:
-                key = info.filename[:-4]
-                with zf.open(info) as fh:
-                    shape, fortran, dtype = _read_header(fh)
-                    if dtype.kind not in _KINDS or dtype.fields is not None or dtype.subdtype:
-                        _fail(path, f"field '{key}' has an unsupported type {dtype.str}")
-                    count = 1
-                    for s in shape:
-                        count *= int(s)
-                    need = count * dtype.itemsize
-                    data_bytes = info.file_size - fh.tell()
-                    if need != data_bytes:
-                        _fail(path, f"field '{key}' declares {shape} x {dtype.itemsize} bytes but "
-                                    f"holds {data_bytes} bytes")
-                    arr = np.empty(count, dtype=dtype)
-                    view = memoryview(arr.view(np.uint8)) if need else None
-                    got = 0
-                    while got < need:
-                        n = fh.readinto(view[got:])
-                        if not n:
-                            break
-                        got += n
-                    if got != need or fh.read(1):
-                        _fail(path, f"field '{key}' is truncated")
-                order = "F" if fortran else "C"
-                out[key] = arr.reshape(shape, order=order)
+                out[info.filename[:-4]] = _read_member(path, zf, info)
         except CorrespondenceFileError:
             raise
         except (ValueError, OSError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile) as exc:
@@ -127,3 +86,54 @@ def read_npz(path) -> dict:
         except Exception as exc:  # zlib.error and friends
             _fail(path, type(exc).__name__)
     return out
+
+
+def _check_directory(path, infos, size):
+    """The zip directory before any read: plain top-level ``.npy`` members, stored or deflated,
+    not encrypted, at most MAX_MEMBERS, their decompressed total within the limit."""
+    if not infos:
+        _fail(path, "the file holds no arrays")
+    if len(infos) > MAX_MEMBERS:
+        _fail(path, f"it holds {len(infos)} members (at most {MAX_MEMBERS} expected)")
+    limit = max(MIN_LIMIT_BYTES, MAX_RATIO * size)
+    total = 0
+    for info in infos:
+        if not info.filename.endswith(".npy") or "/" in info.filename:
+            _fail(path, f"unexpected member '{info.filename[:80]}'")
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            _fail(path, f"member '{info.filename[:80]}' uses an unsupported compression")
+        if info.flag_bits & 0x1:
+            _fail(path, "encrypted members are not supported")
+        total += info.file_size
+    if total > limit:
+        _fail(path, f"its arrays would take {total / 2**20:.0f} MiB once decompressed "
+                    f"(the file has {size / 2**20:.1f} MiB; more than {limit / 2**20:.0f} MiB "
+                    "is refused: not a correspondence, or a zip bomb)")
+
+
+def _read_member(path, zf, info):
+    """One member's array, its header checked against the directory's size, read in place."""
+    key = info.filename[:-4]
+    with zf.open(info) as fh:
+        shape, fortran, dtype = _read_header(fh)
+        if dtype.kind not in _KINDS or dtype.fields is not None or dtype.subdtype:
+            _fail(path, f"field '{key}' has an unsupported type {dtype.str}")
+        count = 1
+        for s in shape:
+            count *= int(s)
+        need = count * dtype.itemsize
+        data_bytes = info.file_size - fh.tell()
+        if need != data_bytes:
+            _fail(path, f"field '{key}' declares {shape} x {dtype.itemsize} bytes but "
+                        f"holds {data_bytes} bytes")
+        arr = np.empty(count, dtype=dtype)
+        view = memoryview(arr.view(np.uint8)) if need else None
+        got = 0
+        while got < need:
+            n = fh.readinto(view[got:])
+            if not n:
+                break
+            got += n
+        if got != need or fh.read(1):
+            _fail(path, f"field '{key}' is truncated")
+    return arr.reshape(shape, order="F" if fortran else "C")

@@ -188,6 +188,49 @@ def _check_numbers(blob, key):
                 f"{1 / _MAX_MOTION_SCALE:g} and {_MAX_MOTION_SCALE:g}")
 
 
+def _check_version(d):
+    """The stored format version must be FORMAT_VERSION (an integer scalar)."""
+    try:
+        va = np.asarray(_get(d, "version"))
+        if va.dtype.kind not in "iu" or va.size != 1:
+            raise TypeError
+        version = int(va.reshape(()))
+    except (TypeError, ValueError):
+        raise CorrespondenceFileError("not a valid correspondence: bad version field") from None
+    if version != FORMAT_VERSION:
+        raise CorrespondenceFileError(
+            f"correspondence format version {version} is not supported (expected {FORMAT_VERSION})")
+
+
+def _stored_fingerprint(d, which):
+    """The stored fingerprint of the ``which`` ("source" | "target") mesh, checked."""
+    counts = _as_array(_get(d, f"{which}_counts"), f"{which}_counts", np.int64, 0)
+    if counts.shape != (2,) or counts.min() < 1 or counts.max() >= 2 ** 40:
+        raise CorrespondenceFileError(f"not a valid correspondence: bad {which}_counts")
+    th = _as_str(_get(d, f"{which}_triangles_hash"), f"{which}_triangles_hash")
+    if len(th) != 64 or any(ch not in "0123456789abcdef" for ch in th):
+        raise _bad(f"{which}_triangles_hash", "is not a sha256 digest")
+    sig = _as_array(_get(d, f"{which}_signature"), f"{which}_signature", np.float64, 3)
+    if sig.shape[0] != _signature_rows(int(counts[0])):
+        raise _bad(f"{which}_signature", f"has {sig.shape[0]} rows, expected "
+                                         f"{_signature_rows(int(counts[0]))}")
+    return {"counts": counts, "triangles_hash": th, "signature": sig}
+
+
+def _json_blob(d, key):
+    """The JSON object stored under ``key`` (an empty dict when absent), checked."""
+    if key not in d:
+        return {}
+    try:
+        blob = json.loads(_as_str(d[key], key))
+    except (ValueError, RecursionError):
+        raise CorrespondenceFileError(f"not a valid correspondence: field '{key}' is not JSON") from None
+    if not isinstance(blob, dict):
+        raise CorrespondenceFileError(f"not a valid correspondence: field '{key}' is not an object")
+    _check_numbers(blob, key)
+    return blob
+
+
 class Correspondence:
     """Triangle correspondence between a source and a target reference mesh.
 
@@ -339,35 +382,14 @@ class Correspondence:
             raise CorrespondenceFileError("not a valid correspondence: expected a mapping")
         if _as_str(_get(d, "format"), "format") != FORMAT_NAME:
             raise CorrespondenceFileError("not a deformation-transfer correspondence")
-        try:
-            va = np.asarray(_get(d, "version"))
-            if va.dtype.kind not in "iu" or va.size != 1:
-                raise TypeError
-            version = int(va.reshape(()))
-        except (TypeError, ValueError):
-            raise CorrespondenceFileError("not a valid correspondence: bad version field") from None
-        if version != FORMAT_VERSION:
-            raise CorrespondenceFileError(
-                f"correspondence format version {version} is not supported (expected {FORMAT_VERSION})")
+        _check_version(d)
         fitted = _as_str(_get(d, "fitted"), "fitted")
         if fitted not in ("source", "target"):
             raise CorrespondenceFileError(f"not a valid correspondence: fitted = {fitted!r}")
         pairs = _as_array(_get(d, "pairs"), "pairs", np.int64, 2)
         fv = _as_array(_get(d, "fitted_vertices"), "fitted_vertices", np.float64, 3)
         markers = _as_array(d["markers"], "markers", np.int64, 2) if "markers" in d else None
-        fps = {}
-        for which in ("source", "target"):
-            counts = _as_array(_get(d, f"{which}_counts"), f"{which}_counts", np.int64, 0)
-            if counts.shape != (2,) or counts.min() < 1 or counts.max() >= 2 ** 40:
-                raise CorrespondenceFileError(f"not a valid correspondence: bad {which}_counts")
-            th = _as_str(_get(d, f"{which}_triangles_hash"), f"{which}_triangles_hash")
-            if len(th) != 64 or any(ch not in "0123456789abcdef" for ch in th):
-                raise _bad(f"{which}_triangles_hash", "is not a sha256 digest")
-            sig = _as_array(_get(d, f"{which}_signature"), f"{which}_signature", np.float64, 3)
-            if sig.shape[0] != _signature_rows(int(counts[0])):
-                raise _bad(f"{which}_signature", f"has {sig.shape[0]} rows, expected "
-                                                 f"{_signature_rows(int(counts[0]))}")
-            fps[which] = {"counts": counts, "triangles_hash": th, "signature": sig}
+        fps = {which: _stored_fingerprint(d, which) for which in ("source", "target")}
         ns, ms = fps["source"]["counts"]
         nt, mt = fps["target"]["counts"]
         if pairs.shape[0] == 0:
@@ -380,18 +402,8 @@ class Correspondence:
         if markers is not None and markers.size and (
                 markers.min() < 0 or markers[:, 0].max() >= ns or markers[:, 1].max() >= nt):
             raise CorrespondenceFileError("not a valid correspondence: a marker is out of range")
-        blobs = {}
-        for key in ("stats_json", "timings_json", "settings_json", "orientation_json"):
-            if key in d:
-                try:
-                    blobs[key] = json.loads(_as_str(d[key], key))
-                except (ValueError, RecursionError):
-                    raise CorrespondenceFileError(f"not a valid correspondence: field '{key}' is not JSON") from None
-                if not isinstance(blobs[key], dict):
-                    raise CorrespondenceFileError(f"not a valid correspondence: field '{key}' is not an object")
-                _check_numbers(blobs[key], key)
-            else:
-                blobs[key] = {}
+        blobs = {key: _json_blob(d, key)
+                 for key in ("stats_json", "timings_json", "settings_json", "orientation_json")}
         return cls(pairs, fv, fitted, blobs["stats_json"], blobs["timings_json"],
                    fps["source"], fps["target"], settings=blobs["settings_json"], markers=markers,
                    orientation=_checked_orientation(blobs["orientation_json"]))
