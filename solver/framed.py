@@ -78,6 +78,7 @@ class FramedTransferSolver(TransferSolver):
         w = np.zeros(self.m)
         w[self.pairs[:, 1]] = 1.0
         self._sub_weight = w[sub]
+        self._zero_b0 = not np.any(self._b0)
         self.timings["framed_setup"] = time.perf_counter() - t0
 
     @property
@@ -103,42 +104,13 @@ class FramedTransferSolver(TransferSolver):
             raise MeshError(f"frames must have shape (k, {n}, 3), got {np.shape(frames)}")
         if check and not np.isfinite(X).all():
             raise MeshError("frames contain non-finite coordinates")
-        F = self.target_triangles
-        sub = self.subset
-        Fs = F[sub]
-        nj = self._nj
         X = np.ascontiguousarray(X)
         Y = np.empty(X.shape)
-        zero_b0 = not np.any(self._b0)
         for start in range(0, len(X), FRAME_BATCH):
             Xb = _swap_frames_vertices(X[start:start + FRAME_BATCH])  # vertex-major (n, kb, 3)
             kb = Xb.shape[1]
             t0 = time.perf_counter()
-            cols_x = Xb.reshape(n, 3 * kb)
-            b = self._B1 @ cols_x
-            if not zero_b0:
-                b += np.tile(self._b0, (1, kb))
-            if len(self._normal_tris):
-                Fn = F[self._normal_tris]
-                v1 = Xb[Fn[:, 0]]
-                Nn = _scaled_normals(_cross(Xb[Fn[:, 1]] - v1, Xb[Fn[:, 2]] - v1))
-                b += self._B2n @ Nn.reshape(len(Fn), 3 * kb)
-            if operators is not None and len(sub):
-                K = np.asarray(operators(start, start + kb), dtype=np.float64)
-                if K.shape != (kb, len(sub), 3, 3):
-                    raise MeshError(f"operators must have shape ({kb}, {len(sub)}, 3, 3), got {K.shape}")
-                dKP = np.matmul(K, self._P_sub) - self._plain_KP_sub[None]  # (kb, s, 3, nj)
-                dKP *= self._sub_weight[None, :, None, None]
-                G = np.ascontiguousarray(dKP.transpose(1, 2, 3, 0))[..., None]  # (s, 3, nj, kb, 1)
-                # frame(X_y) of the subset triangles, columns e1, e2, n4, each (s, kb, 3):
-                # dc[s, j, k, a] = sum_b frame[s, k, a, b] dKP[k, s, b, j]
-                s1 = Xb[Fs[:, 0]]
-                d1, d2 = Xb[Fs[:, 1]] - s1, Xb[Fs[:, 2]] - s1
-                n4 = _scaled_normals(_cross(d1, d2))
-                dc = d1[:, None] * G[:, 0]
-                dc += d2[:, None] * G[:, 1]
-                dc += n4[:, None] * G[:, 2]  # (s, nj, kb, 3)
-                b = b + self._At_sub @ dc.reshape(len(sub) * nj, kb * 3)
+            b = self._framed_rhs(Xb, operators, start)
             self.timings["rhs"] = self.timings.get("rhs", 0.0) + time.perf_counter() - t0
             if len(self.user_pinned):
                 Y[start:start + kb] = self._solve_rhs(b, kb, None, None, None)
@@ -147,3 +119,36 @@ class FramedTransferSolver(TransferSolver):
             if progress is not None:
                 progress(min(1.0, (start + kb) / len(X)), f"solved frame {start + kb} of {len(X)}")
         return Y[0] if single else Y
+
+    def _framed_rhs(self, Xb, operators, start):
+        """Right-hand sides (Nf, 3 kb) of the vertex-major frames Xb (n, kb, 3) starting at frame
+        index ``start``: the precomputed plain self-transfer part, the posed normals of the
+        triangles whose frames differ from the mesh's, and the subset's per-frame operators."""
+        F, sub, nj = self.target_triangles, self.subset, self._nj
+        kb = Xb.shape[1]
+        b = self._B1 @ Xb.reshape(Xb.shape[0], 3 * kb)
+        if not self._zero_b0:
+            b += np.tile(self._b0, (1, kb))
+        if len(self._normal_tris):
+            Fn = F[self._normal_tris]
+            v1 = Xb[Fn[:, 0]]
+            Nn = _scaled_normals(_cross(Xb[Fn[:, 1]] - v1, Xb[Fn[:, 2]] - v1))
+            b += self._B2n @ Nn.reshape(len(Fn), 3 * kb)
+        if operators is None or not len(sub):
+            return b
+        K = np.asarray(operators(start, start + kb), dtype=np.float64)
+        if K.shape != (kb, len(sub), 3, 3):
+            raise MeshError(f"operators must have shape ({kb}, {len(sub)}, 3, 3), got {K.shape}")
+        dKP = np.matmul(K, self._P_sub) - self._plain_KP_sub[None]  # (kb, s, 3, nj)
+        dKP *= self._sub_weight[None, :, None, None]
+        G = np.ascontiguousarray(dKP.transpose(1, 2, 3, 0))[..., None]  # (s, 3, nj, kb, 1)
+        # frame(X_y) of the subset triangles, columns e1, e2, n4, each (s, kb, 3):
+        # dc[s, j, k, a] = sum_b frame[s, k, a, b] dKP[k, s, b, j]
+        Fs = F[sub]
+        s1 = Xb[Fs[:, 0]]
+        d1, d2 = Xb[Fs[:, 1]] - s1, Xb[Fs[:, 2]] - s1
+        n4 = _scaled_normals(_cross(d1, d2))
+        dc = d1[:, None] * G[:, 0]
+        dc += d2[:, None] * G[:, 1]
+        dc += n4[:, None] * G[:, 2]  # (s, nj, kb, 3)
+        return b + self._At_sub @ dc.reshape(len(sub) * nj, kb * 3)
