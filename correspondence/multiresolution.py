@@ -47,7 +47,8 @@ import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
 from .errors import CorrespondenceError
-from ..solver.mesh import bounding_box_diagonal, degenerate_triangles, triangle_quality, vertex_normals
+from ..solver.mesh import (bounding_box_diagonal, degenerate_triangles, triangle_areas, triangle_quality,
+                           vertex_normals)
 from .geometry import SurfaceIndex
 
 __all__ = ["COARSE_ABOVE", "PROXY_TRIANGLES", "proxy_size", "cluster_decimate",
@@ -126,6 +127,17 @@ def cluster_decimate(V, F, proxy_triangles, keep=None):
     """
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64)
+    cid, count = _sized_clusters(V, F, proxy_triangles)
+    keep = np.unique(np.asarray([] if keep is None else keep, dtype=np.int64))
+    if keep.size:
+        cid, count = _split_marker_clusters(V, cid, count, keep)
+    rep = _representatives(V, cid, count, keep)
+    return rep, cid, _proxy_faces(cid[F], count)
+
+
+def _sized_clusters(V, F, proxy_triangles):
+    """(cid (n,), count): normal-split grid clusters whose cell size h is tuned (a few rounds, the
+    count goes as 1/h^2) to give about proxy_triangles / 2 clusters (closed surface: T/2)."""
     n = V.shape[0]
     nrm = vertex_normals(V, F)
     adj = sp.csr_matrix((np.ones(2 * F.shape[0]), (np.r_[F[:, 0], F[:, 1]], np.r_[F[:, 1], F[:, 2]])),
@@ -133,8 +145,7 @@ def cluster_decimate(V, F, proxy_triangles, keep=None):
     comp = connected_components(adj, directed=False)[1].astype(np.int64)
     used = np.zeros(n, bool)
     used[F.ravel()] = True
-    c = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    area = 0.5 * float(np.linalg.norm(c, axis=1).sum())
+    area = float(triangle_areas(V, F).sum())
     want = max(int(proxy_triangles) // 2, 4)          # proxy vertices (closed surface: T/2)
     h = math.sqrt(max(area, 1e-300) / want)
     if not h > 0:
@@ -145,24 +156,30 @@ def cluster_decimate(V, F, proxy_triangles, keep=None):
         if abs(got - want) < 0.05 * want:
             break
         h *= math.sqrt(got / want)
-    cid, count = _clusters(V, nrm, comp, h)
-    # markers: the representative of their cluster; several in one cluster split it (each
-    # member joins its nearest marker)
-    keep = np.unique(np.asarray([] if keep is None else keep, dtype=np.int64))
-    if keep.size:
-        kc = cid[keep]
-        order = np.argsort(kc, kind="stable")
-        kc_s, keep_s = kc[order], keep[order]
-        multi = np.unique(kc_s[np.r_[False, kc_s[1:] == kc_s[:-1]]])
-        for cl in multi.tolist():                       # rare: a few clusters at most
-            ks = keep_s[kc_s == cl]
-            members = np.flatnonzero(cid == cl)
-            d = ((V[members, None, :] - V[None, ks, :]) ** 2).sum(-1)
-            nearest = np.argmin(d, axis=1)
-            new_ids = np.r_[cl, count + np.arange(ks.size - 1)]
-            cid[members] = new_ids[nearest]
-            count += ks.size - 1
-    # representative: a marker vertex, else the member nearest the cluster mean
+    return _clusters(V, nrm, comp, h)
+
+
+def _split_marker_clusters(V, cid, count, keep):
+    """Markers keep (q,) unique vertex ids each get a cluster of their own: a cluster holding
+    several is split, each member joining its nearest marker. Returns (cid, count)."""
+    kc = cid[keep]
+    order = np.argsort(kc, kind="stable")
+    kc_s, keep_s = kc[order], keep[order]
+    multi = np.unique(kc_s[np.r_[False, kc_s[1:] == kc_s[:-1]]])
+    for cl in multi.tolist():                       # rare: a few clusters at most
+        ks = keep_s[kc_s == cl]
+        members = np.flatnonzero(cid == cl)
+        d = ((V[members, None, :] - V[None, ks, :]) ** 2).sum(-1)
+        nearest = np.argmin(d, axis=1)
+        new_ids = np.r_[cl, count + np.arange(ks.size - 1)]
+        cid[members] = new_ids[nearest]
+        count += ks.size - 1
+    return cid, count
+
+
+def _representatives(V, cid, count, keep):
+    """(count,) vertex representing each cluster: a marker vertex, else the member nearest the
+    cluster mean."""
     cnt = np.bincount(cid, minlength=count).astype(np.float64)
     mean = np.stack([np.bincount(cid, weights=V[:, a], minlength=count) for a in range(3)], 1)
     mean /= np.maximum(cnt, 1.0)[:, None]
@@ -173,8 +190,12 @@ def cluster_decimate(V, F, proxy_triangles, keep=None):
     first = o[np.r_[True, cid[o][1:] != cid[o][:-1]]]
     rep = np.full(count, -1, np.int64)
     rep[cid[first]] = first
-    # renumber to the clusters that exist (all do: every id came from a vertex)
-    Fc = cid[F]
+    return rep
+
+
+def _proxy_faces(Fc, count):
+    """The proxy's triangles from the mesh's triangles in cluster ids Fc (m, 3): collapsed ones
+    dropped, duplicates (any corner order) kept once, in first-seen order."""
     ok = (Fc[:, 0] != Fc[:, 1]) & (Fc[:, 1] != Fc[:, 2]) & (Fc[:, 0] != Fc[:, 2])
     Fc = Fc[ok]
     if Fc.shape[0] == 0:
@@ -183,8 +204,7 @@ def cluster_decimate(V, F, proxy_triangles, keep=None):
     s = np.sort(Fc, axis=1)
     key = (s[:, 0] * count + s[:, 1]) * count + s[:, 2]
     _, idx = np.unique(key, return_index=True)
-    Fc = Fc[np.sort(idx)]
-    return rep, cid, Fc
+    return Fc[np.sort(idx)]
 
 
 _MIN_QUALITY = 0.1
