@@ -47,6 +47,7 @@ import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
 from .errors import CorrespondenceError
+from ..solver.gradients import invert_frames, triangle_frames
 from ..solver.mesh import (bounding_box_diagonal, degenerate_triangles, triangle_areas, triangle_quality,
                            vertex_normals)
 from .geometry import SurfaceIndex
@@ -210,17 +211,6 @@ def _proxy_faces(Fc, count):
 _MIN_QUALITY = 0.1
 
 
-def _frames(V, F):
-    """Sumner frames (m, 3, 3): columns e1, e2, c / sqrt(|c|)."""
-    a = V[F[:, 0]]
-    e1 = V[F[:, 1]] - a
-    e2 = V[F[:, 2]] - a
-    c = np.cross(e1, e2)
-    cn = np.linalg.norm(c, axis=1)
-    e3 = c / np.sqrt(np.where(cn > 0, cn, 1.0))[:, None]
-    return np.stack([e1, e2, e3], axis=2)
-
-
 def interpolation(V, F, Vc, Fc, fallback_linear):
     """Operator taking proxy positions to full-resolution positions.
 
@@ -252,17 +242,17 @@ def interpolation(V, F, Vc, Fc, fallback_linear):
     l2 = np.where(good, (d11 * q2 - d12 * q1) / den, 0.0)
     W = np.stack([1.0 - l1 - l2, l1, l2], axis=1)            # (n, 3) barycentric
     offset = V - Q                                            # (n, 3)
-    Rf = _frames(Vc, Fc)
+    Rf = triangle_frames(Vc, Fc)
     poor = triangle_quality(Vc, Fc) < _MIN_QUALITY       # slivers: an ill-conditioned gradient
     Rf[poor] = np.eye(3)
-    Rinv = np.linalg.inv(Rf)
+    Rinv, _ = invert_frames(Rf)
     corners = Fc[tri]                                         # (n, 3) proxy vertex ids
     lin = np.asarray(fallback_linear, dtype=np.float64)
     lin_norm = float(np.linalg.norm(lin))
 
     def apply(Xc):
         Xc = np.asarray(Xc, dtype=np.float64)
-        T = _frames(Xc, Fc) @ Rinv                            # (mc, 3, 3)
+        T = triangle_frames(Xc, Fc) @ Rinv                            # (mc, 3, 3)
         # proxy triangles poorly shaped before or after the fit, or stretched far beyond
         # the markers' similarity, carry their offsets by that similarity instead
         bad = poor | (triangle_quality(Xc, Fc) < _MIN_QUALITY) | ~np.isfinite(T).all(axis=(1, 2))
