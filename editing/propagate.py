@@ -39,13 +39,15 @@ class EditError(DeformationTransferError):
     """Bad editing input (vertex counts, frame indices, modes); one line, for the artist."""
 
 
-def _check_mode(mode):
+def check_mode(mode):
+    """``mode`` if it is one of MODES, else EditError."""
     if mode not in MODES:
         raise EditError(f"unknown edit mode {mode!r}; choose 'posed' or 'reference'")
     return mode
 
 
-def _as_pose(X, n, what):
+def as_pose(X, n, what):
+    """X as an (n, 3) float64 pose with finite coordinates, else EditError naming ``what``."""
     X = np.asarray(X, dtype=np.float64)
     if X.ndim != 2 or X.shape[1] != 3:
         raise EditError(f"{what} must be an (n, 3) array of vertices, got shape {X.shape}")
@@ -77,7 +79,7 @@ def edit_gradients(reference, triangles, original, edited, mode="posed", subset=
     E' (s, 3, 3))`` with ``E'`` the gradient P_x -> P_x^E, pulled back to the reference space
     (``S_x^-1 E S_x``) in "posed" mode. Every other triangle's edit is exactly the identity.
     """
-    _check_mode(mode)
+    check_mode(mode)
     F = np.asarray(triangles, dtype=np.int64)
     if subset is None:
         if moved is None:
@@ -113,7 +115,7 @@ class EditPropagator:
                  formulation="auto", tolerance=MOVED_TOLERANCE):
         t_start = time.perf_counter()
         self.timings = {}
-        _check_mode(mode)
+        check_mode(mode)
         if formulation not in FORMULATIONS:
             raise EditError(f"unknown formulation {formulation!r}; choose auto, frames or folded")
         P = as_vertices(reference, "reference")
@@ -311,10 +313,10 @@ def _collected_edits(edits, frames, n):
             if not (isinstance(value, (tuple, list)) and len(value) == 2):
                 raise EditError(f"without frames, edit {x} must be a pair (original, edited)")
             orig, ed = value
-            orig = _as_pose(orig, n, f"original frame {x}")
+            orig = as_pose(orig, n, f"original frame {x}")
         keys.append(x)
         originals.append(np.asarray(orig, dtype=np.float64))
-        editeds.append(_as_pose(ed, n, f"edited frame {x}"))
+        editeds.append(as_pose(ed, n, f"edited frame {x}"))
     return keys, originals, editeds
 
 

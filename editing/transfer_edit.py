@@ -12,7 +12,7 @@ import scipy.sparse as sp
 from ..solver.gradients import triangle_frames
 from ..solver.mesh import as_triangles, as_vertices
 from ..solver.transfer import TransferSolver
-from .propagate import (MOVED_TOLERANCE, EditError, _as_pose, _check_mode, edit_gradients, edited_triangles,
+from .propagate import (MOVED_TOLERANCE, EditError, as_pose, check_mode, edit_gradients, edited_triangles,
                         moved_vertices)
 
 
@@ -29,13 +29,13 @@ def transfer_edit_frames(source_reference, source_triangles, target_reference, t
     source_map: optional (3, 3) ``s R`` taking the source into the target's frame (see
     ``TransferSolver``); the edit's gradients are then turned into it, ``R E R^T``.
     """
-    _check_mode(mode)
+    check_mode(mode)
     Ps = as_vertices(source_reference, "source reference")
     Fs = as_triangles(source_triangles, len(Ps), "source reference")
     Pt = as_vertices(target_reference, "target reference")
     Ft = as_triangles(target_triangles, len(Pt), "target reference")
-    Xs = _as_pose(source_pose, len(Ps), "source frame")
-    Xe = _as_pose(edited_pose, len(Ps), "edited source frame")
+    Xs = as_pose(source_pose, len(Ps), "source frame")
+    Xe = as_pose(edited_pose, len(Ps), "edited source frame")
     moved = moved_vertices(Xs, Xe, tolerance=tolerance)
     if not moved.any():
         return None

@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from .errors import MeshError
-from .gradients import _cross, _scaled_normals
+from .gradients import cross, scaled_normals
 from .transfer import FRAME_BATCH, TransferSolver
 
 
@@ -132,7 +132,7 @@ class FramedTransferSolver(TransferSolver):
         if len(self._normal_tris):
             Fn = F[self._normal_tris]
             v1 = Xb[Fn[:, 0]]
-            Nn = _scaled_normals(_cross(Xb[Fn[:, 1]] - v1, Xb[Fn[:, 2]] - v1))
+            Nn = scaled_normals(cross(Xb[Fn[:, 1]] - v1, Xb[Fn[:, 2]] - v1))
             b += self._B2n @ Nn.reshape(len(Fn), 3 * kb)
         if operators is None or not len(sub):
             return b
@@ -147,7 +147,7 @@ class FramedTransferSolver(TransferSolver):
         Fs = F[sub]
         s1 = Xb[Fs[:, 0]]
         d1, d2 = Xb[Fs[:, 1]] - s1, Xb[Fs[:, 2]] - s1
-        n4 = _scaled_normals(_cross(d1, d2))
+        n4 = scaled_normals(cross(d1, d2))
         dc = d1[:, None] * G[:, 0]
         dc += d2[:, None] * G[:, 1]
         dc += n4[:, None] * G[:, 2]  # (s, nj, kb, 3)

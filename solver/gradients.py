@@ -8,7 +8,7 @@ import numpy as np
 
 
 
-def _cross(a, b):
+def cross(a, b):
     """Cross product over the last axis; faster than np.cross for large batches."""
     c = np.empty(np.broadcast_shapes(a.shape, b.shape))
     c[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
@@ -17,7 +17,7 @@ def _cross(a, b):
     return c
 
 
-def _scaled_normals(c):
+def scaled_normals(c):
     """``c / sqrt(|c|)`` for raw normals ``c`` (..., 3); zero where ``c`` is zero (never NaN)."""
     root = np.sqrt(np.sqrt(np.einsum("...i,...i->...", c, c)))
     root[root == 0] = np.inf
@@ -45,19 +45,19 @@ def _edges(V, F):
 def fourth_vertex_offsets(V, F):
     """``v4 - v1`` for every triangle: ``(..., m, 3)`` for vertices ``(n, 3)`` or ``(k, n, 3)``."""
     _, e1, e2 = _edges(V, F)
-    return _batch_last(_scaled_normals(_cross(e1, e2)), np.ndim(V) == 3)
+    return _batch_last(scaled_normals(cross(e1, e2)), np.ndim(V) == 3)
 
 
 def fourth_vertex(V, F):
     """The thesis's fourth vertex ``v4 = v1 + c/sqrt(|c|)`` per triangle, ``(..., m, 3)``."""
     v1, e1, e2 = _edges(V, F)
-    return _batch_last(v1 + _scaled_normals(_cross(e1, e2)), np.ndim(V) == 3)
+    return _batch_last(v1 + scaled_normals(cross(e1, e2)), np.ndim(V) == 3)
 
 
 def triangle_frames(V, F):
     """Frames ``[v2-v1, v3-v1, v4-v1]`` as columns: ``(..., m, 3, 3)`` for vertices ``(n, 3)`` or ``(k, n, 3)``."""
     _, e1, e2 = _edges(V, F)
-    return _batch_last(np.stack([e1, e2, _scaled_normals(_cross(e1, e2))], axis=-1), np.ndim(V) == 3)
+    return _batch_last(np.stack([e1, e2, scaled_normals(cross(e1, e2))], axis=-1), np.ndim(V) == 3)
 
 
 def invert_frames(frames, min_abs_det=0.0):
@@ -69,10 +69,10 @@ def invert_frames(frames, min_abs_det=0.0):
     """
     A = np.asarray(frames, dtype=np.float64)
     a0, a1, a2 = A[..., 0], A[..., 1], A[..., 2]
-    r0 = _cross(a1, a2)
+    r0 = cross(a1, a2)
     det = np.einsum("...i,...i->...", a0, r0)
     ok = np.isfinite(det) & (np.abs(det) > min_abs_det)
-    inv = np.stack([r0, _cross(a2, a0), _cross(a0, a1)], axis=-2)
+    inv = np.stack([r0, cross(a2, a0), cross(a0, a1)], axis=-2)
     with np.errstate(invalid="ignore", divide="ignore"):
         inv /= np.where(ok, det, 1.0)[..., None, None]
     inv[~ok] = np.eye(3)
