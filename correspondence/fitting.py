@@ -41,6 +41,7 @@ from ..solver.mesh import bounding_box_diagonal, degenerate_triangles, triangle_
 from ..solver.sparse import BACKENDS, FixedFreeSplit, cholespy_available, factorize, with_stored_diagonal
 from .errors import CorrespondenceError, MarkerError
 from .geometry import as_mesh, SurfaceIndex
+from .orientation import check_orientable, marker_similarity, orientation_record, similarity_from_markers
 from .pairing import pair_triangles
 
 __all__ = ["FitSettings", "fit_correspondence", "fitted_markers", "parse_markers", "similarity_from_markers"]
@@ -164,40 +165,6 @@ def parse_markers(markers, n_source, n_target):
                 f"marker {r}: {name} vertex {int(M[r, col])} is out of range "
                 f"(the {name} mesh has {n} vertices)")
     return np.unique(M, axis=0)
-
-
-def similarity_from_markers(X, Y):
-    """Similarity (s, R, t) with Y ≈ s R X + t, least squares (Umeyama 1991).
-
-    X, Y: (k, 3). With fewer than 3 points or (nearly) collinear points the rotation is
-    left as identity and only scale (ratio of spreads) and translation are fitted; with a
-    single point the scale is 1. Returns (float, (3,3), (3,)).
-    """
-    X = np.asarray(X, float)
-    Y = np.asarray(Y, float)
-    mx, my = X.mean(0), Y.mean(0)
-    Xc, Yc = X - mx, Y - my
-    vx = float((Xc ** 2).sum(1).mean())
-    vy = float((Yc ** 2).sum(1).mean())
-    R = np.eye(3)
-    s = 1.0
-    if X.shape[0] >= 2 and vx > 0 and vy > 0:
-        s = math.sqrt(vy / vx)
-        if X.shape[0] >= 3:
-            Sig = Yc.T @ Xc / X.shape[0]
-            U, D, Wt = np.linalg.svd(Sig)
-            sx = np.linalg.svd(Xc, compute_uv=False)
-            sy = np.linalg.svd(Yc, compute_uv=False)
-            if sx[1] > 1e-6 * sx[0] and sy[1] > 1e-6 * sy[0]:
-                S = np.eye(3)
-                if np.linalg.det(U) * np.linalg.det(Wt) < 0:
-                    S[2, 2] = -1.0
-                R = U @ S @ Wt
-                s_u = float(np.trace(np.diag(D) @ S)) / vx
-                if s_u > 0:
-                    s = s_u
-    t = my - s * (R @ mx)
-    return s, R, t
 
 
 def _gradient_operator(Vref, Fv):
@@ -446,7 +413,6 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None, co
     Raises CorrespondenceError / MarkerError (ValueError) on bad input.
     """
     from . import multiresolution                    # issue 14: production-size meshes
-    from .orientation import orientation_record
 
     t_start = time.perf_counter()
     settings = (settings or FitSettings()).validated()
@@ -491,7 +457,6 @@ class _FitInputs:
     """
 
     def __init__(self, Vs, Fs, Vt, Ft, markers, settings):
-        from .orientation import check_orientable, marker_similarity
         self.settings = settings
         self.timings = {}
         self.Vs, self.Fs = as_mesh(Vs, Fs, "source")
@@ -586,7 +551,6 @@ def _measured_correspondence(fit, Xn, pairs, state, t_start):
     """The Correspondence of a direct fit: fitted vertices Xn (n, 3) (normalised units) back in the
     other mesh's units, the statistics (distances of the fitted surface to the other surface),
     the orientation record and the timings."""
-    from .orientation import orientation_record
     from .store import Correspondence, mesh_fingerprint
     settings, system, timings, n = fit.settings, fit.system, fit.timings, fit.n
     last_tri, settle_info = state["last_tri"], state["settle_info"]

@@ -365,7 +365,8 @@ def _proxy_fit(meshes, M, settings, fitted, proxy_triangles, fv, ov, report, tim
     """The direct fit of the fitted mesh's proxy (and of the other mesh's, when that is dense),
     interpolated to the full fitted mesh. Returns (X (n_f, 3) in the other mesh's frame and units,
     the proxy fit's Correspondence, (Vc, Fc) the fitted proxy)."""
-    from .fitting import fit_correspondence, similarity_from_markers
+    from .fitting import fit_correspondence
+    from .orientation import similarity_from_markers
     Vs, Fs, Vt, Ft = meshes
     col = 0 if fitted == "source" else 1
     Vf, Ff, Vo, Fo = (Vs, Fs, Vt, Ft) if fitted == "source" else (Vt, Ft, Vs, Fs)

@@ -24,6 +24,41 @@ import numpy as np
 from .errors import MarkerError
 from ..solver.mesh import bounding_box_diagonal
 
+
+def similarity_from_markers(X, Y):
+    """Similarity (s, R, t) with Y ≈ s R X + t, least squares (Umeyama 1991).
+
+    X, Y: (k, 3). With fewer than 3 points or (nearly) collinear points the rotation is
+    left as identity and only scale (ratio of spreads) and translation are fitted; with a
+    single point the scale is 1. Returns (float, (3,3), (3,)).
+    """
+    X = np.asarray(X, float)
+    Y = np.asarray(Y, float)
+    mx, my = X.mean(0), Y.mean(0)
+    Xc, Yc = X - mx, Y - my
+    vx = float((Xc ** 2).sum(1).mean())
+    vy = float((Yc ** 2).sum(1).mean())
+    R = np.eye(3)
+    s = 1.0
+    if X.shape[0] >= 2 and vx > 0 and vy > 0:
+        s = math.sqrt(vy / vx)
+        if X.shape[0] >= 3:
+            Sig = Yc.T @ Xc / X.shape[0]
+            U, D, Wt = np.linalg.svd(Sig)
+            sx = np.linalg.svd(Xc, compute_uv=False)
+            sy = np.linalg.svd(Yc, compute_uv=False)
+            if sx[1] > 1e-6 * sx[0] and sy[1] > 1e-6 * sy[0]:
+                S = np.eye(3)
+                if np.linalg.det(U) * np.linalg.det(Wt) < 0:
+                    S[2, 2] = -1.0
+                R = U @ S @ Wt
+                s_u = float(np.trace(np.diag(D) @ S)) / vx
+                if s_u > 0:
+                    s = s_u
+    t = my - s * (R @ mx)
+    return s, R, t
+
+
 __all__ = ["MarkerSimilarity", "marker_similarity", "check_orientable", "source_map",
            "MIN_MARKER_SPREAD", "RESIDUAL_WARNING"]
 
@@ -123,7 +158,6 @@ def marker_similarity(Vs, Vt, markers):
     Returns a MarkerSimilarity. With fewer than 3 markers, or markers on one line, the rotation
     is the identity and only scale (ratio of spreads) and translation are fitted.
     """
-    from .fitting import similarity_from_markers
     X, Y, M = _marker_points(Vs, Vt, markers)
     spread = min(_spread(X), _spread(Y))
     oriented = X.shape[0] >= 3 and spread >= MIN_MARKER_SPREAD
@@ -237,7 +271,6 @@ def source_map(Vs, Vt, markers, orient=True, correction=None, source_markers_at_
     D = np.asarray(correction, dtype=np.float64).reshape(3, 3)
     X, Y, _ = _marker_points(Vs, Vt, markers)
     if source_markers_at_fit is not None:
-        from .fitting import similarity_from_markers
         X0 = np.asarray(source_markers_at_fit, dtype=np.float64).reshape(-1, 3)
         if X0.shape == X.shape:
             Q = similarity_from_markers(X0, X)[1]         # the source's turn since the fit

@@ -20,7 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .errors import MeshError
+from .errors import DeformationTransferError, MeshError
 
 #: every name ``backend=`` / ``--backend`` accepts, in every front end and core entry point
 BACKENDS = ("auto", "multifrontal", "cholespy", "superlu")
@@ -61,8 +61,8 @@ def cholespy_available():
 
 
 def resolve_backend(backend, refactored=False):
-    """The backend for ``backend`` (one of :data:`BACKENDS`, or None = "auto"); raises ValueError
-    (one line) for an unknown name or an unavailable cholespy.
+    """The backend for ``backend`` (one of :data:`BACKENDS`, or None = "auto"); raises
+    DeformationTransferError (one line) for an unknown name or an unavailable cholespy.
 
     The "auto" rule, the same for every caller: a matrix that is **refactored** with new values
     on the same pattern (the fitting: once per weight step) gets "multifrontal", whose symbolic
@@ -80,9 +80,10 @@ def resolve_backend(backend, refactored=False):
             return "multifrontal"
         return "cholespy" if cholespy_available() else "superlu"
     if backend not in BACKENDS:
-        raise ValueError(f"unknown solver backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+        raise DeformationTransferError(f"unknown solver backend {backend!r}; choose one of {', '.join(BACKENDS)}")
     if backend == "cholespy" and not cholespy_available():
-        raise ValueError("solver backend 'cholespy' was requested but the cholespy package is not installed")
+        raise DeformationTransferError(
+            "solver backend 'cholespy' was requested but the cholespy package is not installed")
     return backend
 
 
@@ -160,7 +161,7 @@ class MultifrontalFactor:
         A = sp.csc_matrix(A)
         A.sort_indices()
         if positions is None or np.shape(positions) != (A.shape[0], 3):
-            raise ValueError(f"the multifrontal backend needs ({A.shape[0]}, 3) positions of the unknowns")
+            raise TypeError(f"the multifrontal backend needs ({A.shape[0]}, 3) positions of the unknowns")
         with single_threaded_blas():
             self._mf = MultifrontalCholesky(A, np.asarray(positions, dtype=np.float64))
         self.refactor(A.data)
