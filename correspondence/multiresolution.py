@@ -47,7 +47,10 @@ import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
 from .errors import CorrespondenceError
-from .geometry import SurfaceIndex, bbox_diagonal, degenerate_triangles, vertex_normals
+from ..solver.gradients import invert_frames, triangle_frames
+from ..solver.mesh import (bounding_box_diagonal, degenerate_triangles, triangle_areas, triangle_quality,
+                           vertex_normals)
+from .geometry import SurfaceIndex
 
 __all__ = ["COARSE_ABOVE", "PROXY_TRIANGLES", "proxy_size", "cluster_decimate",
            "interpolation", "fit_coarse_to_fine"]
@@ -125,6 +128,17 @@ def cluster_decimate(V, F, proxy_triangles, keep=None):
     """
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64)
+    cid, count = _sized_clusters(V, F, proxy_triangles)
+    keep = np.unique(np.asarray([] if keep is None else keep, dtype=np.int64))
+    if keep.size:
+        cid, count = _split_marker_clusters(V, cid, count, keep)
+    rep = _representatives(V, cid, count, keep)
+    return rep, cid, _proxy_faces(cid[F], count)
+
+
+def _sized_clusters(V, F, proxy_triangles):
+    """(cid (n,), count): normal-split grid clusters whose cell size h is tuned (a few rounds, the
+    count goes as 1/h^2) to give about proxy_triangles / 2 clusters (closed surface: T/2)."""
     n = V.shape[0]
     nrm = vertex_normals(V, F)
     adj = sp.csr_matrix((np.ones(2 * F.shape[0]), (np.r_[F[:, 0], F[:, 1]], np.r_[F[:, 1], F[:, 2]])),
@@ -132,36 +146,41 @@ def cluster_decimate(V, F, proxy_triangles, keep=None):
     comp = connected_components(adj, directed=False)[1].astype(np.int64)
     used = np.zeros(n, bool)
     used[F.ravel()] = True
-    c = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    area = 0.5 * float(np.linalg.norm(c, axis=1).sum())
+    area = float(triangle_areas(V, F).sum())
     want = max(int(proxy_triangles) // 2, 4)          # proxy vertices (closed surface: T/2)
     h = math.sqrt(max(area, 1e-300) / want)
     if not h > 0:
-        h = bbox_diagonal(V) / max(want, 1) ** 0.5 or 1.0
+        h = bounding_box_diagonal(V) / max(want, 1) ** 0.5 or 1.0
     for _ in range(3):                                 # the count depends on h ~ 1/h^2
         cid, count = _clusters(V, nrm, comp, h)
         got = max(int(np.unique(cid[used]).size), 1)
         if abs(got - want) < 0.05 * want:
             break
         h *= math.sqrt(got / want)
-    cid, count = _clusters(V, nrm, comp, h)
-    # markers: the representative of their cluster; several in one cluster split it (each
-    # member joins its nearest marker)
-    keep = np.unique(np.asarray([] if keep is None else keep, dtype=np.int64))
-    if keep.size:
-        kc = cid[keep]
-        order = np.argsort(kc, kind="stable")
-        kc_s, keep_s = kc[order], keep[order]
-        multi = np.unique(kc_s[np.r_[False, kc_s[1:] == kc_s[:-1]]])
-        for cl in multi.tolist():                       # rare: a few clusters at most
-            ks = keep_s[kc_s == cl]
-            members = np.flatnonzero(cid == cl)
-            d = ((V[members, None, :] - V[None, ks, :]) ** 2).sum(-1)
-            nearest = np.argmin(d, axis=1)
-            new_ids = np.r_[cl, count + np.arange(ks.size - 1)]
-            cid[members] = new_ids[nearest]
-            count += ks.size - 1
-    # representative: a marker vertex, else the member nearest the cluster mean
+    return _clusters(V, nrm, comp, h)
+
+
+def _split_marker_clusters(V, cid, count, keep):
+    """Markers keep (q,) unique vertex ids each get a cluster of their own: a cluster holding
+    several is split, each member joining its nearest marker. Returns (cid, count)."""
+    kc = cid[keep]
+    order = np.argsort(kc, kind="stable")
+    kc_s, keep_s = kc[order], keep[order]
+    multi = np.unique(kc_s[np.r_[False, kc_s[1:] == kc_s[:-1]]])
+    for cl in multi.tolist():                       # rare: a few clusters at most
+        ks = keep_s[kc_s == cl]
+        members = np.flatnonzero(cid == cl)
+        d = ((V[members, None, :] - V[None, ks, :]) ** 2).sum(-1)
+        nearest = np.argmin(d, axis=1)
+        new_ids = np.r_[cl, count + np.arange(ks.size - 1)]
+        cid[members] = new_ids[nearest]
+        count += ks.size - 1
+    return cid, count
+
+
+def _representatives(V, cid, count, keep):
+    """(count,) vertex representing each cluster: a marker vertex, else the member nearest the
+    cluster mean."""
     cnt = np.bincount(cid, minlength=count).astype(np.float64)
     mean = np.stack([np.bincount(cid, weights=V[:, a], minlength=count) for a in range(3)], 1)
     mean /= np.maximum(cnt, 1.0)[:, None]
@@ -172,8 +191,12 @@ def cluster_decimate(V, F, proxy_triangles, keep=None):
     first = o[np.r_[True, cid[o][1:] != cid[o][:-1]]]
     rep = np.full(count, -1, np.int64)
     rep[cid[first]] = first
-    # renumber to the clusters that exist (all do: every id came from a vertex)
-    Fc = cid[F]
+    return rep
+
+
+def _proxy_faces(Fc, count):
+    """The proxy's triangles from the mesh's triangles in cluster ids Fc (m, 3): collapsed ones
+    dropped, duplicates (any corner order) kept once, in first-seen order."""
     ok = (Fc[:, 0] != Fc[:, 1]) & (Fc[:, 1] != Fc[:, 2]) & (Fc[:, 0] != Fc[:, 2])
     Fc = Fc[ok]
     if Fc.shape[0] == 0:
@@ -182,31 +205,10 @@ def cluster_decimate(V, F, proxy_triangles, keep=None):
     s = np.sort(Fc, axis=1)
     key = (s[:, 0] * count + s[:, 1]) * count + s[:, 2]
     _, idx = np.unique(key, return_index=True)
-    Fc = Fc[np.sort(idx)]
-    return rep, cid, Fc
+    return Fc[np.sort(idx)]
 
 
 _MIN_QUALITY = 0.1
-
-
-def _quality(V, F):
-    """Triangle shape quality (m,): 4 sqrt(3) area / sum of squared edges (1 = equilateral,
-    0 = degenerate)."""
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    den = ((b - a) ** 2).sum(1) + ((c - b) ** 2).sum(1) + ((a - c) ** 2).sum(1)
-    return 2.0 * math.sqrt(3.0) * area2 / np.maximum(den, 1e-300)
-
-
-def _frames(V, F):
-    """Sumner frames (m, 3, 3): columns e1, e2, c / sqrt(|c|)."""
-    a = V[F[:, 0]]
-    e1 = V[F[:, 1]] - a
-    e2 = V[F[:, 2]] - a
-    c = np.cross(e1, e2)
-    cn = np.linalg.norm(c, axis=1)
-    e3 = c / np.sqrt(np.where(cn > 0, cn, 1.0))[:, None]
-    return np.stack([e1, e2, e3], axis=2)
 
 
 def interpolation(V, F, Vc, Fc, fallback_linear):
@@ -240,20 +242,20 @@ def interpolation(V, F, Vc, Fc, fallback_linear):
     l2 = np.where(good, (d11 * q2 - d12 * q1) / den, 0.0)
     W = np.stack([1.0 - l1 - l2, l1, l2], axis=1)            # (n, 3) barycentric
     offset = V - Q                                            # (n, 3)
-    Rf = _frames(Vc, Fc)
-    poor = _quality(Vc, Fc) < _MIN_QUALITY       # slivers: an ill-conditioned gradient
+    Rf = triangle_frames(Vc, Fc)
+    poor = triangle_quality(Vc, Fc) < _MIN_QUALITY       # slivers: an ill-conditioned gradient
     Rf[poor] = np.eye(3)
-    Rinv = np.linalg.inv(Rf)
+    Rinv, _ = invert_frames(Rf)
     corners = Fc[tri]                                         # (n, 3) proxy vertex ids
     lin = np.asarray(fallback_linear, dtype=np.float64)
     lin_norm = float(np.linalg.norm(lin))
 
     def apply(Xc):
         Xc = np.asarray(Xc, dtype=np.float64)
-        T = _frames(Xc, Fc) @ Rinv                            # (mc, 3, 3)
+        T = triangle_frames(Xc, Fc) @ Rinv                            # (mc, 3, 3)
         # proxy triangles poorly shaped before or after the fit, or stretched far beyond
         # the markers' similarity, carry their offsets by that similarity instead
-        bad = poor | (_quality(Xc, Fc) < _MIN_QUALITY) | ~np.isfinite(T).all(axis=(1, 2))
+        bad = poor | (triangle_quality(Xc, Fc) < _MIN_QUALITY) | ~np.isfinite(T).all(axis=(1, 2))
         bad |= np.linalg.norm(np.where(np.isfinite(T), T, 0.0), axis=(1, 2)) > 4.0 * lin_norm
         T[bad] = lin
         X = np.einsum("nk,nkd->nd", W, Xc[corners])
@@ -314,8 +316,7 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
     its validation: meshes checked (float64 / int64), M (q,2) deduplicated markers, settings
     validated, fitted "source" | "target", proxy_triangles > 0. Returns a Correspondence.
     """
-    from .fitting import fit_correspondence, fit_stats, pair_fitted, similarity_from_markers, _resolve_markers
-    from .store import Correspondence, mesh_fingerprint
+    from .fitting import fitted_markers, pair_fitted
 
     t_start = time.perf_counter() if t_start is None else t_start
     timings = {}
@@ -328,16 +329,52 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
         Vf, Ff, Vo, Fo = Vs, Fs, Vt, Ft
     else:
         Vf, Ff, Vo, Fo = Vt, Ft, Vs, Fs
-    fv, ov = _resolve_markers(M, fitted)
-    keepv = np.r_[True, fv[1:] != fv[:-1]] if fv.size else np.zeros(0, bool)
-    fv, ov = fv[keepv], ov[keepv]
+    fv, ov = fitted_markers(M, fitted, Vo)
+    meshes = (Vs, Fs, Vt, Ft)
+    X, cc, (Vc, Fc) = _proxy_fit(meshes, M, settings, fitted, proxy_triangles, fv, ov, report, timings)
 
+    # refinement and pairing in the normalised frame (as in the direct fit)
+    t0 = time.perf_counter()
+    center = 0.5 * (Vo.max(0) + Vo.min(0))
+    L = bounding_box_diagonal(Vo)
+    Vo_n = (Vo - center) / L
+    surface = SurfaceIndex(Vo_n, Fo)
+    timings["surface_index"] = time.perf_counter() - t0
+    x = (X - center) / L
+    x, tri, ptimes = _refine(
+        x, Ff, fv, Vo_n[ov], surface, settings.max_normal_angle_deg, REFINE_PASSES,
+        lambda p, P: report(0.65 + 0.2 * p / P, f"coarse-to-fine: full-resolution pass {p + 1}/{P}"))
+    for i, t in enumerate(ptimes):
+        timings[f"refine_{i}"] = t
+    if not np.all(np.isfinite(x)):
+        raise CorrespondenceError("coarse-to-fine fitting produced non-finite positions")
+
+    report(0.87, "pairing triangles")
+    t0 = time.perf_counter()
+    pairs = pair_fitted(x, Vo_n, fitted, Vs, Fs, Vt, Ft, settings)
+    timings["pairing"] = time.perf_counter() - t0
+
+    report(0.95, "measuring the fit")
+    corr = _coarse_correspondence(meshes, M, settings, fitted, x, tri, surface, (center, L), pairs,
+                                  fv, cc, (Vc, Fc), timings, t_start)
+    report(1.0, "done")
+    return corr
+
+
+def _proxy_fit(meshes, M, settings, fitted, proxy_triangles, fv, ov, report, timings):
+    """The direct fit of the fitted mesh's proxy (and of the other mesh's, when that is dense),
+    interpolated to the full fitted mesh. Returns (X (n_f, 3) in the other mesh's frame and units,
+    the proxy fit's Correspondence, (Vc, Fc) the fitted proxy)."""
+    from .fitting import fit_correspondence
+    from .orientation import similarity_from_markers
+    Vs, Fs, Vt, Ft = meshes
+    col = 0 if fitted == "source" else 1
+    Vf, Ff, Vo, Fo = (Vs, Fs, Vt, Ft) if fitted == "source" else (Vt, Ft, Vs, Fs)
     report(0.0, "coarse-to-fine: building the proxy")
     t0 = time.perf_counter()
     rep, cid, Fc = cluster_decimate(Vf, Ff, proxy_triangles, keep=fv)
     Vc = Vf[rep]
     Mc = M.copy()
-    col = 0 if fitted == "source" else 1
     Mc[:, col] = cid[M[:, col]]
     timings["proxy"] = time.perf_counter() - t0
 
@@ -346,7 +383,7 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
 
     # a dense other mesh gets a proxy too: the proxy fit's closest points then cost what a
     # proxy-size fit costs (far from the surface a query's work grows with the surface's
-    # density); the full-resolution passes below use the full other surface
+    # density); the full-resolution passes use the full other surface
     ocol = 1 - col
     if Fo.shape[0] > OTHER_PROXY_ABOVE:
         orep, ocid, Foc = cluster_decimate(Vo, Fo, OTHER_PROXY_TRIANGLES, keep=ov)
@@ -371,31 +408,22 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
     apply, _ = interpolation(Vf, Ff, Vc, Fc, s_ * R_)
     X = apply(cc.fitted_vertices)                      # other mesh's frame and units
     timings["interpolate"] = time.perf_counter() - t0
+    return X, cc, (Vc, Fc)
 
-    # refinement and pairing in the normalised frame (as in the direct fit)
+
+def _coarse_correspondence(meshes, M, settings, fitted, x, tri, surface, frame, pairs, fv, cc, proxy,
+                           timings, t_start):
+    """The Correspondence of a coarse-to-fine fit: x (n_f, 3) the refined fit in the normalised
+    frame ``frame`` = (center (3,), L), tri (n_f,) its last closest triangles, statistics as the
+    direct fit's plus the proxy's."""
+    from .fitting import fit_stats
+    from .store import Correspondence, mesh_fingerprint
+    Vs, Fs, Vt, Ft = meshes
+    Vf, Ff = (Vs, Fs) if fitted == "source" else (Vt, Ft)
+    center, L = frame
+    Vc, Fc = proxy
     t0 = time.perf_counter()
-    center = 0.5 * (Vo.max(0) + Vo.min(0))
-    L = bbox_diagonal(Vo)
-    Vo_n = (Vo - center) / L
-    surface = SurfaceIndex(Vo_n, Fo)
-    timings["surface_index"] = time.perf_counter() - t0
-    x = (X - center) / L
-    x, tri, ptimes = _refine(
-        x, Ff, fv, Vo_n[ov], surface, settings.max_normal_angle_deg, REFINE_PASSES,
-        lambda p, P: report(0.65 + 0.2 * p / P, f"coarse-to-fine: full-resolution pass {p + 1}/{P}"))
-    for i, t in enumerate(ptimes):
-        timings[f"refine_{i}"] = t
     n_without = int((tri < 0).sum()) if tri is not None else 0
-    if not np.all(np.isfinite(x)):
-        raise CorrespondenceError("coarse-to-fine fitting produced non-finite positions")
-
-    report(0.87, "pairing triangles")
-    t0 = time.perf_counter()
-    pairs = pair_fitted(x, Vo_n, fitted, Vs, Fs, Vt, Ft, settings)
-    timings["pairing"] = time.perf_counter() - t0
-
-    report(0.95, "measuring the fit")
-    t0 = time.perf_counter()
     deg_f = degenerate_triangles(Vf, Ff)
     on_surface = np.zeros(Vf.shape[0], dtype=bool)
     on_surface[Ff[~deg_f].ravel()] = True
@@ -410,7 +438,6 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
     })
     timings["stats"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
-    report(1.0, "done")
     return Correspondence(
         pairs=pairs, fitted_vertices=x * L + center, fitted=fitted, stats=stats,
         timings=timings, source_fingerprint=mesh_fingerprint(Vs, Fs),
