@@ -2,15 +2,14 @@
 registers the headless command of frontends/headless/)."""
 import bpy
 
-from . import editing as editing_properties, live, overlay, properties
+from . import live, overlay, properties
 from .. import operators, panels
 
 _classes = operators.classes + panels.classes
 
 
 def register():
-    properties.register()
-    editing_properties.register()  # scene.deformation_editing (animation editing)
+    properties.register()  # every PropertyGroup and scene property of the add-on
     for cls in _classes:
         bpy.utils.register_class(cls)
     overlay.register()  # no-op in background mode
@@ -21,10 +20,9 @@ def unregister():
     live.unregister()
     overlay.unregister()
     for cls in reversed(_classes):
-        if getattr(cls, "is_registered", False):
+        if cls.is_registered:
             bpy.utils.unregister_class(cls)
     properties.unregister()
-    editing_properties.unregister()
 
 
 def ensure_registered() -> bool:

@@ -1,7 +1,7 @@
 """Blender side of animation editing (issue 5): settings, the editable copy, the propagate job and
 the transfer-with-edit input. I/O only; the math is in ``editing/``.
 
-Settings live in ``scene.deformation_editing`` (:class:`DT_EditSettings`). The result of a
+Settings live in ``scene.deformation_editing`` (``properties.DT_EditSettings``). The result of a
 propagation is written onto a NEW object (a copy of the animated object's mesh without shape keys,
 modifiers, armature or parent) as one shape key per frame (``blender/shapekeys``) or a PC2 point
 cache (``blender/pointcache``); the animated object is never changed.
@@ -10,91 +10,17 @@ from __future__ import annotations
 
 import time
 
+import bpy
 import numpy as np
 
 from . import geometry, pointcache, safety
 from .errors import BlenderInputError
 from .jobs import Work, read_frames_stepwise
 
-try:
-    import bpy
-    from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, IntProperty, PointerProperty,
-                           StringProperty)
-except ImportError:  # imported outside Blender (documentation tools)
-    bpy = None
-
 RESULT_SUFFIX = " edited"
 # Blender stores float32 coordinates: differences below this fraction of the diagonal are rounding
 # noise of the copy, not an edit (editing/: ``tolerance``).
 FLOAT32_TOLERANCE = 1e-6
-_MODES = [('POSED', "Posed", "The edit is made in the posed frame: that frame is reproduced exactly"),
-          ('REFERENCE', "Reference", "The thesis as written: the edit acts in the reference pose's space")]
-
-
-def _mesh_poll(self, obj):
-    return obj.type == 'MESH'
-
-
-if bpy is not None:
-    class DT_EditedFrame(bpy.types.PropertyGroup):
-        frame: IntProperty(name="Frame", default=1, description="Frame of the animation that was edited")
-        edited: PointerProperty(name="Edited", type=bpy.types.Object, poll=_mesh_poll,
-                                description="Edited copy of that frame (same vertices, same order)")
-
-    class DT_EditSettings(bpy.types.PropertyGroup):
-        obj: PointerProperty(name="Animated", type=bpy.types.Object, poll=_mesh_poll,
-                             description="Animated mesh whose frames are rebuilt with the edits")
-        reference: EnumProperty(
-            name="Reference", default='REST',
-            items=[('REST', "Undeformed mesh", "The mesh without modifiers, armature or shape keys"),
-                   ('FRAME', "Frame", "The evaluated mesh at a chosen frame")])
-        reference_frame: IntProperty(name="Reference frame", default=1)
-        use_scene_range: BoolProperty(name="Scene frame range", default=True)
-        frame_start: IntProperty(name="Start", default=1)
-        frame_end: IntProperty(name="End", default=250)
-        edits: CollectionProperty(type=DT_EditedFrame)
-        active_edit: IntProperty(name="Active edit", default=0)
-        mode: EnumProperty(name="Edit space", default='POSED', items=_MODES)
-        output: EnumProperty(name="Output", default='SHAPE_KEYS',
-                             items=[('SHAPE_KEYS', "Shape keys", "One shape key per frame"),
-                                    ('POINT_CACHE', "Point cache", "A PC2 file and a Mesh Cache modifier")])
-        cache_path: StringProperty(name="Cache file", subtype='FILE_PATH', default="",
-                                   description="PC2 file; empty = next to the .blend",
-                                   **pointcache.path_property_options())
-        result: PointerProperty(name="Result", type=bpy.types.Object,
-                                description="Object holding the last propagated animation")
-        timings: StringProperty(name="Last propagation", default="")
-        # transfer with an edit (thesis 4.4.4), used by the Transfer panel
-        transfer_use_edit: BoolProperty(name="Include an edit", default=False,
-                                        description="Carry an edit of one source frame onto the target")
-        transfer_edit_frame: IntProperty(name="Source frame", default=1,
-                                         description="Source frame that was edited")
-        transfer_edit_object: PointerProperty(name="Edited source", type=bpy.types.Object, poll=_mesh_poll,
-                                              description="Edited copy of that source frame")
-        transfer_edit_mode: EnumProperty(name="Edit space", default='POSED', items=_MODES)
-
-        def frame_range(self, scene):
-            if self.use_scene_range:
-                return scene.frame_start, scene.frame_end
-            return self.frame_start, self.frame_end
-
-    property_classes = (DT_EditedFrame, DT_EditSettings)
-else:
-    property_classes = ()
-
-
-def register():
-    for cls in property_classes:
-        bpy.utils.register_class(cls)
-    bpy.types.Scene.deformation_editing = PointerProperty(type=DT_EditSettings)
-
-
-def unregister():
-    if hasattr(bpy.types.Scene, "deformation_editing"):
-        del bpy.types.Scene.deformation_editing
-    for cls in reversed(property_classes):
-        if getattr(cls, "is_registered", False):
-            bpy.utils.unregister_class(cls)
 
 
 def settings_of(scene):
@@ -166,10 +92,8 @@ def check_inputs(scene, blend_filepath=""):
     if obj is None:
         raise BlenderInputError("Choose the animated object to edit")
     geometry.check_mesh_object(obj, "animated object")
-    start, end = s.frame_range(scene)
-    if end < start:
-        raise BlenderInputError(f"The frame range {start}-{end} is empty")
-    frames = list(range(int(start), int(end) + 1))
+    frames = s.frame_numbers(scene)
+    start, end = frames[0], frames[-1]
     if len(s.edits) == 0:
         raise BlenderInputError("No edited frame: make an editable copy of a frame and sculpt it")
     n = len(obj.data.vertices)
@@ -246,6 +170,54 @@ def scene_frame_message(message: str, first_frame: int) -> str:
 BATCH_FRAMES = 64
 
 
+def _edit_pairs(scene, view_layer, obj, frames, edits, n):
+    """``{frame index: (original (n, 3), edited (n, 3))}`` world space, of every edited frame."""
+    dg = view_layer.depsgraph
+    originals = geometry.read_frames(scene, obj, [f for f, _ in edits], view_layer=view_layer,
+                                     role="animated object")
+    pairs = {}
+    for (f, o), orig in zip(edits, originals):
+        E = edited_world_vertices(o, n, f"edited copy of frame {f}", dg)
+        if not np.all(np.isfinite(E)):
+            raise BlenderInputError(f"The edited copy of frame {f} ('{o.name}') has non-finite vertex coordinates")
+        pairs[f - frames[0]] = (orig, E)
+    return pairs
+
+
+def _propagate_batches(scene, view_layer, s, obj, frames, V, ep, inv, sink, times):
+    """Generator step of :func:`propagate_job`: read, propagate and hand to ``sink`` (result local
+    space, ``inv`` its inverse world matrix) the frames batch by batch; ``times`` gets read_s and
+    solve_s added. Returns the core's timings. Refuses an object that does not move."""
+    n = len(obj.data.vertices)
+    scale = max(float(np.linalg.norm(V.max(0) - V.min(0))), 1e-12)
+    first, moved, core = None, 0.0, {}
+    for b0 in range(0, len(frames), BATCH_FRAMES):
+        batch = frames[b0:b0 + BATCH_FRAMES]
+        tr = time.perf_counter()
+        X = yield from read_frames_stepwise(scene, view_layer, obj, batch, "animated object",
+                                            share=0.85 * len(batch) / len(frames),
+                                            start=0.1 + 0.85 * b0 / len(frames))
+        times["read_s"] += time.perf_counter() - tr
+        if first is None:
+            first = X[0].copy()
+        moved = max(moved, float(np.abs(X - first).max()))
+
+        def work(progress, X=X, b0=b0, k=len(batch)):
+            t1 = time.perf_counter()
+            out = ep.propagate(X, offset=b0,
+                               progress=lambda f, m="": progress(0.1 + 0.85 * (b0 + f * k) / len(frames), m))
+            return out, time.perf_counter() - t1, dict(ep.timings)
+        world, dt, core = yield Work(work, "Propagating the edit")
+        times["solve_s"] += dt
+        if s.obj != obj or len(obj.data.vertices) != n:
+            raise BlenderInputError("The animated object changed during the propagation; run it again")
+        sink.write(geometry.apply_matrix(inv, world))
+        del world, X
+    if len(frames) > 1 and moved <= 1e-9 * scale and np.abs(first - V).max() <= 1e-9 * scale:
+        raise BlenderInputError(f"'{obj.name}' has no animation in frames {frames[0]}-{frames[-1]}")
+    return core
+
+
 def propagate_job(scene, view_layer=None, blend_filepath=""):
     """Generator (blender/jobs): rebuild every frame of the animated object with the edits and write
     the result onto a new object. Nothing changes in the scene until the solve has finished.
@@ -267,17 +239,9 @@ def propagate_job(scene, view_layer=None, blend_filepath=""):
     t0 = time.perf_counter()
     V, F = geometry.read_reference(scene, obj, s.reference, s.reference_frame, view_layer=view_layer,
                                    role="animated object")
-    dg = view_layer.depsgraph
-    originals = geometry.read_frames(scene, obj, [f for f, _ in edits], view_layer=view_layer,
-                                     role="animated object")
-    pairs = {}
-    for (f, o), orig in zip(edits, originals):
-        E = edited_world_vertices(o, n, f"edited copy of frame {f}", dg)
-        if not np.all(np.isfinite(E)):
-            raise BlenderInputError(f"The edited copy of frame {f} ('{o.name}') has non-finite vertex coordinates")
-        pairs[f - frames[0]] = (orig, E)
+    pairs = _edit_pairs(scene, view_layer, obj, frames, edits, n)
     yield Step(0.05, "Read the edited frames")
-    t_read = time.perf_counter() - t0
+    times = {"read_s": time.perf_counter() - t0, "solve_s": 0.0}
     mode = _mode(s.mode)
 
     def setup(progress):
@@ -288,67 +252,22 @@ def propagate_job(scene, view_layer=None, blend_filepath=""):
         except ValueError as exc:  # the core counts frames from 0: say the scene frame
             raise BlenderInputError(scene_frame_message(str(exc), frames[0])) from None
         return ep, time.perf_counter() - t1
-    ep, t_setup = yield Work(setup, "Setting up the edit")
+    ep, times["setup_s"] = yield Work(setup, "Setting up the edit")
     M = geometry.matrix_to_numpy((reuse or obj).matrix_world)
-    inv = np.linalg.inv(M)
-    scale = max(float(np.linalg.norm(V.max(0) - V.min(0))), 1e-12)
-    first, moved = None, 0.0
-    keep = [] if s.output != 'POINT_CACHE' else None
-    core, t_solve, t_write = {}, 0.0, 0.0
-    stream = pointcache.Pc2Stream(path, len(frames), n, frames[0]) if path is not None else None
-    if stream is not None:
-        stream.__enter__()
-    try:
-        for b0 in range(0, len(frames), BATCH_FRAMES):
-            batch = frames[b0:b0 + BATCH_FRAMES]
-            tr = time.perf_counter()
-            X = yield from read_frames_stepwise(scene, view_layer, obj, batch, "animated object",
-                                                share=0.85 * len(batch) / len(frames),
-                                                start=0.1 + 0.85 * b0 / len(frames))
-            t_read += time.perf_counter() - tr
-            if first is None:
-                first = X[0].copy()
-            moved = max(moved, float(np.abs(X - first).max()))
-
-            def work(progress, X=X, b0=b0, k=len(batch)):
-                t1 = time.perf_counter()
-                out = ep.propagate(X, offset=b0,
-                                   progress=lambda f, m="": progress(0.1 + 0.85 * (b0 + f * k) / len(frames), m))
-                return out, time.perf_counter() - t1, dict(ep.timings)
-            world, dt, core = yield Work(work, "Propagating the edit")
-            t_solve += dt
-            if s.obj != obj or len(obj.data.vertices) != n:
-                raise BlenderInputError("The animated object changed during the propagation; run it again")
-            local = geometry.apply_matrix(inv, world)
-            del world, X
-            if stream is not None:
-                tw = time.perf_counter()
-                stream.write(local)
-                t_write += time.perf_counter() - tw
-            else:
-                keep.append(local.astype(np.float32))
-        if len(frames) > 1 and moved <= 1e-9 * scale and np.abs(first - V).max() <= 1e-9 * scale:
-            raise BlenderInputError(f"'{obj.name}' has no animation in frames {frames[0]}-{frames[-1]}")
-        if stream is not None:
-            tw = time.perf_counter()
-            stream.__exit__(None, None, None)
-            t_write += time.perf_counter() - tw
-    except BaseException:
-        if stream is not None:
-            stream.__exit__(*__import__("sys").exc_info())
-        raise
+    with pointcache.FrameSink(path, len(frames), n, frames[0]) as sink:
+        core = yield from _propagate_batches(scene, view_layer, s, obj, frames, V, ep, np.linalg.inv(M), sink,
+                                             times)
     # ---- the scene changes only from here on
     t2 = time.perf_counter()
     res = _result_object(scene, obj, s)
-    local = np.concatenate(keep) if keep is not None else None
+    local = sink.frames()
     warnings = []
     pointcache.write_result(res, local, frames, s.output, path, warnings=warnings, pc2_written=True)
-    t_write += time.perf_counter() - t2
-    s.timings = (f"{len(frames)} frames, {len(edits)} edit(s): read {t_read:.2f} s, setup {t_setup:.2f} s, "
-                 f"solve {t_solve:.2f} s, write {t_write:.2f} s")
+    t = dict(times, write_s=sink.seconds + time.perf_counter() - t2, frames=len(frames))
+    s.timings = (f"{len(frames)} frames, {len(edits)} edit(s): read {t['read_s']:.2f} s, setup "
+                 f"{t['setup_s']:.2f} s, solve {t['solve_s']:.2f} s, write {t['write_s']:.2f} s")
     out = {"result": res, "frames": frames, "path": path, "core_timings": core, "warnings": warnings,
-           "timings": {"read_s": t_read, "setup_s": t_setup, "solve_s": t_solve, "write_s": t_write,
-                       "frames": len(frames)}}
+           "timings": {k: t[k] for k in ("read_s", "setup_s", "solve_s", "write_s", "frames")}}
     if local is not None:
         out["result_world"] = geometry.apply_matrix(M, local)
     return out
@@ -359,8 +278,6 @@ def transfer_target_frames(scene, src, frames, src_frames, Vs, Fs, Vt, Ft, pairs
                            source_map=None):
     """Target reference frames (m_t, 3, 3) carrying the edit of one source frame, or None when the
     Transfer panel's "Include an edit" is off (or the edit moves nothing). Raises on bad input."""
-    if not hasattr(scene, "deformation_editing"):
-        return None
     s = settings_of(scene)
     if not s.transfer_use_edit:
         return None

@@ -61,13 +61,6 @@ def check_markers(markers, src, tgt):
                                     f"({nt} vertices)")
 
 
-def frame_numbers(settings, scene):
-    start, end = settings.frame_range(scene)
-    if end < start:
-        raise BlenderInputError(f"The frame range {start}-{end} is empty")
-    return list(range(int(start), int(end) + 1))
-
-
 def read_source_reference(scene, settings, src, view_layer=None):
     return geometry.read_reference(scene, src, settings.source_reference,
                                    settings.source_reference_frame, view_layer=view_layer, role="source")
@@ -79,22 +72,31 @@ def _checksum(V):
     return [float(V.sum()), float((V * w[:, None]).sum() / len(V))]
 
 
-def fit_settings_kwargs(settings, n_src_tris, n_tgt_tris):
-    try:
-        schedule = tuple(float(s) for s in settings.w_closest.replace(";", ",").split(",") if s.strip())
-    except ValueError:
-        raise BlenderInputError(f"The closest-point schedule '{settings.w_closest}' is not a list of numbers")
-    if not schedule:
-        raise BlenderInputError("The closest-point schedule is empty")
-    fitted = settings.fitted.lower()
-    if fitted == 'auto':
-        fitted = "source" if n_src_tris <= n_tgt_tris else "target"
-    kw = dict(w_smooth=settings.w_smooth, w_identity=settings.w_identity, w_closest=schedule,
-              pair_threshold=settings.pair_threshold, fitted=fitted)
-    for prop, key in (("auto_orient", "orient"), ("fit_settle", "settle")):  # issue 12
-        if hasattr(settings, prop):
-            kw[key] = bool(getattr(settings, prop))
-    return kw
+def fit_settings(settings):
+    """The validated core ``FitSettings`` of the scene's fit settings (one parser for every front end:
+    ``correspondence.parse_fit_settings``)."""
+    from ..correspondence import parse_fit_settings
+    return parse_fit_settings(w_smooth=settings.w_smooth, w_identity=settings.w_identity,
+                              w_closest=settings.w_closest, w_closest_label="The closest-point schedule",
+                              pair_threshold=settings.pair_threshold, fitted=settings.fitted,
+                              orient=settings.auto_orient, settle=settings.fit_settle)
+
+
+def set_fit_options(settings, **options):
+    """Write the fit options a script gives (``fitted``, ``pair_threshold``, ``w_smooth``, ``w_identity``,
+    ``w_closest`` as text; None keeps the scene's value) into the scene's settings, after the core's
+    parser accepted them (a bad value fails here, naming its command-line flag, and changes nothing).
+    """
+    from ..correspondence import parse_fit_settings
+    given = {k: v for k, v in options.items() if v is not None}
+    parse_fit_settings(**given)
+    if "fitted" in given:
+        settings.fitted = given["fitted"].upper()
+    if "w_closest" in given:
+        settings.w_closest = given["w_closest"]  # (as typed: fit_settings parses it again)
+    for key in ("pair_threshold", "w_smooth", "w_identity"):
+        if key in given:
+            setattr(settings, key, given[key])
 
 
 _STAT_KEYS = ("target_paired_fraction", "source_paired_fraction", "mean_distance_relative",
@@ -199,12 +201,13 @@ def store_correspondence(scene, settings, src, tgt, corr, Vs_world, markers):
     storage.store(scene, corr.to_dict(), meta)
 
 
-def stale_reason(meta, src, tgt, settings, Vs=None, Vt=None, check_shapes=True):
+def stale_reason(meta, src, tgt, settings, Vs=None, Vt=None, check_shapes=True, check_markers=True):
     """Why the stored correspondence does not match the current objects ('' when it does).
 
     ``Vs``/``Vt``: the check-space reference shapes (:func:`check_space_vertices`) when already read;
     otherwise they are read here (a frame reference of the source is then not re-evaluated).
     ``check_shapes=False``: names, counts and settings only (no mesh is read).
+    ``check_markers=False``: ``settings`` has no marker list (a live pair's settings).
     """
     if src is None or tgt is None or src.type != 'MESH' or tgt.type != 'MESH':
         return "Source or target missing"
@@ -216,7 +219,7 @@ def stale_reason(meta, src, tgt, settings, Vs=None, Vt=None, check_shapes=True):
             return f"The {role} vertex count changed since the fit ({meta.get(f'{role}_vertices')} -> {nv}): Fit again"
         if int(meta.get(f"{role}_polygons", -1)) != len(obj.data.polygons):
             return f"The {role} faces changed since the fit: Fit again"
-    why = markers_changed(meta, settings)
+    why = markers_changed(meta, settings) if check_markers else ""
     if why:
         return why
     if meta.get("source_reference") != settings.source_reference or (
@@ -241,7 +244,7 @@ def stale_reason(meta, src, tgt, settings, Vs=None, Vt=None, check_shapes=True):
 
 def markers_changed(meta, settings) -> str:
     """'' when the marker list is the one the stored fit used, else the reason (issue 12)."""
-    if "markers" not in meta or not hasattr(settings, "markers"):  # (setups' pair settings: no list)
+    if "markers" not in meta:
         return ""
     then = np.asarray(meta["markers"], dtype=np.int64).reshape(-1, 2)
     if then.shape[0] == 0:  # the identity correspondence uses no markers
@@ -300,7 +303,7 @@ def check_job_objects(src, tgt, output):
 
 def fit_job(scene, view_layer=None):
     """Generator: fit the correspondence for the scene's source/target/markers and store it."""
-    from ..correspondence import FitSettings, fit_correspondence
+    from ..correspondence import fit_correspondence
     settings = settings_of(scene)
     src, tgt = check_objects(settings)
     check_job_objects(src, tgt, 'ANY')
@@ -310,11 +313,11 @@ def fit_job(scene, view_layer=None):
     Vs, Fs = read_source_reference(scene, settings, src, view_layer)
     Vt, Ft = geometry.read_rest(tgt)
     yield Step(0.05, "Read reference meshes")
-    kwargs = fit_settings_kwargs(settings, len(Fs), len(Ft))
+    fit = fit_settings(settings)
     t_read = time.perf_counter() - t0
 
     def work(progress):
-        corr = fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=FitSettings(**kwargs),
+        corr = fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=fit,
                                   progress=progress)
         t_q = time.perf_counter()  # the gap map's measurements, still off the main thread
         return corr, fit_quality_map(corr, Vs, Fs, Vt, Ft, markers), time.perf_counter() - t_q
@@ -323,11 +326,10 @@ def fit_job(scene, view_layer=None):
     # ---- the scene changes only from here on
     t_store = time.perf_counter()
     store_correspondence(scene, settings, src, tgt, corr, Vs, markers)
-    settings.fit_stats = format_stats(getattr(corr, "stats", {}))
+    settings.fit_stats = format_stats(corr.stats)
     skipped = write_gap_map(src, tgt, quality)
-    if hasattr(settings, "fit_regions"):
-        from ..correspondence.quality import describe_regions
-        settings.fit_regions = "; ".join(describe_regions(quality.regions)) if quality else ""
+    from ..correspondence.quality import describe_regions
+    settings.fit_regions = "; ".join(describe_regions(quality.regions)) if quality else ""
     t_all = time.perf_counter() - t0
     return {"correspondence": corr, "read_s": t_read, "total_s": t_all, "quality": quality,
             "quality_s": t_quality, "gap_map_s": time.perf_counter() - t_store, "gap_map_skipped": skipped}
@@ -396,6 +398,75 @@ class _LazyFrames:
         return geometry.read_frames(self.scene, self.obj, [self.frame_numbers[i]], view_layer=self.view_layer)[0]
 
 
+class _TransferInputs:
+    """What a transfer solves with, read and checked before any frame: the reference meshes (world
+    space), the stored correspondence, the source map, the edit's target frames and the origin the
+    solve is relative to (the target's)."""
+
+    def __init__(self, scene, view_layer, settings, src, tgt, frames):
+        from . import editing, live
+        with live.paused():  # no live-preview solve for a FRAME reference read with frame_set
+            self.Vs, self.Fs = read_source_reference(scene, settings, src, view_layer)
+        self.Vt, self.Ft = geometry.read_rest(tgt)
+        self.corr = load_correspondence(scene, src, tgt, settings, self.Vs, self.Fs, self.Vt, self.Ft)
+        # issue 12: the source's motion turned and scaled into the target's frame, from the markers on
+        # the objects as they stand now (world space; a similarity's linear part ignores the origin)
+        self.source_map = self.corr.source_map(self.Vs, self.Vt)
+        # transfer with an edit of one source frame (issue 5; blender/editing.py): None when off
+        self.target_frames = editing.transfer_target_frames(
+            scene, src, frames, _LazyFrames(scene, view_layer, src, frames), self.Vs, self.Fs, self.Vt,
+            self.Ft, self.corr.pairs, view_layer, source_map=self.source_map)
+        # solve relative to the target's origin: float64 throughout, and far-away objects lose nothing
+        self.origin = geometry.matrix_to_numpy(tgt.matrix_world)[:3, 3].copy()
+
+    def factor(self, progress):
+        """Worker step: the factored TransferSolver and its seconds."""
+        from ..solver import TransferSolver
+        t1 = time.perf_counter()
+        solver = TransferSolver(self.Vt - self.origin, self.Ft, self.corr.pairs,
+                                source_vertices=self.Vs - self.origin, source_triangles=self.Fs,
+                                target_frames=self.target_frames, backend="auto", source_map=self.source_map)
+        return solver, time.perf_counter() - t1
+
+
+def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sink, times):
+    """Generator step of :func:`transfer_job`: read, solve and hand to ``sink`` (target local space)
+    the frames batch by batch; the solver is factored after the first batch was read. ``times``
+    (dict) gets read_s, factor_s and solve_s added; returns the core's timings."""
+    from . import live
+    n, nt = len(src.data.vertices), len(inputs.Vt)
+    inv = np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world)[:3, :3])
+    solver, core_timings = None, {}
+    with live.paused():  # no live-preview solve for the source frames the job steps through
+        for b0 in range(0, len(frames), BATCH_FRAMES):
+            batch = frames[b0:b0 + BATCH_FRAMES]
+            share = (b0, len(batch), len(frames))
+            tr = time.perf_counter()
+            X = yield from read_frames_stepwise(scene, view_layer, src, batch, "source",
+                                                share=0.8 * len(batch) / len(frames),
+                                                start=0.1 + 0.8 * b0 / len(frames))
+            X -= inputs.origin
+            times["read_s"] += time.perf_counter() - tr
+            if solver is None:  # factor once, after the first batch was read
+                solver, times["factor_s"] = yield Work(inputs.factor, "Factoring")
+                _recheck(settings, src, tgt, n, nt)
+
+            def solve(progress, X=X, share=share):
+                t1 = time.perf_counter()
+                sub = lambda f, m="": progress(0.1 + 0.8 * (share[0] + f * share[1]) / share[2], m)  # noqa: E731
+                return solver.transfer(X, progress=sub), time.perf_counter() - t1
+            world_rel, dt = yield Work(solve, "Solving transfer")
+            times["solve_s"] += dt
+            core_timings.update(solver.timings)
+            _recheck(settings, src, tgt, n, nt)
+            world_rel = np.asarray(world_rel)
+            if not np.all(np.isfinite(world_rel)):
+                raise BlenderInputError("The transfer produced non-finite positions (degenerate meshes?)")
+            sink.write(world_rel @ inv.T)  # (world - origin) in the target's local axes
+            del world_rel, X
+    return core_timings
+
+
 def transfer_job(scene, view_layer=None, blend_filepath=""):
     """Generator: transfer the source's animation over the frame range onto the target.
 
@@ -404,112 +475,35 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
     frame becomes a key in Blender anyway) is refused up front above ``safety``'s size limit.
     Every check (linked target, transform, size, cache path) is made before reading frames.
     """
-    from ..solver import TransferSolver
     if view_layer is None:
         import bpy
         view_layer = bpy.context.view_layer
     settings = settings_of(scene)
     src, tgt = check_objects(settings)
-    frames = frame_numbers(settings, scene)
+    frames = settings.frame_numbers(scene)
     output = settings.output
     check_job_objects(src, tgt, output)
     if output != 'POINT_CACHE':
         safety.check_shape_key_size(len(frames), len(tgt.data.vertices))
     path = cache_path_for(settings, blend_filepath, tgt) if output == 'POINT_CACHE' else None
     t0 = time.perf_counter()
-    from . import live
-    with live.paused():  # no live-preview solve for a FRAME reference read with frame_set
-        Vs, Fs = read_source_reference(scene, settings, src, view_layer)
-    Vt, Ft = geometry.read_rest(tgt)
-    corr = load_correspondence(scene, src, tgt, settings, Vs, Fs, Vt, Ft)
-    n = len(src.data.vertices)
-    # transfer with an edit of one source frame (issue 5; blender/editing.py): None when off
-    from . import editing
-    # issue 12: the source's motion turned and scaled into the target's frame, from the markers on
-    # the objects as they stand now (world space; a similarity's linear part ignores the origin)
-    source_map = corr.source_map(Vs, Vt)
-    target_frames = editing.transfer_target_frames(scene, src, frames, _LazyFrames(scene, view_layer, src, frames),
-                                                   Vs, Fs, Vt, Ft, corr.pairs, view_layer,
-                                                   source_map=source_map)
-    # solve relative to the target's origin: float64 throughout, and far-away objects lose nothing
-    origin = geometry.matrix_to_numpy(tgt.matrix_world)[:3, 3].copy()
-    t_read = time.perf_counter() - t0
-
-    def factor(progress):
-        t1 = time.perf_counter()
-        solver = TransferSolver(Vt - origin, Ft, corr.pairs, source_vertices=Vs - origin, source_triangles=Fs,
-                                target_frames=target_frames, backend="auto", source_map=source_map)
-        return solver, time.perf_counter() - t1
-    solver, t_factor = None, 0.0
+    inputs = _TransferInputs(scene, view_layer, settings, src, tgt, frames)
     M = geometry.matrix_to_numpy(tgt.matrix_world)
-    inv = np.linalg.inv(M[:3, :3])
-    keep = [] if output != 'POINT_CACHE' else None
-    core_timings = {}
-    t_solve = t_write = 0.0
-    stream = pointcache.Pc2Stream(path, len(frames), len(Vt), frames[0]) if output == 'POINT_CACHE' else None
-    if stream is not None:
-        stream.__enter__()
-    paused = live.paused()  # no live-preview solve for the source frames the job steps through
-    paused.__enter__()
-    try:
-        for b0 in range(0, len(frames), BATCH_FRAMES):
-            batch = frames[b0:b0 + BATCH_FRAMES]
-            share = (b0, len(batch), len(frames))
-            tr = time.perf_counter()
-            X = yield from read_frames_stepwise(scene, view_layer, src, batch, "source",
-                                                share=0.8 * len(batch) / len(frames),
-                                                start=0.1 + 0.8 * b0 / len(frames))
-            X -= origin
-            t_read += time.perf_counter() - tr
-            if solver is None:  # factor once, after the first batch was read
-                solver, t_factor = yield Work(factor, "Factoring")
-                _recheck(settings, src, tgt, n, len(Vt))
-
-            def solve(progress, X=X, share=share):
-                t1 = time.perf_counter()
-                sub = lambda f, m="": progress(0.1 + 0.8 * (share[0] + f * share[1]) / share[2], m)  # noqa: E731
-                try:
-                    out = solver.transfer(X, progress=sub)
-                except TypeError:  # a core without the progress argument
-                    out = solver.transfer(X)
-                return out, time.perf_counter() - t1
-            world_rel, dt = yield Work(solve, "Solving transfer")
-            t_solve += dt
-            for k, v in dict(getattr(solver, "timings", {})).items():
-                core_timings[k] = v
-            _recheck(settings, src, tgt, n, len(Vt))
-            world_rel = np.asarray(world_rel)
-            if not np.all(np.isfinite(world_rel)):
-                raise BlenderInputError("The transfer produced non-finite positions (degenerate meshes?)")
-            local = world_rel @ inv.T  # (world - origin) in the target's local axes
-            del world_rel, X
-            if stream is not None:
-                tw = time.perf_counter()
-                stream.write(local)
-                t_write += time.perf_counter() - tw
-            else:
-                keep.append(local.astype(np.float32))
-        if stream is not None:
-            tw = time.perf_counter()
-            stream.__exit__(None, None, None)
-            t_write += time.perf_counter() - tw
-    except BaseException:
-        if stream is not None:
-            stream.__exit__(*__import__("sys").exc_info())
-        raise
-    finally:
-        paused.__exit__(None, None, None)
+    times = {"read_s": time.perf_counter() - t0, "factor_s": 0.0, "solve_s": 0.0}
+    with pointcache.FrameSink(path, len(frames), len(inputs.Vt), frames[0]) as sink:
+        core_timings = yield from _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs,
+                                                    sink, times)
     # ---- the scene changes only from here on
+    from . import live
     t2 = time.perf_counter()
     warnings = []
-    local = np.concatenate(keep) if keep is not None else None
+    local = sink.frames()
     live.stop(tgt)  # Bake: a live target is restored (Live off) before the result is written
     pointcache.write_result(tgt, local, frames, output, path, warnings=warnings, pc2_written=True)
-    t_write += time.perf_counter() - t2
-    timings = {"read_s": t_read, "factor_s": t_factor, "solve_s": t_solve, "write_s": t_write,
-               "frames": len(frames)}
-    settings.transfer_timings = (f"{len(frames)} frames: read {t_read:.2f} s, factor {t_factor:.2f} s, "
-                                 f"solve {t_solve:.2f} s, write {t_write:.2f} s")
+    timings = dict(times, write_s=sink.seconds + time.perf_counter() - t2, frames=len(frames))
+    settings.transfer_timings = (f"{len(frames)} frames: read {timings['read_s']:.2f} s, factor "
+                                 f"{timings['factor_s']:.2f} s, solve {timings['solve_s']:.2f} s, write "
+                                 f"{timings['write_s']:.2f} s")
     result = {"timings": timings, "core_timings": core_timings, "frames": frames, "path": path,
               "warnings": warnings}
     if local is not None:

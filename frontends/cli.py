@@ -78,6 +78,7 @@ def _optional_module(module: str):
 # ============================================================================ correspond
 
 def _add_correspond_arguments(p: argparse.ArgumentParser) -> None:
+    from ..solver.sparse import BACKENDS   # here, not at the top: numpy/scipy load with a subcommand
     p.add_argument("--source", required=True, metavar="SRC_REF.obj",
                    help="source reference mesh")
     p.add_argument("--target", required=True, metavar="TGT_REF.obj",
@@ -109,8 +110,9 @@ def _add_correspond_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-settle", action="store_true",
                    help="stop after the closest-point schedule (the thesis's fixed schedule); by "
                         "default its last weight repeats until the closest points stop moving")
-    p.add_argument("--backend", choices=("auto", "multifrontal", "superlu", "cholespy"), default=None,
-                   help="sparse Cholesky for the fitting (default auto = multifrontal)")
+    p.add_argument("--backend", choices=BACKENDS, default=None,
+                   help="sparse Cholesky for the fitting (default auto: multifrontal, the fitting "
+                        "refactors its matrix every step; see solver/sparse.py)")
     p.add_argument("--coarse", default="auto", metavar="auto|off|N",
                    help="coarse-to-fine fitting through a proxy of N triangles (default auto: "
                         "a 30,000-triangle proxy when the fitted mesh has more than 60,000)")
@@ -130,35 +132,13 @@ def _coarse_option(value):
 
 
 def _fit_settings(args):
-    from ..correspondence import FitSettings
-    from ..fileio import FileFormatError
-    kw = {}
-    if args.fitted is not None:
-        kw["fitted"] = args.fitted
-    if args.threshold is not None:
-        kw["pair_threshold"] = args.threshold
-    if args.w_smooth is not None:
-        kw["w_smooth"] = args.w_smooth
-    if args.w_identity is not None:
-        kw["w_identity"] = args.w_identity
-    if args.w_closest is not None:
-        try:
-            kw["w_closest"] = tuple(float(x) for x in args.w_closest.replace(" ", "").split(",")
-                                    if x != "")
-        except ValueError:
-            raise FileFormatError(f"--w-closest expects comma-separated numbers, got "
-                                  f"'{args.w_closest}'") from None
-    if args.max_normal_angle is not None:
-        kw["max_normal_angle_deg"] = args.max_normal_angle
-    if args.no_align:
-        kw["align"] = False
-    if args.no_orient:
-        kw["orient"] = False
-    if args.no_settle:
-        kw["settle"] = False
-    if args.backend is not None:
-        kw["backend"] = args.backend
-    return FitSettings(**kw).validated()
+    """The validated FitSettings of the correspond options (the core's one parser)."""
+    from ..correspondence import parse_fit_settings
+    return parse_fit_settings(fitted=args.fitted, pair_threshold=args.threshold, w_smooth=args.w_smooth,
+                              w_identity=args.w_identity, w_closest=args.w_closest,
+                              max_normal_angle_deg=args.max_normal_angle,
+                              align=False if args.no_align else None, orient=False if args.no_orient else None,
+                              settle=False if args.no_settle else None, backend=args.backend)
 
 
 def _run_correspond(args) -> int:
@@ -218,6 +198,7 @@ def _run_correspond(args) -> int:
 # ============================================================================ transfer
 
 def _add_transfer_arguments(p: argparse.ArgumentParser) -> None:
+    from ..solver.sparse import BACKENDS
     p.add_argument("--source", required=True, metavar="SRC_REF.obj",
                    help="source reference mesh (the poses' rest shape)")
     p.add_argument("--target", required=True, metavar="TGT_REF.obj",
@@ -233,8 +214,9 @@ def _add_transfer_arguments(p: argparse.ArgumentParser) -> None:
                    help="frame of the first PC2 sample (default 1)")
     p.add_argument("--pc2-rate", type=float, default=1.0, metavar="FRAMES",
                    help="frames between PC2 samples (default 1)")
-    p.add_argument("--backend", choices=("auto", "superlu", "cholespy"), default="auto",
-                   help="sparse factorization backend (default auto)")
+    p.add_argument("--backend", choices=BACKENDS, default="auto",
+                   help="sparse factorization backend (default auto: cholespy if installed, else "
+                        "superlu; see solver/sparse.py)")
     p.add_argument("--batch-frames", type=int, default=None, metavar="N",
                    help="poses read, solved and written per batch (default: as many as fit in "
                         f"about {STREAM_BUDGET_BYTES >> 20} MiB); memory does not grow with "

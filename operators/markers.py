@@ -6,10 +6,10 @@ import bpy
 from bpy.props import IntProperty, StringProperty, BoolProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from ..blender import markers_io, pipeline
+from ..blender import pipeline
 from ..blender.errors import BlenderInputError
-from ..solver.errors import DeformationTransferError
-from . import polls
+from ..fileio.markers import read_markers, write_markers
+from . import polls, reports
 
 
 def _selected_vertex(obj, role):
@@ -26,17 +26,6 @@ def _selected_vertex(obj, role):
     return sel[0]
 
 
-def _poll_markers(cls, context):
-    """Cheap poll: there is at least one marker pair."""
-    s = polls.transfer_settings(context)
-    if s is None:
-        return False
-    if len(s.markers) == 0:
-        cls.poll_message_set("No marker pairs")
-        return False
-    return True
-
-
 def _vertex_count(obj):
     if obj.mode == 'EDIT':
         import bmesh
@@ -44,7 +33,15 @@ def _vertex_count(obj):
     return len(obj.data.vertices)
 
 
-class DT_OT_marker_add_pair(bpy.types.Operator):
+class _PairOperator:
+    """An operator on the chosen source and target (Edit Mode allowed): needs both."""
+
+    @classmethod
+    def poll(cls, context):
+        return polls.source_and_target(cls, context)
+
+
+class DT_OT_marker_add_pair(_PairOperator, bpy.types.Operator):
     """Add a marker pair: the selected vertex on the source and the selected vertex on the target
     (both in multi-object Edit Mode), or explicit vertex indices"""
     bl_idname = "deformation_transfer.marker_add_pair"
@@ -55,10 +52,6 @@ class DT_OT_marker_add_pair(bpy.types.Operator):
                                description="Source vertex index (-1: the edit-mode selection)")
     target_vertex: IntProperty(name="Target vertex", default=-1, min=-1,
                                description="Target vertex index (-1: the edit-mode selection)")
-
-    @classmethod
-    def poll(cls, context):
-        return polls.source_and_target(cls, context)
 
     def execute(self, context):
         s = context.scene.deformation_transfer
@@ -74,9 +67,8 @@ class DT_OT_marker_add_pair(bpy.types.Operator):
             for i, m in enumerate(s.markers):
                 if m.source_vertex == a and m.target_vertex == b:
                     raise BlenderInputError(f"The pair ({a}, {b}) is already marker {i + 1}")
-        except DeformationTransferError as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+        except reports.USER_ERRORS as exc:
+            return reports.cancelled(self, exc)
         m = s.markers.add()
         m.source_vertex, m.target_vertex = a, b
         s.active_marker = len(s.markers) - 1
@@ -84,24 +76,34 @@ class DT_OT_marker_add_pair(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class DT_OT_marker_remove(bpy.types.Operator):
-    """Remove the active marker pair"""
-    bl_idname = "deformation_transfer.marker_remove"
-    bl_label = "Remove Marker Pair"
+class _OneMarkerOperator:
+    """An operator on one marker pair: ``index`` (-1: the active one); ``apply(context, settings, i)``
+    does the work once the pair is known to exist (else ``missing`` is reported)."""
     bl_options = {'REGISTER', 'UNDO'}
-
-    index: IntProperty(default=-1, min=-1, description="Marker to remove (-1: the active one)")
+    missing = "No such marker pair"
 
     @classmethod
     def poll(cls, context):
-        return _poll_markers(cls, context)
+        return polls.markers(cls, context)
 
     def execute(self, context):
         s = context.scene.deformation_transfer
         i = self.index if self.index >= 0 else s.active_marker
         if not 0 <= i < len(s.markers):
-            self.report({'ERROR'}, "No marker pair to remove")
+            self.report({'ERROR'}, self.missing)
             return {'CANCELLED'}
+        return self.apply(context, s, i)
+
+
+class DT_OT_marker_remove(_OneMarkerOperator, bpy.types.Operator):
+    """Remove the active marker pair"""
+    bl_idname = "deformation_transfer.marker_remove"
+    bl_label = "Remove Marker Pair"
+    missing = "No marker pair to remove"
+
+    index: IntProperty(default=-1, min=-1, description="Marker to remove (-1: the active one)")
+
+    def apply(self, context, s, i):
         s.markers.remove(i)
         s.active_marker = min(i, len(s.markers) - 1) if len(s.markers) else 0
         return {'FINISHED'}
@@ -115,7 +117,7 @@ class DT_OT_marker_clear(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_markers(cls, context)
+        return polls.markers(cls, context)
 
     def execute(self, context):
         s = context.scene.deformation_transfer
@@ -124,25 +126,15 @@ class DT_OT_marker_clear(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class DT_OT_marker_select(bpy.types.Operator):
+class DT_OT_marker_select(_OneMarkerOperator, bpy.types.Operator):
     """Make a marker pair active (highlighted) and frame it in the viewport"""
     bl_idname = "deformation_transfer.marker_select"
     bl_label = "Select Marker Pair"
-    bl_options = {'REGISTER', 'UNDO'}
 
     index: IntProperty(default=-1, min=-1)
     frame: BoolProperty(name="Frame in view", default=True)
 
-    @classmethod
-    def poll(cls, context):
-        return _poll_markers(cls, context)
-
-    def execute(self, context):
-        s = context.scene.deformation_transfer
-        i = self.index if self.index >= 0 else s.active_marker
-        if not 0 <= i < len(s.markers):
-            self.report({'ERROR'}, "No such marker pair")
-            return {'CANCELLED'}
+    def apply(self, context, s, i):
         s.active_marker = i
         if self.frame and context.area is not None and context.area.type == 'VIEW_3D':
             from ..blender import overlay
@@ -168,7 +160,7 @@ class DT_OT_markers_mirror(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _poll_markers(cls, context) and polls.source_and_target(cls, context)
+        return polls.markers(cls, context) and polls.source_and_target(cls, context)
 
     def execute(self, context):
         from ..blender.geometry import rest_vertices
@@ -180,9 +172,8 @@ class DT_OT_markers_mirror(bpy.types.Operator):
             pipeline.check_markers(markers, src, tgt)
             res = mirror_markers(rest_vertices(src), rest_vertices(tgt), markers, axis=s.mirror_axis,
                                  tolerance=s.mirror_tolerance)
-        except DeformationTransferError as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+        except reports.USER_ERRORS as exc:
+            return reports.cancelled(self, exc)
         # everything is decided above; the list changes only here, all pairs at once
         for a, b in res.added:
             m = s.markers.add()
@@ -193,7 +184,7 @@ class DT_OT_markers_mirror(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class DT_OT_markers_import(bpy.types.Operator, ImportHelper):
+class DT_OT_markers_import(_PairOperator, bpy.types.Operator, ImportHelper):
     """Read marker pairs from a text file (one 'source_vertex target_vertex' pair per line)"""
     bl_idname = "deformation_transfer.markers_import"
     bl_label = "Import Markers"
@@ -203,20 +194,15 @@ class DT_OT_markers_import(bpy.types.Operator, ImportHelper):
     filter_glob: StringProperty(default="*.txt;*.markers", options={'HIDDEN'})
     append: BoolProperty(name="Append", default=False, description="Keep the existing markers")
 
-    @classmethod
-    def poll(cls, context):
-        return polls.source_and_target(cls, context)
-
     def execute(self, context):
         s = context.scene.deformation_transfer
         try:
             src, tgt = pipeline.check_objects(s, allow_edit_mode=True)
             # always a path (never marker text); '//' is relative to the .blend
             path = bpy.path.abspath(self.filepath)
-            pairs = markers_io.read_markers(path, len(src.data.vertices), len(tgt.data.vertices))
-        except (DeformationTransferError, OSError) as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+            pairs = read_markers(path, len(src.data.vertices), len(tgt.data.vertices))
+        except reports.FILE_ERRORS as exc:
+            return reports.cancelled(self, exc)
         if not self.append:
             s.markers.clear()
         for a, b in pairs:
@@ -238,7 +224,7 @@ class DT_OT_markers_export(bpy.types.Operator, ExportHelper):
 
     @classmethod
     def poll(cls, context):
-        return _poll_markers(cls, context)
+        return polls.markers(cls, context)
 
     def execute(self, context):
         s = context.scene.deformation_transfer
@@ -247,10 +233,9 @@ class DT_OT_markers_export(bpy.types.Operator, ExportHelper):
             comment = None
             if s.source is not None and s.target is not None:
                 comment = f"source {s.source.name} -> target {s.target.name}"
-            markers_io.write_markers(self.filepath, pairs, comment)
-        except (DeformationTransferError, OSError) as exc:
-            self.report({'ERROR'}, str(exc))
-            return {'CANCELLED'}
+            write_markers(self.filepath, pairs, comment)
+        except reports.FILE_ERRORS as exc:
+            return reports.cancelled(self, exc)
         self.report({'INFO'}, f"Wrote {len(pairs)} marker pairs to {self.filepath}")
         return {'FINISHED'}
 

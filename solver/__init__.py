@@ -11,7 +11,8 @@ from .errors import Cancelled, CorrespondenceError, DeformationTransferError, Me
 
 #: public name -> the submodule that defines it (imported on first use)
 _LAZY = {
-    "BACKENDS": "backends", "cholespy_available": "backends", "resolve_backend": "backends",
+    "BACKENDS": "sparse", "cholespy_available": "sparse", "factorize": "sparse",
+    "resolve_backend": "sparse",
     "deformation_gradients": "gradients", "fourth_vertex": "gradients",
     "fourth_vertex_offsets": "gradients", "invert_frames": "gradients",
     "triangle_frames": "gradients",

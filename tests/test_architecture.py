@@ -232,23 +232,13 @@ KNOWN_PROBLEMS = {
     ("blender.live", "private blender.pipeline._geometry_generation"): "C",
     ("blender.live", "private blender.editing._mode"): "C",
     ("blender.pointcache", "private fileio.pc2._HEADER"): "C (fileio.pc2_header is the public one)",
-    ("blender.setups", "private blender.shapekey_transfer._solver_cache"): "C",
     ("blender.shapekey_transfer", "private blender.pipeline._recheck"): "C",
-    ("operators.editing", "private operators.jobs._JobOperator"): "C",
-    ("operators.setups", "private operators.jobs._JobOperator"): "C",
-    # part B (core): private names used across modules
-    ("correspondence.multiresolution", "private correspondence.fitting._resolve_markers"): "B",
-    ("editing.transfer_edit", "private editing.propagate._as_pose"): "B",
-    ("editing.transfer_edit", "private editing.propagate._check_mode"): "B",
-    ("solver.framed", "private solver.gradients._cross"): "B",
-    ("solver.framed", "private solver.gradients._scaled_normals"): "B",
 }
 #: (importing module, imported module): imports (all inside functions) that close a cycle;
 #: the cycle check leaves them out.
 KNOWN_BACK_EDGES = {
-    # part B: fitting <-> coarse-to-fine and orientation (similarity_from_markers lives in fitting)
+    # part B: the coarse-to-fine fit calls the direct fit, which hands large meshes to it
     ("correspondence.multiresolution", "correspondence.fitting"): "B",
-    ("correspondence.orientation", "correspondence.fitting"): "B",
     # part C: the job runner and the transfer pipeline pause the live preview (live.paused),
     # which itself runs the pipeline; property update callbacks call into setups
     ("blender.jobs", "blender.live"): "C",
