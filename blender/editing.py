@@ -80,7 +80,8 @@ def edited_world_vertices(edited, n, role="edited copy", depsgraph=None):
     return geometry.evaluated_vertices(edited, depsgraph, role)
 
 
-def _mode(value):
+def edit_space(value):
+    """The core's edit space ("reference" | "posed") for the panel's enum value."""
     return "reference" if value == 'REFERENCE' else "posed"
 
 
@@ -242,7 +243,7 @@ def propagate_job(scene, view_layer=None, blend_filepath=""):
     pairs = _edit_pairs(scene, view_layer, obj, frames, edits, n)
     yield Step(0.05, "Read the edited frames")
     times = {"read_s": time.perf_counter() - t0, "solve_s": 0.0}
-    mode = _mode(s.mode)
+    mode = edit_space(s.mode)
 
     def setup(progress):
         t1 = time.perf_counter()
@@ -292,5 +293,5 @@ def transfer_target_frames(scene, src, frames, src_frames, Vs, Fs, Vt, Ft, pairs
     Xe = edited_world_vertices(s.transfer_edit_object, len(src.data.vertices), "edited source copy", dg)
     from ..editing import transfer_edit_frames
     return transfer_edit_frames(Vs, Fs, Vt, Ft, pairs, src_frames[frames.index(s.transfer_edit_frame)], Xe,
-                                mode=_mode(s.transfer_edit_mode), tolerance=FLOAT32_TOLERANCE,
+                                mode=edit_space(s.transfer_edit_mode), tolerance=FLOAT32_TOLERANCE,
                                 source_map=source_map)

@@ -41,10 +41,10 @@ def read_frames_stepwise(scene, view_layer, obj, frames, role, share=1.0, start=
     once, also on cancel (its temporary scene is removed), and the scene's frame is restored."""
     import numpy as np
 
-    from . import geometry, live
+    from . import geometry, live_guard
     X = np.empty((len(frames), len(obj.data.vertices), 3))
     old = (scene.frame_current, scene.frame_subframe)
-    with live.paused():  # no live-preview solve for the frames a job steps through
+    with live_guard.paused():  # no live-preview solve for the frames a job steps through
         reader = geometry.iter_frames(scene, view_layer, obj, frames, role)
         try:
             for i, V in reader:

@@ -45,7 +45,7 @@ import time
 
 import numpy as np
 
-from . import geometry, pipeline, storage
+from . import geometry, live_guard, pipeline, storage
 from .errors import BlenderInputError
 
 import bpy
@@ -56,7 +56,7 @@ _MAX_MESSAGES = 50
 
 # ------------------------------------------------------------------------------- runtime state
 _registry: dict = {}          # target object name -> LiveEntry
-_state = {"guard": 0, "paused": 0, "render_refused": set()}
+_state = {"guard": 0, "render_refused": set()}
 messages: list = []           # (level, text) of the reports made from handlers (newest last)
 
 
@@ -102,16 +102,6 @@ def report(level, text):
             shown = False
     if not shown:
         print(f"deformation-transfer: {level.lower()}: {text}", file=sys.stderr)
-
-
-@contextlib.contextmanager
-def paused():
-    """No live solve while the block runs (jobs that step through frames: the transfer/bake)."""
-    _state["paused"] += 1
-    try:
-        yield
-    finally:
-        _state["paused"] -= 1
 
 
 @contextlib.contextmanager
@@ -296,7 +286,7 @@ def _edit_frames(scene, ps, src, Vs, Fs, Vt, Ft, pairs, view_layer, source_map=N
     Xf = geometry.read_frames(scene, src, [ps.edit_frame], view_layer=view_layer, role="source")[0]
     Xe = editing.edited_world_vertices(ps.edit_object, len(src.data.vertices), "edited source copy",
                                        view_layer.depsgraph)
-    return transfer_edit_frames(Vs, Fs, Vt, Ft, pairs, Xf, Xe, mode=editing._mode(ps.edit_mode),
+    return transfer_edit_frames(Vs, Fs, Vt, Ft, pairs, Xf, Xe, mode=editing.edit_space(ps.edit_mode),
                                 tolerance=editing.FLOAT32_TOLERANCE, source_map=source_map)
 
 
@@ -333,7 +323,7 @@ def _build(entry, scene, src, tgt, view_layer, ps):
     entry.target_inv = np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world))
     entry.source_matrix = geometry.matrix_to_numpy(src.matrix_world)
     entry.signature = _signature(ps, tgt)
-    entry.geometry_generation = pipeline._geometry_generation[0]
+    entry.geometry_generation = pipeline.geometry_generation()
     entry.prepare_s = time.perf_counter() - t0
     return entry
 
@@ -392,7 +382,7 @@ def _solve(entry, scene, depsgraph, view_layer=None):
         _snapshot(tgt, ps)
         if announce:
             report('INFO', f"Live preview of '{tgt.name}' ready ({entry.prepare_s:.2f} s)")
-    elif entry.geometry_generation != pipeline._geometry_generation[0]:
+    elif entry.geometry_generation != pipeline.geometry_generation():
         # a mesh was edited somewhere since the last check: the full shape check, once
         Vs = None
         if ps.source_reference == 'REST':
@@ -401,7 +391,7 @@ def _solve(entry, scene, depsgraph, view_layer=None):
         why = pipeline.stale_reason(ps.meta, src, tgt, ps, Vs_check, Vt_check, check_markers=False)
         if why:
             raise BlenderInputError("Stale correspondence: " + why)
-        entry.geometry_generation = pipeline._geometry_generation[0]
+        entry.geometry_generation = pipeline.geometry_generation()
     if len(src.data.vertices) != entry.n_source or len(tgt.data.vertices) != entry.n_target:
         raise BlenderInputError("The source or target vertex count changed: Fit again")
     t0 = time.perf_counter()
@@ -539,6 +529,9 @@ def stop(tgt):
     return True
 
 
+live_guard.install_stop(stop)  # the jobs turn Live off through live_guard (no import cycle)
+
+
 def stop_all(scene=None):
     n = 0
     for obj in live_targets(scene):
@@ -616,7 +609,7 @@ def render_refusal(scene, entry, depsgraph, background=None):
 
 @bpy.app.handlers.persistent
 def on_frame_change(scene, depsgraph=None):
-    if _state["guard"] or _state["paused"] or not _registry:
+    if _state["guard"] or live_guard.is_paused() or not _registry:
         return
     if depsgraph is None:
         depsgraph = bpy.context.evaluated_depsgraph_get()
@@ -645,7 +638,7 @@ def on_depsgraph_update(scene, depsgraph=None):
     shape-key value changed), the edited source copy changed (build again), the target moved, or
     the scene's settings changed what the factorization depends on. Updates of the target's own
     data (our writes) never trigger a solve."""
-    if _state["guard"] or _state["paused"] or not _registry or depsgraph is None:
+    if _state["guard"] or live_guard.is_paused() or not _registry or depsgraph is None:
         return
     changed, moved, scene_updated = set(), set(), False
     for u in depsgraph.updates:
@@ -697,7 +690,8 @@ def _needs_solve(entry, scene, changed, moved, scene_updated):
 @bpy.app.handlers.persistent
 def on_load_pre(*_args):
     _registry.clear()
-    _state["paused"] = _state["guard"] = 0  # a job that never closed cannot keep Live paused
+    _state["guard"] = 0
+    live_guard.reset()  # a job that never closed cannot keep Live paused
 
 
 @bpy.app.handlers.persistent

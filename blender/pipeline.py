@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from . import geometry, pointcache, safety, storage
+from . import geometry, live_guard, pointcache, safety, storage
 from .errors import BlenderInputError
 from .jobs import Step, Work, read_frames_stepwise
 
@@ -122,9 +122,14 @@ def format_stats(stats) -> str:
 
 # --------------------------------------------------------------------------- correspondence
 # Panel redraws: the shape checksums are recomputed only after the geometry may have changed.
-# ``_geometry_generation`` is bumped by the depsgraph/undo/load handlers (``properties.register``).
+# ``_geometry_generation`` (read with :func:`geometry_generation`) is bumped by the depsgraph/undo/load handlers (``properties.register``).
 _geometry_generation = [0]
 _status_cache = {}
+
+
+def geometry_generation() -> int:
+    """How many times the geometry may have changed (undo, load, mesh edits) since start-up."""
+    return _geometry_generation[0]
 
 
 def note_geometry_update(*_args):
@@ -282,7 +287,7 @@ def load_correspondence(scene, src, tgt, settings, Vs, Fs, Vt, Ft):
     return corr
 
 
-def _recheck(settings, src, tgt, n_src, n_tgt):
+def recheck_counts(settings, src, tgt, n_src, n_tgt):
     """After the worker thread: the objects may have been changed meanwhile (UI only)."""
     try:
         ok = (check_objects(settings) == (src, tgt) and len(src.data.vertices) == n_src
@@ -322,7 +327,7 @@ def fit_job(scene, view_layer=None):
         t_q = time.perf_counter()  # the gap map's measurements, still off the main thread
         return corr, fit_quality_map(corr, Vs, Fs, Vt, Ft, markers), time.perf_counter() - t_q
     corr, quality, t_quality = yield Work(work, "Fitting correspondence")
-    _recheck(settings, src, tgt, len(Vs), len(Vt))
+    recheck_counts(settings, src, tgt, len(Vs), len(Vt))
     # ---- the scene changes only from here on
     t_store = time.perf_counter()
     store_correspondence(scene, settings, src, tgt, corr, Vs, markers)
@@ -404,8 +409,8 @@ class _TransferInputs:
     solve is relative to (the target's)."""
 
     def __init__(self, scene, view_layer, settings, src, tgt, frames):
-        from . import editing, live
-        with live.paused():  # no live-preview solve for a FRAME reference read with frame_set
+        from . import editing
+        with live_guard.paused():  # no live-preview solve for a FRAME reference read with frame_set
             self.Vs, self.Fs = read_source_reference(scene, settings, src, view_layer)
         self.Vt, self.Ft = geometry.read_rest(tgt)
         self.corr = load_correspondence(scene, src, tgt, settings, self.Vs, self.Fs, self.Vt, self.Ft)
@@ -433,11 +438,10 @@ def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sin
     """Generator step of :func:`transfer_job`: read, solve and hand to ``sink`` (target local space)
     the frames batch by batch; the solver is factored after the first batch was read. ``times``
     (dict) gets read_s, factor_s and solve_s added; returns the core's timings."""
-    from . import live
     n, nt = len(src.data.vertices), len(inputs.Vt)
     inv = np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world)[:3, :3])
     solver, core_timings = None, {}
-    with live.paused():  # no live-preview solve for the source frames the job steps through
+    with live_guard.paused():  # no live-preview solve for the source frames the job steps through
         for b0 in range(0, len(frames), BATCH_FRAMES):
             batch = frames[b0:b0 + BATCH_FRAMES]
             share = (b0, len(batch), len(frames))
@@ -449,7 +453,7 @@ def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sin
             times["read_s"] += time.perf_counter() - tr
             if solver is None:  # factor once, after the first batch was read
                 solver, times["factor_s"] = yield Work(inputs.factor, "Factoring")
-                _recheck(settings, src, tgt, n, nt)
+                recheck_counts(settings, src, tgt, n, nt)
 
             def solve(progress, X=X, share=share):
                 t1 = time.perf_counter()
@@ -458,7 +462,7 @@ def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sin
             world_rel, dt = yield Work(solve, "Solving transfer")
             times["solve_s"] += dt
             core_timings.update(solver.timings)
-            _recheck(settings, src, tgt, n, nt)
+            recheck_counts(settings, src, tgt, n, nt)
             world_rel = np.asarray(world_rel)
             if not np.all(np.isfinite(world_rel)):
                 raise BlenderInputError("The transfer produced non-finite positions (degenerate meshes?)")
@@ -494,11 +498,10 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
         core_timings = yield from _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs,
                                                     sink, times)
     # ---- the scene changes only from here on
-    from . import live
     t2 = time.perf_counter()
     warnings = []
     local = sink.frames()
-    live.stop(tgt)  # Bake: a live target is restored (Live off) before the result is written
+    live_guard.stop(tgt)  # Bake: a live target is restored (Live off) before the result is written
     pointcache.write_result(tgt, local, frames, output, path, warnings=warnings, pc2_written=True)
     timings = dict(times, write_s=sink.seconds + time.perf_counter() - t2, frames=len(frames))
     settings.transfer_timings = (f"{len(frames)} frames: read {timings['read_s']:.2f} s, factor "

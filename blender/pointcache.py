@@ -100,7 +100,7 @@ class Pc2Stream:
                 self._made.append(d)
             self._tmp = f"{self.path}.{os.getpid()}.tmp"
             self._fh = open(self._tmp, "wb")
-            self._fh.write(pc2._HEADER.pack(pc2.SIGNATURE, 1, self.n, self.start, self.rate, self.k))
+            self._fh.write(pc2.pc2_header(self.n, self.start, self.rate, self.k))
         except OSError as exc:
             self._fail(exc)
         return self

@@ -28,7 +28,7 @@ import time
 
 import numpy as np
 
-from . import geometry
+from . import geometry, live_guard
 from .errors import BlenderInputError
 from .jobs import Step, Work
 
@@ -420,15 +420,14 @@ def transfer_job(scene, view_layer=None, pattern=None):
         out = solver.transfer(poses_world, progress=progress)
         return out, time.perf_counter() - t1, t_factor, cached
     world, t_solve, t_factor, cached = yield Work(work, "Solving shape-key transfer")
-    pipeline._recheck(settings, src, tgt, n_src, n_tgt)
+    pipeline.recheck_counts(settings, src, tgt, n_src, n_tgt)
     world = np.asarray(world)
     if not np.all(np.isfinite(world)):
         raise BlenderInputError("The transfer produced non-finite positions (degenerate meshes?)")
     local = affine(np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world)), world)
     # ---- the scene changes only from here on
     t2 = time.perf_counter()
-    from . import live
-    live.stop(tgt)  # as a Bake: a live target is restored (Live off) before its keys are written
+    live_guard.stop(tgt)  # as a Bake: a live target is restored (Live off) before its keys are written
     res = write_keys(tgt, src, order, info, local, actions, owned)
     t_write = time.perf_counter() - t2
     timings = {"read_s": t_read, "solve_s": t_solve, "factor_s": t_factor, "factor_cached": cached,

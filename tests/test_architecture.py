@@ -228,22 +228,12 @@ GRAPH, PROBLEMS = _graph()
 # ``test_the_known_exceptions_still_exist`` fails once an entry no longer matches, so the lists
 # can only shrink.  Key: (importing module, what).
 KNOWN_PROBLEMS = {
-    # part C (Blender layer): private names used across modules
-    ("blender.live", "private blender.pipeline._geometry_generation"): "C",
-    ("blender.live", "private blender.editing._mode"): "C",
-    ("blender.pointcache", "private fileio.pc2._HEADER"): "C (fileio.pc2_header is the public one)",
-    ("blender.shapekey_transfer", "private blender.pipeline._recheck"): "C",
 }
 #: (importing module, imported module): imports (all inside functions) that close a cycle;
 #: the cycle check leaves them out.
 KNOWN_BACK_EDGES = {
     # part B: the coarse-to-fine fit calls the direct fit, which hands large meshes to it
     ("correspondence.multiresolution", "correspondence.fitting"): "B",
-    # part C: the job runner and the transfer pipeline pause the live preview (live.paused),
-    # which itself runs the pipeline; property update callbacks call into setups
-    ("blender.jobs", "blender.live"): "C",
-    ("blender.pipeline", "blender.live"): "C",
-    ("blender.properties", "blender.setups"): "C",
 }
 
 
