@@ -97,13 +97,29 @@ def chosen_names(settings, src, pattern=None):
 
 
 # ------------------------------------------------------------------------------ reading
-def _co(kb, n, owner):
-    if len(kb.data) != n:
-        raise BlenderInputError(f"The shape key '{kb.name}' of '{owner}' has {len(kb.data)} vertices, "
+def _points(kb, n, owner):
+    """The key's point collection, checked to have ``n`` points.  ``ShapeKey.points`` (Blender
+    4.1+) is the bulk-access view of the key's coordinates: its ``foreach_get``/``foreach_set``
+    of a float32 buffer is one copy, where ``ShapeKey.data`` goes point by point (about 2 ms
+    per key of 22,000 vertices, a fifth of the shape-key benchmark)."""
+    pts = kb.points
+    if len(pts) != n:
+        raise BlenderInputError(f"The shape key '{kb.name}' of '{owner}' has {len(pts)} vertices, "
                                 f"the mesh has {n}")
-    a = np.empty(n * 3, dtype=np.float32)
-    kb.data.foreach_get("co", a)
-    return a.reshape(n, 3)
+    return pts
+
+
+def _co(kb, n, owner, out=None):
+    """The key's coordinates ``(n, 3)`` float32 (into ``out``, C-contiguous float32, if given)."""
+    pts = _points(kb, n, owner)
+    a = np.empty((n, 3), dtype=np.float32) if out is None else out
+    pts.foreach_get("co", a.reshape(-1))
+    return a
+
+
+def _set_co(kb, co):
+    """Write ``co`` (n, 3) C-contiguous float32 into the key (the count checked by the caller)."""
+    kb.points.foreach_set("co", co.reshape(-1))
 
 
 def read_source_keys(src, names):
@@ -121,17 +137,16 @@ def read_source_keys(src, names):
     except ShapeKeyError as exc:
         raise BlenderInputError(f"'{src.name}': {exc}") from None
     n = len(src.data.vertices)
-    basis = _co(ref, n, src.name).astype(np.float64)
-    cache = {}
-
-    def co(name):
-        if name == ref.name:
-            return basis
-        if name not in cache:
-            cache[name] = _co(key.key_blocks[name], n, src.name)
-        return cache[name]
-    K = np.stack([co(nm) for nm in order]).astype(np.float64)
-    R = np.stack([co(relmap[nm]) for nm in order]).astype(np.float64)
+    # every key needed (the chosen ones and the keys they are relative to) read once, straight
+    # into one float32 block; row 0 is the Basis
+    need = [ref.name] + list(order) + sorted({relmap[nm] for nm in order} - set(order) - {ref.name})
+    row = {nm: i for i, nm in enumerate(need)}
+    block = np.empty((len(need), n, 3), dtype=np.float32)
+    for nm, i in row.items():
+        _co(ref if i == 0 else key.key_blocks[nm], n, src.name, out=block[i])
+    basis = block[0].astype(np.float64)
+    K = block[[row[nm] for nm in order]]
+    R = block[[row[relmap[nm]] for nm in order]]
     groups = {nm: key.key_blocks[nm].vertex_group for nm in order}
     W = None
     if any(g and src.vertex_groups.get(g) is not None for g in groups.values()):
@@ -324,7 +339,8 @@ def write_keys(tgt, src, order, info, poses_local, actions, owned):
         else:
             kb = key.key_blocks[name]
         kb.relative_key = rel_kb
-        kb.data.foreach_set("co", data.ravel())
+        _points(kb, n, tgt.name)
+        _set_co(kb, data)
         if act in ('NEW', 'OVERWRITE'):
             kb.slider_max = 10.0
             kb.slider_min = meta["slider_min"]
