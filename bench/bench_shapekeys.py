@@ -1,14 +1,28 @@
 """Benchmark of the named shape-key transfer (issue 13, bpy module): a procedural source of
 ~8,400 vertices (head-sized; the procedural horse) carrying 52 named shape keys (smooth bumps
 of different sizes, a few relative to another key, like correctives) transferred to a
-procedural camel of ~22,000 vertices, after the correspondence exists.  Prints read (the keys
-from Blender), solve (factor + the 52 poses), write (the 52 target keys) and the total.
+procedural camel of ~22,000 vertices, after the correspondence exists (Fit is run first and not
+timed).
 
     .venv/bin/python bench/bench_shapekeys.py [--keys 52] [--src-tris 16800] [--tgt-tris 44000]
+                                              [--first-runs 5] [--reruns 3]
 
-Target on the 2-core development machine: <= 0.5 s in all for the 52 keys.  The first run
-factors the target's system and creates the keys; later runs of the same setup update the keys
-in place and reuse the factorization (kept in memory for the last setup solved).
+What is measured, per Transfer (one ``shapekey_transfer.transfer_job`` run to completion on this
+thread, wall clock):
+- read: the chosen keys, both reference meshes, the stored correspondence and its checks, the
+  plan of what to write (Blender -> numpy);
+- solve: building the target's transfer system, then ``TransferSolver.transfer`` of the 52
+  poses (waiting for the factorization, the source operators, right-hand sides,
+  back-substitutions, placement).  Its phases are the solver's own seconds; they overlap (the
+  factorization and the back-substitutions run on a worker thread, see solver/background.py);
+- write: the 52 target keys (numpy -> Blender); other: the rest of the job (world to local,
+  checks); total: the whole Transfer.
+
+"first" runs build and factor the system and create the keys: the process's first Transfer
+after Fit, then ``--first-runs - 1`` fresh setups (the kept solver forgotten and the target's
+keys removed, so each is again a first run).  "re-run" runs update the keys in place with the
+factorization kept from the run before.  The summary line gives the minimum of each kind.
+Target on the 2-core development machine: <= 0.5 s in all for the 52 keys, first run.
 """
 import argparse
 import time
@@ -16,12 +30,25 @@ import time
 import numpy as np
 
 
+def _line(kind, t, wall, keys):
+    other = wall - t["read_s"] - t["solve_s"] - t["write_s"]
+    ph = t["phases"]
+    if t["factor_cached"]:
+        phases = "factor kept"
+    else:
+        phases = f"build {ph.get('build', 0):.3f}, factor {ph.get('factor', 0):.3f}, prepare {ph.get('prepare', 0):.3f}"
+    phases += f", rhs {ph.get('rhs', 0):.3f}, solve {ph.get('solve', 0):.3f}, place {ph.get('place', 0):.3f}"
+    return (f"shape keys ({keys}, {kind}): read {t['read_s']:.3f} s | solve {t['solve_s']:.3f} s "
+            f"({phases}) | write {t['write_s']:.3f} s | other {other:.3f} s | total {wall:.3f} s")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--keys", type=int, default=52)
     ap.add_argument("--src-tris", type=int, default=16800)
     ap.add_argument("--tgt-tris", type=int, default=44000)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--first-runs", type=int, default=5)
+    ap.add_argument("--reruns", type=int, default=3)
     args = ap.parse_args()
 
     import bpy
@@ -68,19 +95,22 @@ def main():
     print(f"scene: source {len(V)} vertices / {len(F)} triangles with {args.keys} shape keys, target "
           f"{len(ct.vertices)} vertices / {len(ct.triangles)} triangles; built in {t_scene:.2f} s, "
           f"fit (not timed below) {t_fit:.2f} s")
-    for run in range(args.repeat):  # run 1 creates the keys, later runs update them in place
+    totals = {"first": [], "re-run": []}
+    runs = ["first"] * max(args.first_runs, 0) + ["re-run"] * max(args.reruns, 0)
+    for i, kind in enumerate(runs):
+        if kind == "first" and i > 0:  # a fresh setup: no kept solver, no target keys
+            shapekey_transfer.clear_solver_cache()
+            tgt.shape_key_clear()
         t0 = time.perf_counter()
         res = jobs.run_sync(shapekey_transfer.transfer_job(scene))
         wall = time.perf_counter() - t0
         t = res["timings"]
-        other = wall - t["read_s"] - t["solve_s"] - t["write_s"]
-        what = "create" if res["created"] else "update"
-        fac = "factor kept from the last run" if t["factor_cached"] else f"factor {t['factor_s']:.3f}"
-        print(f"shape keys ({args.keys}, {what}): read {t['read_s']:.3f} s | solve {t['solve_s']:.3f} s "
-              f"({fac} + {args.keys} poses) | write {t['write_s']:.3f} s | other {other:.3f} s | "
-              f"total {wall:.3f} s")
-    if args.repeat:
+        assert bool(res["created"]) == (kind == "first") and t["factor_cached"] == (kind != "first")
         assert len(tgt.data.shape_keys.key_blocks) == args.keys + 1
+        totals[kind].append(wall)
+        print(_line(kind + (" (process's first)" if i == 0 else ""), t, wall, args.keys))
+    print("summary: " + "; ".join(f"{k} run total min {min(v):.3f} s of {len(v)}"
+                                  for k, v in totals.items() if v))
 
 
 if __name__ == "__main__":

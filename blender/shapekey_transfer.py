@@ -367,6 +367,11 @@ def write_keys(tgt, src, order, info, poses_local, actions, owned):
 _solver_cache = {}
 
 
+def clear_solver_cache():
+    """Forget the kept solver (the next transfer builds and factors its system again)."""
+    _solver_cache.clear()
+
+
 def cached_solver(Vt, Ft, Vs, Fs, corr):
     """The factored :class:`~..solver.TransferSolver` for these reference meshes (world space)
     and correspondence, and whether it was cached: ``(solver, cached)``.  The last one is kept,
@@ -388,8 +393,11 @@ def cached_solver(Vt, Ft, Vs, Fs, corr):
     if solver is not None:
         return solver, True
     _solver_cache.clear()
+    # factored on a worker thread while transfer() makes the source operators and the first
+    # right-hand sides (issue 13's benchmark: the first run after Fit)
     solver = TransferSolver(Vt, Ft, corr.pairs, source_vertices=Vs, source_triangles=Fs,
-                            backend="auto", motion_scale=scale, source_map=smap)
+                            backend="auto", motion_scale=scale, source_map=smap,
+                            factor_in_background=True)
     _solver_cache[key] = solver
     return solver, False
 
@@ -409,28 +417,36 @@ def transfer_job(scene, view_layer=None, pattern=None):
                                 "source Reference to 'Undeformed mesh' (and Fit again)")
     t0 = time.perf_counter()
     names = chosen_names(settings, src, pattern)
-    order, info, poses_local, _basis = read_source_keys(src, names)
     Ms = geometry.matrix_to_numpy(src.matrix_world)
     Vs, Fs = geometry.read_rest(src)
     Vt, Ft = geometry.read_rest(tgt)
     corr = pipeline.load_correspondence(scene, src, tgt, settings, Vs, Fs, Vt, Ft)
-    if len(Vs) != poses_local.shape[1] or corr.source_counts[0] != len(Vs):
+    if corr.source_counts[0] != len(Vs):
+        raise BlenderInputError(f"Stale correspondence: made for {corr.source_counts[0]} source "
+                                f"vertices, '{src.name}' has {len(Vs)}: Fit again")
+    # The solver first (it reads nothing from the scene): a new one factors its system on a
+    # worker thread while the keys are read here and the right-hand sides are made in the work.
+    t1 = time.perf_counter()
+    solver, cached = cached_solver(Vt, Ft, Vs, Fs, corr)
+    t_build = time.perf_counter() - t1
+    before = dict(solver.timings) if cached else {}  # the solver's phase seconds add up over runs
+    order, info, poses_local, _basis = read_source_keys(src, names)
+    if len(Vs) != poses_local.shape[1]:
         raise BlenderInputError(f"Stale correspondence: made for {corr.source_counts[0]} source "
                                 f"vertices, '{src.name}' has {len(Vs)}: Fit again")
     actions, owned = plan(tgt, order, info, bool(settings.shape_keys.overwrite_user_keys))
     poses_world = affine(Ms, poses_local)
     n_src, n_tgt = len(src.data.vertices), len(tgt.data.vertices)
-    t_read = time.perf_counter() - t0
+    t_read = time.perf_counter() - t0 - t_build
     yield Step(0.3, f"Read {len(order)} shape keys")
 
     def work(progress):
-        t1 = time.perf_counter()
-        solver, cached = cached_solver(Vt, Ft, Vs, Fs, corr)
-        t_factor = time.perf_counter() - t1
+        t2 = time.perf_counter()
         progress(0.5, "Solving")
         out = solver.transfer(poses_world, progress=progress)
-        return out, time.perf_counter() - t1, t_factor, cached
-    world, t_solve, t_factor, cached = yield Work(work, "Solving shape-key transfer")
+        return out, time.perf_counter() - t2
+    world, t_transfer = yield Work(work, "Solving shape-key transfer")
+    t_solve = t_build + t_transfer
     pipeline._recheck(settings, src, tgt, n_src, n_tgt)
     world = np.asarray(world)
     if not np.all(np.isfinite(world)):
@@ -442,7 +458,13 @@ def transfer_job(scene, view_layer=None, pattern=None):
     live.stop(tgt)  # as a Bake: a live target is restored (Live off) before its keys are written
     res = write_keys(tgt, src, order, info, local, actions, owned)
     t_write = time.perf_counter() - t2
-    timings = {"read_s": t_read, "solve_s": t_solve, "factor_s": t_factor, "factor_cached": cached,
+    # solve_s: wall seconds in the solver (building the system, then transfer(): waiting for the
+    # factor, source operators, right-hand sides, back-substitutions, placement); phases: the
+    # solver's own seconds per phase, which overlap (the factor and the back-substitutions run
+    # on a worker thread), for this run when the solver was new (else its first run's)
+    timings = {"read_s": t_read, "solve_s": t_solve, "build_s": t_build, "factor_cached": cached,
+               "factor_s": 0.0 if cached else solver.timings.get("factor", 0.0),
+               "phases": {k: v - before.get(k, 0.0) for k, v in solver.timings.items()},
                "write_s": t_write, "total_s": time.perf_counter() - t0, "keys": len(order)}
     settings.transfer_timings = (f"{len(order)} shape keys: read {t_read:.2f} s, solve {t_solve:.2f} s, "
                                  f"write {t_write:.2f} s")

@@ -17,10 +17,13 @@ component has one vertex fixed internally (so the matrix is never singular) and 
 that its area-weighted centroid moves like the centroid of the source triangles paired with it.
 """
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import scipy.sparse as sp
 
+from .background import BackgroundFactor
 from .backends import factorize
 from .errors import CorrespondenceError, MeshError
 from .gradients import invert_frames, triangle_frames
@@ -29,6 +32,7 @@ from .mesh import as_triangles, as_vertices, triangle_areas, triangle_quality, v
 # Frames per right-hand-side batch: bounds memory on long shots (k x K x 3 x 3 doubles per batch).
 FRAME_BATCH = 16
 _OFFSET_CHUNK = 1 << 14      # (triangle, frame) entries per chunk of fourth-vertex offsets
+_IN_FLIGHT = 3               # frame batches queued for the solving thread of transfer()
 
 
 def _frame_quality(frames):
@@ -134,7 +138,7 @@ class _TransferSystem:
 
     def __init__(self, target_vertices, target_triangles, pairs=None, *, source_vertices=None,
                  source_triangles=None, target_frames=None, pinned=None, backend="auto",
-                 min_quality=1e-8, motion_scale=1.0, source_map=None):
+                 min_quality=1e-8, motion_scale=1.0, source_map=None, factor_in_background=False):
         t0 = time.perf_counter()
         self.timings = {}
         if not (np.isfinite(motion_scale) and motion_scale > 0):
@@ -217,13 +221,17 @@ class _TransferSystem:
         self._setup_components(min_quality)
         self._setup_pins(pinned)
         self._frames = frames
-        self._build_system()
-        self.timings["build"] = time.perf_counter() - t0 - self.timings.get("factor", 0.0)
         self._backend = backend
-        t1 = time.perf_counter()
-        self._factor = factorize(self._L_ff, backend)
+        # in the background, the factorization starts inside _build_system, as soon as the
+        # matrix exists (timings["factor"] is set by the worker when it is done)
+        self._factor_in_background = bool(factor_in_background)
+        self._build_system()
+        self.timings["build"] = time.perf_counter() - t0
+        if not self._factor_in_background:
+            t1 = time.perf_counter()
+            self._factor = factorize(self._L_ff, backend)
+            self.timings["factor"] = time.perf_counter() - t1
         self.backend = self._factor.name
-        self.timings["factor"] = time.perf_counter() - t1
         self._source_rhs_ready = False
         self._work = _Workspace()
 
@@ -291,6 +299,15 @@ class _TransferSystem:
         raise NotImplementedError
 
     def _build_system(self):
+        """The normal matrix L = A^T W A restricted to the free unknowns (``_L_ff``, CSC), its
+        coupling to the fixed ones (``_L_fx``), ``_At_f`` = A^T's free rows and the identity
+        right-hand side ``_b0`` of unpaired triangles.
+
+        L is assembled from per-triangle element matrices ``w_t G_t^T G_t`` ((na+1)^2 entries per
+        triangle; G_t (nj, na+1) the triangle's rows of A), straight into its free/fixed blocks:
+        no sparse product A^T W A and no row/column selection of the whole matrix afterwards.
+        With ``factor_in_background`` the factorization starts as soon as ``_L_ff`` exists.
+        """
         F, m, n = self.target_triangles, self.m, self.n
         coef, P = self._operators(self._frames)
         self._P = P
@@ -298,19 +315,16 @@ class _TransferSystem:
         self._nj = nj
         N = self._n_unknowns()
         ok_idx = np.nonzero(self.ok_triangles)[0]
+        mo = len(ok_idx)
         # Columns per triangle: x1, x2, x3 (and x4 = n + t for the full system).
-        tri_cols = [F[ok_idx, 0], F[ok_idx, 1], F[ok_idx, 2]]
+        tri_cols = np.empty((mo, na + 1), dtype=np.int64)
+        tri_cols[:, :3] = F[ok_idx]
         if na == 3:
-            tri_cols.append(n + ok_idx)
+            tri_cols[:, 3] = n + ok_idx
         c = coef[ok_idx]  # (mo, na, nj)
-        vals = [-c.sum(axis=1)] + [c[:, a, :] for a in range(na)]  # each (mo, nj)
-        row_ids = ok_idx[:, None] * nj + np.arange(nj)[None, :]  # (mo, nj)
-        rows = np.concatenate([row_ids.reshape(-1)] * (na + 1))
-        cols = np.concatenate([np.repeat(tc, nj) for tc in tri_cols])
-        data = np.concatenate([v.reshape(-1) for v in vals])
-        A = sp.csr_matrix((data, (rows, cols)), shape=(m * nj, N))
-        w_rows = np.repeat(self.weights, nj)
-        L = (A.T @ sp.diags(w_rows) @ A).tocsr()
+        G = np.empty((mo, nj, na + 1))  # the triangle's rows of A: G[t, j, a] on unknown tri_cols[t, a]
+        G[:, :, 0] = -c.sum(axis=1)
+        G[:, :, 1:] = c.transpose(0, 2, 1)
 
         # Unknown layout: vertices 0..n-1 (then fourth vertices). Fixed: pins; excluded: unsupported
         # vertices and fourth vertices of degenerate triangles (they appear in no equation).
@@ -325,16 +339,47 @@ class _TransferSystem:
         self._free = np.nonzero(free)[0]
         self._fixed = np.nonzero(fixed)[0]
         self._free_is_prefix = bool(len(self._free) == 0 or self._free[-1] == len(self._free) - 1)
-        L_f = L[self._free]
-        self._L_ff = L_f[:, self._free].tocsc()
-        self._L_fx = L_f[:, self._fixed].tocsr()
-        self._At_f = A.T.tocsr()[self._free]  # (Nf, m*nj)
+        Nf, Nx = len(self._free), len(self._fixed)
+        # position of each unknown among the free (>= 0) or, as -1 - i, among the fixed ones
+        where = np.full(N, np.iinfo(np.int64).min, dtype=np.int64)
+        where[self._free] = np.arange(Nf)
+        where[self._fixed] = -1 - np.arange(Nx)
+        loc = where[tri_cols]  # (mo, na+1)
+
+        # Element matrices and their blocks of L.
+        K = np.einsum("tja,tjb->tab", G, G)
+        K *= self.weights[ok_idx, None, None]
+        ri = np.broadcast_to(loc[:, :, None], K.shape).reshape(-1)
+        ci = np.broadcast_to(loc[:, None, :], K.shape).reshape(-1)
+        kv = K.reshape(-1)
+        ff = (ri >= 0) & (ci >= 0)
+        self._L_ff = sp.csc_matrix((kv[ff], (ri[ff], ci[ff])), shape=(Nf, Nf))
+        if self._factor_in_background:
+            self._factor = BackgroundFactor(self._L_ff, self._backend, self.timings)
+        fx = (ri >= 0) & (ci < 0)
+        self._L_fx = sp.csr_matrix((kv[fx], (ri[fx], -1 - ci[fx])), shape=(Nf, Nx))
+        self._element = (tri_cols, K)  # for normal_matrix
+
+        # A^T restricted to the free unknowns: (Nf, m*nj), entry G[t, j, a] at (loc[t, a], t*nj + j).
+        row_ids = ok_idx[:, None] * nj + np.arange(nj)[None, :]  # (mo, nj)
+        ar = np.broadcast_to(loc[:, None, :], G.shape).reshape(-1)
+        ac = np.broadcast_to(row_ids[:, :, None], G.shape).reshape(-1)
+        keep = ar >= 0
+        self._At_f = sp.csr_matrix((G.reshape(-1)[keep], (ar[keep], ac[keep])), shape=(Nf, m * nj))
         # Identity right-hand side of unpaired triangles: S = I, so target columns are P itself.
         c0 = np.zeros((m, nj, 3))
         c0[self.unpaired] = np.transpose(P[self.unpaired], (0, 2, 1))
         self._b0 = self._At_f @ c0.reshape(m * nj, 3)
-        self.system_size = len(self._free)
-        self.normal_matrix = L
+        self.system_size = Nf
+
+    @property
+    def normal_matrix(self):
+        """The whole normal matrix A^T W A (N, N) CSR over every unknown (built on request)."""
+        tri_cols, K = self._element
+        N = self._n_unknowns()
+        rows = np.broadcast_to(tri_cols[:, :, None], K.shape).reshape(-1)
+        cols = np.broadcast_to(tri_cols[:, None, :], K.shape).reshape(-1)
+        return sp.csr_matrix((K.reshape(-1), (rows, cols)), shape=(N, N))
 
     # ----------------------------------------------------------------- right-hand sides
     def _rhs_from_gradients(self, S):
@@ -432,11 +477,22 @@ class _TransferSystem:
 
     def _solve_rhs(self, b, k, pinned_positions, displacements, loose_displacement, out=None):
         """Solve for right-hand sides b (Nf, 3k); returns (k, n, 3), written into ``out`` if given."""
+        x_free, x_fixed = self._solve_free(b, k, pinned_positions)
+        return self._place(x_free, x_fixed, k, displacements, loose_displacement, out)
+
+    def _solve_free(self, b, k, pinned_positions):
+        """The back-substitution of :meth:`_solve_rhs`: ``(x_free (Nf, 3k), x_fixed (n_fixed, 3k))``."""
         t0 = time.perf_counter()
         x_fixed = self._pinned_values(pinned_positions, k)
         if len(self._fixed):
             b = b - self._L_fx @ x_fixed
         x_free = self._factor.solve(b)
+        self.timings["solve"] = self.timings.get("solve", 0.0) + (time.perf_counter() - t0)
+        return x_free, x_fixed
+
+    def _place(self, x_free, x_fixed, k, displacements, loose_displacement, out=None):
+        """The placement of :meth:`_solve_rhs`: every unknown, each component translated to its
+        centroid target; returns (k, n, 3), written into ``out`` if given."""
         t1 = time.perf_counter()
         X = np.empty((self._n_unknowns(), 3 * k))
         if self._free_is_prefix:
@@ -462,7 +518,6 @@ class _TransferSystem:
         if out is None:
             out = np.empty((k, self.n, 3))
         out[...] = X.reshape(self.n, k, 3).transpose(1, 0, 2)
-        self.timings["solve"] = self.timings.get("solve", 0.0) + (t1 - t0)
         self.timings["place"] = self.timings.get("place", 0.0) + time.perf_counter() - t1
         return out
 
@@ -557,14 +612,43 @@ class _TransferSystem:
             return (b, self.motion_scale * d.transpose(1, 0, 2), self.motion_scale * g, kb,
                     time.perf_counter() - t0)
 
-        for start in range(0, len(Xs), FRAME_BATCH):
-            b, d, g, kb, t_rhs = right_hand_side(start)
-            self.timings["rhs"] = self.timings.get("rhs", 0.0) + t_rhs
-            pp = pinned_positions if pinned_positions is None or np.ndim(pinned_positions) == 2 \
+        def pins(start, kb):
+            return pinned_positions if pinned_positions is None or np.ndim(pinned_positions) == 2 \
                 else np.asarray(pinned_positions)[start:start + kb]
-            self._solve_rhs(b, kb, pp, d, g, out=X[start:start + kb])
+
+        def place(start, kb, d, g, solved):
+            self._place(*solved, kb, d, g, out=X[start:start + kb])
             if progress is not None:
-                progress(min(1.0, (start + kb) / len(Xs)), f"solved frame {start + kb} of {len(Xs)}")
+                stop = start + kb
+                progress(min(1.0, stop / len(Xs)), f"solved frame {stop} of {len(Xs)}")
+
+        starts = range(0, len(Xs), FRAME_BATCH)
+        if len(starts) < 2 and not isinstance(self._factor, BackgroundFactor):
+            for start in starts:
+                b, d, g, kb, t_rhs = right_hand_side(start)
+                self.timings["rhs"] = self.timings.get("rhs", 0.0) + t_rhs
+                place(start, kb, d, g, self._solve_free(b, kb, pins(start, kb)))
+            return X[0] if single else X
+        # Two threads (numpy, scipy's sparse products and the factor's solves release the GIL):
+        # a worker does the back-substitutions in order (after a background factorization),
+        # this thread the right-hand sides of the next batches and the placement of the solved
+        # ones. At most _IN_FLIGHT batches are queued, so memory stays bounded on long shots.
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="deformation-transfer-solve")
+        queued = deque()
+        try:
+            for start in starts:
+                b, d, g, kb, t_rhs = right_hand_side(start)
+                self.timings["rhs"] = self.timings.get("rhs", 0.0) + t_rhs
+                queued.append((start, kb, d, g, pool.submit(self._solve_free, b, kb, pins(start, kb))))
+                del b
+                while len(queued) >= _IN_FLIGHT or (queued and queued[0][-1].done()):
+                    *head, fut = queued.popleft()
+                    place(*head, fut.result())
+            while queued:
+                *head, fut = queued.popleft()
+                place(*head, fut.result())
+        finally:  # also on cancel (progress raised) or an error: drop what is still queued
+            pool.shutdown(wait=False, cancel_futures=True)
         return X[0] if single else X
 
 

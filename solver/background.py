@@ -1,0 +1,64 @@
+"""A sparse factorization computed on a worker thread (issue 13: the first transfer's factor
+overlaps the right-hand sides).
+
+CHOLMOD (cholespy) and SuperLU release the GIL while they factor, so on a machine with a free
+core the factorization of a transfer system costs no wall time as long as the caller has other
+work meanwhile: the transfer's one-off source operators and the first frames' right-hand sides
+(measured on the 2-core development machine: 0.55 s of factor + numpy work in 0.35 s).
+
+:class:`BackgroundFactor` has the interface of :func:`.backends.factorize`'s result (``name``,
+``solve(B)``); ``solve`` waits for the factorization and raises what it raised (for example the
+:class:`~.errors.MeshError` of a singular system).
+"""
+import threading
+import time
+
+from .backends import factorize, resolve_backend
+
+
+class BackgroundFactor:
+    """``factorize(L, backend)`` started on a daemon thread at construction.
+
+    L: scipy sparse (N, N) SPD matrix (not modified; the caller must not modify it either until
+    :meth:`result` returns). ``timings``: optional dict; ``timings["factor"]`` is set to the
+    seconds the factorization took on the worker (not the wall time it cost the caller).
+    The backend name is resolved (and an unknown or missing backend refused, ``ValueError``)
+    at once, on the caller's thread.
+    """
+
+    def __init__(self, L, backend="auto", timings=None):
+        self.name = resolve_backend(backend) if L.shape[0] else "none"
+        self._timings = timings
+        self._factor = None
+        self._error = None
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(L, backend), daemon=True,
+                                        name="deformation-transfer-factor")
+        self._thread.start()
+
+    def _run(self, L, backend):
+        t0 = time.perf_counter()
+        try:
+            self._factor = factorize(L, backend)
+        except BaseException as exc:  # re-raised on the caller's thread by result()
+            self._error = exc
+        finally:
+            if self._timings is not None:
+                self._timings["factor"] = time.perf_counter() - t0
+            self._done.set()
+
+    @property
+    def ready(self):
+        """True once the factorization has finished (successfully or not)."""
+        return self._done.is_set()
+
+    def result(self):
+        """The factorization (waits for it); raises the factorization's error, if any."""
+        self._done.wait()
+        if self._error is not None:
+            raise self._error
+        return self._factor
+
+    def solve(self, B):
+        """``result().solve(B)``: (N,) or (N, c) right-hand sides -> solutions of the same shape."""
+        return self.result().solve(B)
