@@ -226,10 +226,11 @@ class _TransferSystem:
         # matrix exists (timings["factor"] is set by the worker when it is done)
         self._factor_in_background = bool(factor_in_background)
         self._build_system()
+        self._setup_centroids()
         self.timings["build"] = time.perf_counter() - t0
         if not self._factor_in_background:
             t1 = time.perf_counter()
-            self._factor = factorize(self._L_ff, backend)
+            self._factor = factorize(self._L_ff_coo, backend)
             self.timings["factor"] = time.perf_counter() - t1
         self.backend = self._factor.name
         self._source_rhs_ready = False
@@ -249,7 +250,11 @@ class _TransferSystem:
         self.n_components = len(comp_ids)
         self.supported = supported
         self.n_unsupported = int((~supported).sum())
-        # Area-weighted centroid operator (reference areas): centroid_c = C @ X.
+
+    def _setup_centroids(self):
+        """Area-weighted centroid operator (reference areas): centroid_c = C @ X (components, n).
+        Only the placement uses it, so it is made after the factorization has started."""
+        V, F, ok = self.target_vertices, self.target_triangles, self.ok_triangles
         area = triangle_areas(V, F) * ok
         tri_comp = self.components[F[:, 0]]
         ok_idx = np.nonzero(ok)[0]
@@ -306,7 +311,7 @@ class _TransferSystem:
         L is assembled from per-triangle element matrices ``w_t G_t^T G_t`` ((na+1)^2 entries per
         triangle; G_t (nj, na+1) the triangle's rows of A), straight into its free/fixed blocks:
         no sparse product A^T W A and no row/column selection of the whole matrix afterwards.
-        With ``factor_in_background`` the factorization starts as soon as ``_L_ff`` exists.
+        With ``factor_in_background`` the factorization starts as soon as the free block exists.
         """
         F, m, n = self.target_triangles, self.m, self.n
         coef, P = self._operators(self._frames)
@@ -346,16 +351,22 @@ class _TransferSystem:
         where[self._fixed] = -1 - np.arange(Nx)
         loc = where[tri_cols]  # (mo, na+1)
 
-        # Element matrices and their blocks of L.
-        K = np.einsum("tja,tjb->tab", G, G)
-        K *= self.weights[ok_idx, None, None]
-        ri = np.broadcast_to(loc[:, :, None], K.shape).reshape(-1)
-        ci = np.broadcast_to(loc[:, None, :], K.shape).reshape(-1)
+        # Element matrices w_t G_t^T G_t (one outer product per row of G) and their blocks of L.
+        Gw = G * self.weights[ok_idx, None, None]
+        K = Gw[:, 0, :, None] * G[:, 0, None, :]
+        for j in range(1, nj):
+            K += Gw[:, j, :, None] * G[:, j, None, :]
+        e = na + 1
+        ri = np.repeat(loc, e, axis=1).reshape(-1)
+        ci = np.tile(loc, (1, e)).reshape(-1)
         kv = K.reshape(-1)
         ff = (ri >= 0) & (ci >= 0)
-        self._L_ff = sp.csc_matrix((kv[ff], (ri[ff], ci[ff])), shape=(Nf, Nf))
+        # The free block as triplets with repeats (summed by the factorization's conversion; the
+        # CSC matrix _L_ff is made from them only on request), so the factorization can start now.
+        self._L_ff_coo = sp.coo_matrix((kv[ff], (ri[ff], ci[ff])), shape=(Nf, Nf))
+        self._L_ff_csc = None
         if self._factor_in_background:
-            self._factor = BackgroundFactor(self._L_ff, self._backend, self.timings)
+            self._factor = BackgroundFactor(self._L_ff_coo, self._backend, self.timings)
         fx = (ri >= 0) & (ci < 0)
         self._L_fx = sp.csr_matrix((kv[fx], (ri[fx], -1 - ci[fx])), shape=(Nf, Nx))
         self._element = (tri_cols, K)  # for normal_matrix
@@ -371,6 +382,15 @@ class _TransferSystem:
         c0[self.unpaired] = np.transpose(P[self.unpaired], (0, 2, 1))
         self._b0 = self._At_f @ c0.reshape(m * nj, 3)
         self.system_size = Nf
+
+    @property
+    def _L_ff(self):
+        """The normal matrix's free block (Nf, Nf), CSC with sorted, summed entries."""
+        if self._L_ff_csc is None:
+            L = self._L_ff_coo.tocsc()
+            L.sort_indices()
+            self._L_ff_csc = L
+        return self._L_ff_csc
 
     @property
     def normal_matrix(self):
