@@ -230,8 +230,9 @@ class _TransferSystem:
         self.timings["build"] = time.perf_counter() - t0
         if not self._factor_in_background:
             t1 = time.perf_counter()
-            self._factor = factorize(self._L_ff_coo, backend)
+            self._factor = factorize(self._L_ff_triplets, backend)
             self.timings["factor"] = time.perf_counter() - t1
+        del self._L_ff_triplets
         self.backend = self._factor.name
         self._source_rhs_ready = False
         self._work = _Workspace()
@@ -303,36 +304,49 @@ class _TransferSystem:
     def _n_unknowns(self):
         raise NotImplementedError
 
-    def _build_system(self):
-        """The normal matrix L = A^T W A restricted to the free unknowns (``_L_ff``, CSC), its
-        coupling to the fixed ones (``_L_fx``), ``_At_f`` = A^T's free rows and the identity
-        right-hand side ``_b0`` of unpaired triangles.
-
-        L is assembled from per-triangle element matrices ``w_t G_t^T G_t`` ((na+1)^2 entries per
-        triangle; G_t (nj, na+1) the triangle's rows of A), straight into its free/fixed blocks:
-        no sparse product A^T W A and no row/column selection of the whole matrix afterwards.
-        With ``factor_in_background`` the factorization starts as soon as the free block exists.
-        """
-        F, m, n = self.target_triangles, self.m, self.n
+    def _elements(self):
+        """Per usable target triangle (``ok_idx`` (mo,)): its unknowns ``tri_cols`` (mo, na+1)
+        (x1, x2, x3, and x4 = n + t for the full system), its rows of A ``G`` (mo, nj, na+1)
+        (G[t, j, a] multiplies unknown tri_cols[t, a]) and its element matrix of the normal matrix
+        ``K = w_t G_t^T G_t`` (mo, na+1, na+1); also the projections P (m, 3, nj)."""
+        F, n = self.target_triangles, self.n
         coef, P = self._operators(self._frames)
-        self._P = P
         na, nj = coef.shape[1], coef.shape[2]
-        self._nj = nj
-        N = self._n_unknowns()
         ok_idx = np.nonzero(self.ok_triangles)[0]
         mo = len(ok_idx)
-        # Columns per triangle: x1, x2, x3 (and x4 = n + t for the full system).
         tri_cols = np.empty((mo, na + 1), dtype=np.int64)
         tri_cols[:, :3] = F[ok_idx]
         if na == 3:
             tri_cols[:, 3] = n + ok_idx
         c = coef[ok_idx]  # (mo, na, nj)
-        G = np.empty((mo, nj, na + 1))  # the triangle's rows of A: G[t, j, a] on unknown tri_cols[t, a]
+        G = np.empty((mo, nj, na + 1))
         G[:, :, 0] = -c.sum(axis=1)
         G[:, :, 1:] = c.transpose(0, 2, 1)
+        Gw = G * self.weights[ok_idx, None, None]
+        K = Gw[:, 0, :, None] * G[:, 0, None, :]  # one outer product per row of G
+        for j in range(1, nj):
+            K += Gw[:, j, :, None] * G[:, j, None, :]
+        return ok_idx, tri_cols, G, K, P
+
+    def _build_system(self):
+        """The normal matrix L = A^T W A restricted to the free unknowns (``_L_ff``, CSC), its
+        coupling to the fixed ones (``_L_fx``), ``_At_f`` = A^T's free rows and the identity
+        right-hand side ``_b0`` of unpaired triangles.
+
+        L is assembled from the per-triangle element matrices (:meth:`_elements`) straight into
+        its free/fixed blocks: no sparse product A^T W A and no row/column selection of the
+        whole matrix afterwards. The factorization gets the free block as triplets with repeats
+        (its conversion sums them); with ``factor_in_background`` it starts as soon as they exist.
+        """
+        m, N = self.m, self._n_unknowns()
+        ok_idx, tri_cols, G, K, P = self._elements()
+        self._P = P
+        nj, e = G.shape[1], G.shape[2]
+        self._nj = nj
 
         # Unknown layout: vertices 0..n-1 (then fourth vertices). Fixed: pins; excluded: unsupported
         # vertices and fourth vertices of degenerate triangles (they appear in no equation).
+        n = self.n
         used = np.zeros(N, dtype=bool)
         used[:n] = self.supported
         if N > n:
@@ -345,34 +359,31 @@ class _TransferSystem:
         self._fixed = np.nonzero(fixed)[0]
         self._free_is_prefix = bool(len(self._free) == 0 or self._free[-1] == len(self._free) - 1)
         Nf, Nx = len(self._free), len(self._fixed)
+        idx = np.int32 if max(N, m * nj) < 2 ** 31 - 1 else np.int64
         # position of each unknown among the free (>= 0) or, as -1 - i, among the fixed ones
-        where = np.full(N, np.iinfo(np.int64).min, dtype=np.int64)
-        where[self._free] = np.arange(Nf)
-        where[self._fixed] = -1 - np.arange(Nx)
-        loc = where[tri_cols]  # (mo, na+1)
+        where = np.full(N, np.iinfo(idx).min, dtype=idx)
+        where[self._free] = np.arange(Nf, dtype=idx)
+        where[self._fixed] = -1 - np.arange(Nx, dtype=idx)
+        loc = where[tri_cols]  # (mo, e)
+        del where, tri_cols
 
-        # Element matrices w_t G_t^T G_t (one outer product per row of G) and their blocks of L.
-        Gw = G * self.weights[ok_idx, None, None]
-        K = Gw[:, 0, :, None] * G[:, 0, None, :]
-        for j in range(1, nj):
-            K += Gw[:, j, :, None] * G[:, j, None, :]
-        e = na + 1
         ri = np.repeat(loc, e, axis=1).reshape(-1)
         ci = np.tile(loc, (1, e)).reshape(-1)
         kv = K.reshape(-1)
         ff = (ri >= 0) & (ci >= 0)
-        # The free block as triplets with repeats (summed by the factorization's conversion; the
-        # CSC matrix _L_ff is made from them only on request), so the factorization can start now.
-        self._L_ff_coo = sp.coo_matrix((kv[ff], (ri[ff], ci[ff])), shape=(Nf, Nf))
-        self._L_ff_csc = None
+        L_ff = sp.coo_matrix((kv[ff], (ri[ff], ci[ff])), shape=(Nf, Nf))
+        del ff
         if self._factor_in_background:
-            self._factor = BackgroundFactor(self._L_ff_coo, self._backend, self.timings)
+            self._factor = BackgroundFactor(L_ff, self._backend, self.timings)
+        self._L_ff_triplets = L_ff  # for a factorization on this thread; dropped by __init__
         fx = (ri >= 0) & (ci < 0)
         self._L_fx = sp.csr_matrix((kv[fx], (ri[fx], -1 - ci[fx])), shape=(Nf, Nx))
-        self._element = (tri_cols, K)  # for normal_matrix
+        del ri, ci, kv, fx, K
+        self._L_ff = L_ff.tocsc()  # sorted, repeats summed
+        self._L_ff.sort_indices()
 
         # A^T restricted to the free unknowns: (Nf, m*nj), entry G[t, j, a] at (loc[t, a], t*nj + j).
-        row_ids = ok_idx[:, None] * nj + np.arange(nj)[None, :]  # (mo, nj)
+        row_ids = (ok_idx[:, None] * nj + np.arange(nj)[None, :]).astype(idx)  # (mo, nj)
         ar = np.broadcast_to(loc[:, None, :], G.shape).reshape(-1)
         ac = np.broadcast_to(row_ids[:, :, None], G.shape).reshape(-1)
         keep = ar >= 0
@@ -384,21 +395,12 @@ class _TransferSystem:
         self.system_size = Nf
 
     @property
-    def _L_ff(self):
-        """The normal matrix's free block (Nf, Nf), CSC with sorted, summed entries."""
-        if self._L_ff_csc is None:
-            L = self._L_ff_coo.tocsc()
-            L.sort_indices()
-            self._L_ff_csc = L
-        return self._L_ff_csc
-
-    @property
     def normal_matrix(self):
-        """The whole normal matrix A^T W A (N, N) CSR over every unknown (built on request)."""
-        tri_cols, K = self._element
-        N = self._n_unknowns()
-        rows = np.broadcast_to(tri_cols[:, :, None], K.shape).reshape(-1)
-        cols = np.broadcast_to(tri_cols[:, None, :], K.shape).reshape(-1)
+        """The whole normal matrix A^T W A (N, N) CSR over every unknown (assembled on request)."""
+        _, tri_cols, _, K, _ = self._elements()
+        N, e = self._n_unknowns(), K.shape[1]
+        rows = np.repeat(tri_cols, e, axis=1).reshape(-1)
+        cols = np.tile(tri_cols, (1, e)).reshape(-1)
         return sp.csr_matrix((K.reshape(-1), (rows, cols)), shape=(N, N))
 
     # ----------------------------------------------------------------- right-hand sides
