@@ -393,10 +393,13 @@ def cached_solver(Vt, Ft, Vs, Fs, corr):
     if solver is not None:
         return solver, True
     _solver_cache.clear()
-    # factored on a worker thread while transfer() makes the source operators and the first
-    # right-hand sides (issue 13's benchmark: the first run after Fit)
+    # Factored on a worker thread, which then also does the back-substitutions, while this
+    # thread reads the keys and makes the source operators, right-hand sides and placements
+    # (issue 13's benchmark, the first run after Fit). SuperLU, not cholespy: cholespy holds the
+    # GIL while it factors and solves, so nothing runs beside it; SuperLU releases it. Measured
+    # (first run, 2-core machine with both cores free): 0.43 s with SuperLU, 0.47 s with cholespy.
     solver = TransferSolver(Vt, Ft, corr.pairs, source_vertices=Vs, source_triangles=Fs,
-                            backend="auto", motion_scale=scale, source_map=smap,
+                            backend="superlu", motion_scale=scale, source_map=smap,
                             factor_in_background=True)
     _solver_cache[key] = solver
     return solver, False

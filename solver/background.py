@@ -1,10 +1,13 @@
 """A sparse factorization computed on a worker thread (issue 13: the first transfer's factor
 overlaps the right-hand sides).
 
-CHOLMOD (cholespy) and SuperLU release the GIL while they factor, so on a machine with a free
-core the factorization of a transfer system costs no wall time as long as the caller has other
-work meanwhile: the transfer's one-off source operators and the first frames' right-hand sides
-(measured on the 2-core development machine: 0.55 s of factor + numpy work in 0.35 s).
+A thread only helps when the factorization releases the GIL: scipy's SuperLU does (its
+factorization and back-substitutions run beside numpy work on the caller's thread), cholespy
+does not (measured: a pure-Python loop on another thread stalls for 330 of a 395 ms CHOLMOD
+factorization, and for most of each back-substitution). So the transfer with the background
+factor is fastest with ``backend="superlu"`` on a machine with a free core (the shape-key job,
+22k target vertices: 0.43 s against 0.47 s with cholespy); with cholespy it costs about what the
+one-thread path costs.
 
 :class:`BackgroundFactor` has the interface of :func:`.backends.factorize`'s result (``name``,
 ``solve(B)``); ``solve`` waits for the factorization and raises what it raised (for example the
@@ -13,7 +16,7 @@ work meanwhile: the transfer's one-off source operators and the first frames' ri
 import threading
 import time
 
-from .backends import factorize, resolve_backend
+from .backends import _single_threaded_blas, factorize, resolve_backend
 
 
 class BackgroundFactor:
@@ -39,7 +42,10 @@ class BackgroundFactor:
     def _run(self, L, backend):
         t0 = time.perf_counter()
         try:
-            self._factor = factorize(L, backend)
+            # one BLAS thread: the caller's thread uses the other core (SuperLU's factorization of
+            # a 22k-vertex system: 72 ms with one thread, 100 ms with two beside numpy work)
+            with _single_threaded_blas():
+                self._factor = factorize(L, backend)
         except BaseException as exc:  # re-raised on the caller's thread by result()
             self._error = exc
         finally:

@@ -230,9 +230,8 @@ class _TransferSystem:
         self.timings["build"] = time.perf_counter() - t0
         if not self._factor_in_background:
             t1 = time.perf_counter()
-            self._factor = factorize(self._L_ff_triplets, backend)
+            self._factor = factorize(self._L_ff, backend)
             self.timings["factor"] = time.perf_counter() - t1
-        del self._L_ff_triplets
         self.backend = self._factor.name
         self._source_rhs_ready = False
         self._work = _Workspace()
@@ -335,8 +334,8 @@ class _TransferSystem:
 
         L is assembled from the per-triangle element matrices (:meth:`_elements`) straight into
         its free/fixed blocks: no sparse product A^T W A and no row/column selection of the
-        whole matrix afterwards. The factorization gets the free block as triplets with repeats
-        (its conversion sums them); with ``factor_in_background`` it starts as soon as they exist.
+        whole matrix afterwards. With ``factor_in_background`` the factorization starts as soon
+        as the free block exists.
         """
         m, N = self.m, self._n_unknowns()
         ok_idx, tri_cols, G, K, P = self._elements()
@@ -371,16 +370,16 @@ class _TransferSystem:
         ci = np.tile(loc, (1, e)).reshape(-1)
         kv = K.reshape(-1)
         ff = (ri >= 0) & (ci >= 0)
-        L_ff = sp.coo_matrix((kv[ff], (ri[ff], ci[ff])), shape=(Nf, Nf))
+        # CSC with sorted, summed entries. (Handed unsorted triplets with repeats, cholespy
+        # holds the GIL for most of its factorization: measured, 330 of 395 ms.)
+        self._L_ff = sp.csc_matrix((kv[ff], (ri[ff], ci[ff])), shape=(Nf, Nf))
+        self._L_ff.sort_indices()
         del ff
         if self._factor_in_background:
-            self._factor = BackgroundFactor(L_ff, self._backend, self.timings)
-        self._L_ff_triplets = L_ff  # for a factorization on this thread; dropped by __init__
+            self._factor = BackgroundFactor(self._L_ff, self._backend, self.timings)
         fx = (ri >= 0) & (ci < 0)
         self._L_fx = sp.csr_matrix((kv[fx], (ri[fx], -1 - ci[fx])), shape=(Nf, Nx))
         del ri, ci, kv, fx, K
-        self._L_ff = L_ff.tocsc()  # sorted, repeats summed
-        self._L_ff.sort_indices()
 
         # A^T restricted to the free unknowns: (Nf, m*nj), entry G[t, j, a] at (loc[t, a], t*nj + j).
         row_ids = (ok_idx[:, None] * nj + np.arange(nj)[None, :]).astype(idx)  # (mo, nj)
@@ -651,10 +650,11 @@ class _TransferSystem:
                 self.timings["rhs"] = self.timings.get("rhs", 0.0) + t_rhs
                 place(start, kb, d, g, self._solve_free(b, kb, pins(start, kb)))
             return X[0] if single else X
-        # Two threads (numpy, scipy's sparse products and the factor's solves release the GIL):
-        # a worker does the back-substitutions in order (after a background factorization),
-        # this thread the right-hand sides of the next batches and the placement of the solved
-        # ones. At most _IN_FLIGHT batches are queued, so memory stays bounded on long shots.
+        # Two threads: a worker does the back-substitutions in order (after a background
+        # factorization), this thread the right-hand sides of the next batches and the placement
+        # of the solved ones. They overlap where the back-substitution releases the GIL (SuperLU;
+        # cholespy holds it, see background.py). At most _IN_FLIGHT batches are queued, so memory
+        # stays bounded on long shots.
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="deformation-transfer-solve")
         queued = deque()
         try:
