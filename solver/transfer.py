@@ -16,6 +16,7 @@ coordinate is a right-hand-side column of one batched back-substitution. Each co
 component has one vertex fixed internally (so the matrix is never singular) and is then translated so
 that its area-weighted centroid moves like the centroid of the source triangles paired with it.
 """
+import contextlib
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -24,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .background import BackgroundFactor
-from .backends import factorize
+from .backends import _single_threaded_blas, factorize
 from .errors import CorrespondenceError, MeshError
 from .gradients import invert_frames, triangle_frames
 from .mesh import as_triangles, as_vertices, triangle_areas, triangle_quality, vertex_components
@@ -32,7 +33,8 @@ from .mesh import as_triangles, as_vertices, triangle_areas, triangle_quality, v
 # Frames per right-hand-side batch: bounds memory on long shots (k x K x 3 x 3 doubles per batch).
 FRAME_BATCH = 16
 _OFFSET_CHUNK = 1 << 14      # (triangle, frame) entries per chunk of fourth-vertex offsets
-_IN_FLIGHT = 3               # frame batches queued for the solving thread of transfer()
+_IN_FLIGHT = 4               # frame batches queued for the solving thread of transfer() ...
+_IN_FLIGHT_BYTES = 64 << 20  # ... within this many bytes of right-hand sides (at least one batch)
 
 
 def _frame_quality(frames):
@@ -637,11 +639,13 @@ class _TransferSystem:
             return pinned_positions if pinned_positions is None or np.ndim(pinned_positions) == 2 \
                 else np.asarray(pinned_positions)[start:start + kb]
 
+        done = [0]
+
         def place(start, kb, d, g, solved):
             self._place(*solved, kb, d, g, out=X[start:start + kb])
+            done[0] += kb
             if progress is not None:
-                stop = start + kb
-                progress(min(1.0, stop / len(Xs)), f"solved frame {stop} of {len(Xs)}")
+                progress(min(1.0, done[0] / len(Xs)), f"solved frame {done[0]} of {len(Xs)}")
 
         starts = range(0, len(Xs), FRAME_BATCH)
         if len(starts) < 2 and not isinstance(self._factor, BackgroundFactor):
@@ -653,24 +657,39 @@ class _TransferSystem:
         # Two threads: a worker does the back-substitutions in order (after a background
         # factorization), this thread the right-hand sides of the next batches and the placement
         # of the solved ones. They overlap where the back-substitution releases the GIL (SuperLU;
-        # cholespy holds it, see background.py). At most _IN_FLIGHT batches are queued, so memory
-        # stays bounded on long shots.
+        # cholespy holds it, see background.py). With SuperLU, whose solve is reentrant, this
+        # thread also takes queued batches the worker has not started once it has made every
+        # right-hand side (cholespy's solve shares one workspace: never two at a time). Queued
+        # batches are bounded by _IN_FLIGHT_BYTES (at least one), so memory stays bounded.
+        steal = self._factor.name == "superlu"
+        batch_bytes = 8.0 * self.system_size * 3 * min(FRAME_BATCH, len(Xs))
+        in_flight = int(max(1, min(_IN_FLIGHT, _IN_FLIGHT_BYTES // max(batch_bytes, 1.0))))
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="deformation-transfer-solve")
         queued = deque()
-        try:
-            for start in starts:
-                b, d, g, kb, t_rhs = right_hand_side(start)
-                self.timings["rhs"] = self.timings.get("rhs", 0.0) + t_rhs
-                queued.append((start, kb, d, g, pool.submit(self._solve_free, b, kb, pins(start, kb))))
-                del b
-                while len(queued) >= _IN_FLIGHT or (queued and queued[0][-1].done()):
-                    *head, fut = queued.popleft()
-                    place(*head, fut.result())
-            while queued:
-                *head, fut = queued.popleft()
-                place(*head, fut.result())
-        finally:  # also on cancel (progress raised) or an error: drop what is still queued
-            pool.shutdown(wait=False, cancel_futures=True)
+        # one BLAS thread around the whole pipeline: each SuperLU solve limits it again, and the
+        # nested limits of two threads then save and restore the same value
+        blas = _single_threaded_blas() if steal else contextlib.nullcontext()
+        with blas:
+            try:
+                for start in starts:
+                    b, d, g, kb, t_rhs = right_hand_side(start)
+                    self.timings["rhs"] = self.timings.get("rhs", 0.0) + t_rhs
+                    pp = pins(start, kb)
+                    queued.append((start, kb, d, g, b, pp, pool.submit(self._solve_free, b, kb, pp)))
+                    del b
+                    while len(queued) >= in_flight or (queued and queued[0][-1].done()):
+                        start_, kb_, d_, g_, _, _, fut = queued.popleft()
+                        place(start_, kb_, d_, g_, fut.result())
+                while queued:
+                    if steal and len(queued) > 1 and queued[-1][-1].cancel():
+                        start_, kb_, d_, g_, b_, pp_, _ = queued.pop()
+                        place(start_, kb_, d_, g_, self._solve_free(b_, kb_, pp_))
+                        continue
+                    start_, kb_, d_, g_, _, _, fut = queued.popleft()
+                    place(start_, kb_, d_, g_, fut.result())
+            finally:  # also on cancel (progress raised) or an error: drop what is queued; with
+                # the BLAS limit, wait for a running solve so that it ends inside the limit
+                pool.shutdown(wait=steal, cancel_futures=True)
         return X[0] if single else X
 
 

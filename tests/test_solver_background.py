@@ -112,3 +112,25 @@ def test_normal_matrix_is_at_w_a_and_its_free_block_is_factored():
     assert np.abs(solver._L_ff.toarray() - L[np.ix_(free, free)]).max() < 1e-12 * scale
     assert np.abs(solver._L_fx.toarray() - L[np.ix_(free, fixed)]).max() < 1e-12 * scale
     assert np.abs(solver._At_f.toarray() - A.T.toarray()[free]).max() < 1e-12 * np.abs(A).max()
+
+
+@pytest.mark.parametrize("cancel", [False, True])
+def test_superlu_pipeline_leaves_the_blas_thread_limits_as_they_were(cancel):
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    before = [(i["filepath"], i["num_threads"]) for i in threadpoolctl.threadpool_info()]
+    V, F = icosphere(2)
+    frames = wobble(V, 4 * transfer.FRAME_BATCH + 5)
+    solver = TransferSolver(V, F, None, source_vertices=V, source_triangles=F, backend="superlu",
+                            factor_in_background=True)
+
+    def progress(fraction, message):
+        if cancel and fraction > 0.3:
+            raise Cancelled("Cancelled by the user")
+    if cancel:
+        with pytest.raises(Cancelled):
+            solver.transfer(frames, progress=progress)
+    else:
+        X = solver.transfer(frames, progress=progress)
+        assert np.abs(X - frames).max() < 1e-8
+    after = [(i["filepath"], i["num_threads"]) for i in threadpoolctl.threadpool_info()]
+    assert after == before
