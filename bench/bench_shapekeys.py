@@ -13,8 +13,11 @@ thread, wall clock):
   plan of what to write (Blender -> numpy);
 - solve: building the target's transfer system, then ``TransferSolver.transfer`` of the 52
   poses (waiting for the factorization, the source operators, right-hand sides,
-  back-substitutions, placement).  Its phases are the solver's own seconds; they overlap (the
-  factorization and the back-substitutions run on a worker thread, see solver/background.py);
+  back-substitutions, placement).  Its phases are the solver's own seconds; they overlap: the
+  job factors with SuperLU on a worker thread, which then back-substitutes batch after batch
+  while the job's thread reads the keys and makes the source operators, right-hand sides and
+  placements (and solves the last queued batches itself), see solver/background.py.  The
+  overlap needs a free second core: on a loaded machine the figures grow towards the sum;
 - write: the 52 target keys (numpy -> Blender); other: the rest of the job (world to local,
   checks); total: the whole Transfer.
 

@@ -16,7 +16,6 @@ coordinate is a right-hand-side column of one batched back-substitution. Each co
 component has one vertex fixed internally (so the matrix is never singular) and is then translated so
 that its area-weighted centroid moves like the centroid of the source triangles paired with it.
 """
-import contextlib
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -648,28 +647,26 @@ class _TransferSystem:
                 progress(min(1.0, done[0] / len(Xs)), f"solved frame {done[0]} of {len(Xs)}")
 
         starts = range(0, len(Xs), FRAME_BATCH)
-        if len(starts) < 2 and not isinstance(self._factor, BackgroundFactor):
+        # cholespy holds the GIL in its solves: a second thread would only add hand-overs
+        if len(starts) < 2 or self._factor.name != "superlu":
             for start in starts:
                 b, d, g, kb, t_rhs = right_hand_side(start)
                 self.timings["rhs"] = self.timings.get("rhs", 0.0) + t_rhs
                 place(start, kb, d, g, self._solve_free(b, kb, pins(start, kb)))
             return X[0] if single else X
-        # Two threads: a worker does the back-substitutions in order (after a background
-        # factorization), this thread the right-hand sides of the next batches and the placement
-        # of the solved ones. They overlap where the back-substitution releases the GIL (SuperLU;
-        # cholespy holds it, see background.py). With SuperLU, whose solve is reentrant, this
-        # thread also takes queued batches the worker has not started once it has made every
-        # right-hand side (cholespy's solve shares one workspace: never two at a time). Queued
-        # batches are bounded by _IN_FLIGHT_BYTES (at least one), so memory stays bounded.
-        steal = self._factor.name == "superlu"
+        # SuperLU (it releases the GIL): two threads. A worker does the back-substitutions in
+        # order (after a background factorization), this thread the right-hand sides of the next
+        # batches and the placement of the solved ones, and, once it has made every right-hand
+        # side, it also solves queued batches the worker has not started (SuperLU's solve is
+        # reentrant; cholespy's shares one workspace). Queued batches are bounded by
+        # _IN_FLIGHT_BYTES (at least one), so memory stays bounded on long shots.
         batch_bytes = 8.0 * self.system_size * 3 * min(FRAME_BATCH, len(Xs))
         in_flight = int(max(1, min(_IN_FLIGHT, _IN_FLIGHT_BYTES // max(batch_bytes, 1.0))))
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="deformation-transfer-solve")
         queued = deque()
         # one BLAS thread around the whole pipeline: each SuperLU solve limits it again, and the
         # nested limits of two threads then save and restore the same value
-        blas = _single_threaded_blas() if steal else contextlib.nullcontext()
-        with blas:
+        with _single_threaded_blas():
             try:
                 for start in starts:
                     b, d, g, kb, t_rhs = right_hand_side(start)
@@ -681,15 +678,15 @@ class _TransferSystem:
                         start_, kb_, d_, g_, _, _, fut = queued.popleft()
                         place(start_, kb_, d_, g_, fut.result())
                 while queued:
-                    if steal and len(queued) > 1 and queued[-1][-1].cancel():
+                    if len(queued) > 1 and queued[-1][-1].cancel():
                         start_, kb_, d_, g_, b_, pp_, _ = queued.pop()
                         place(start_, kb_, d_, g_, self._solve_free(b_, kb_, pp_))
                         continue
                     start_, kb_, d_, g_, _, _, fut = queued.popleft()
                     place(start_, kb_, d_, g_, fut.result())
-            finally:  # also on cancel (progress raised) or an error: drop what is queued; with
-                # the BLAS limit, wait for a running solve so that it ends inside the limit
-                pool.shutdown(wait=steal, cancel_futures=True)
+            finally:  # also on cancel (progress raised) or an error: drop what is queued, and
+                # wait for a running solve so that it ends inside the BLAS limit
+                pool.shutdown(wait=True, cancel_futures=True)
         return X[0] if single else X
 
 

@@ -47,13 +47,14 @@ def test_background_factor_and_pipeline_give_the_exact_frames(backend):
     assert np.abs(Y - exact[3]).max() < 1e-8 * diag
 
 
-def test_pipeline_with_pins_and_one_batch_matches_the_frames():
+@pytest.mark.parametrize("backend", ["superlu", "auto"])
+def test_pipeline_with_pins_matches_the_frames(backend):
     V, F = icosphere(2)
     frames = wobble(V, 2 * transfer.FRAME_BATCH + 3)
     pins = np.array([30, 5, 30, 12])
     pos = frames[:, pins] + 0.0
     solver = TransferSolver(V, F, None, source_vertices=V, source_triangles=F, pinned=pins,
-                            factor_in_background=True)
+                            backend=backend, factor_in_background=True)
     X = solver.transfer(frames, pinned_positions=pos)
     assert np.array_equal(X[:, pins], pos)
     assert np.abs(X - frames).max() < 1e-8
@@ -72,10 +73,12 @@ def test_a_factorization_error_reaches_the_caller(monkeypatch):
         TransferSolver(V, F, None, backend="magic", factor_in_background=True)
 
 
-def test_cancel_during_the_pipeline_stops_and_the_solver_stays_usable():
+@pytest.mark.parametrize("backend", ["superlu", "auto"])
+def test_cancel_during_the_pipeline_stops_and_the_solver_stays_usable(backend):
     V, F = icosphere(2)
     frames = wobble(V, 5 * transfer.FRAME_BATCH)
-    solver = TransferSolver(V, F, None, source_vertices=V, source_triangles=F, factor_in_background=True)
+    solver = TransferSolver(V, F, None, source_vertices=V, source_triangles=F, backend=backend,
+                            factor_in_background=True)
     calls = []
 
     def progress(fraction, message):
