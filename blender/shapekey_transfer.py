@@ -97,13 +97,29 @@ def chosen_names(settings, src, pattern=None):
 
 
 # ------------------------------------------------------------------------------ reading
-def _co(kb, n, owner):
-    if len(kb.data) != n:
-        raise BlenderInputError(f"The shape key '{kb.name}' of '{owner}' has {len(kb.data)} vertices, "
+def _points(kb, n, owner):
+    """The key's point collection, checked to have ``n`` points.  ``ShapeKey.points`` (Blender
+    4.1+) is the bulk-access view of the key's coordinates: its ``foreach_get``/``foreach_set``
+    of a float32 buffer is one copy, where ``ShapeKey.data`` goes point by point (about 2 ms
+    per key of 22,000 vertices, a fifth of the shape-key benchmark)."""
+    pts = kb.points
+    if len(pts) != n:
+        raise BlenderInputError(f"The shape key '{kb.name}' of '{owner}' has {len(pts)} vertices, "
                                 f"the mesh has {n}")
-    a = np.empty(n * 3, dtype=np.float32)
-    kb.data.foreach_get("co", a)
-    return a.reshape(n, 3)
+    return pts
+
+
+def _co(kb, n, owner, out=None):
+    """The key's coordinates ``(n, 3)`` float32 (into ``out``, C-contiguous float32, if given)."""
+    pts = _points(kb, n, owner)
+    a = np.empty((n, 3), dtype=np.float32) if out is None else out
+    pts.foreach_get("co", a.reshape(-1))
+    return a
+
+
+def _set_co(kb, co):
+    """Write ``co`` (n, 3) C-contiguous float32 into the key (the count checked by the caller)."""
+    kb.points.foreach_set("co", co.reshape(-1))
 
 
 def read_source_keys(src, names):
@@ -121,17 +137,16 @@ def read_source_keys(src, names):
     except ShapeKeyError as exc:
         raise BlenderInputError(f"'{src.name}': {exc}") from None
     n = len(src.data.vertices)
-    basis = _co(ref, n, src.name).astype(np.float64)
-    cache = {}
-
-    def co(name):
-        if name == ref.name:
-            return basis
-        if name not in cache:
-            cache[name] = _co(key.key_blocks[name], n, src.name)
-        return cache[name]
-    K = np.stack([co(nm) for nm in order]).astype(np.float64)
-    R = np.stack([co(relmap[nm]) for nm in order]).astype(np.float64)
+    # every key needed (the chosen ones and the keys they are relative to) read once, straight
+    # into one float32 block; row 0 is the Basis
+    need = [ref.name] + list(order) + sorted({relmap[nm] for nm in order} - set(order) - {ref.name})
+    row = {nm: i for i, nm in enumerate(need)}
+    block = np.empty((len(need), n, 3), dtype=np.float32)
+    for nm, i in row.items():
+        _co(ref if i == 0 else key.key_blocks[nm], n, src.name, out=block[i])
+    basis = block[0].astype(np.float64)
+    K = block[[row[nm] for nm in order]]
+    R = block[[row[relmap[nm]] for nm in order]]
     groups = {nm: key.key_blocks[nm].vertex_group for nm in order}
     W = None
     if any(g and src.vertex_groups.get(g) is not None for g in groups.values()):
@@ -324,7 +339,8 @@ def write_keys(tgt, src, order, info, poses_local, actions, owned):
         else:
             kb = key.key_blocks[name]
         kb.relative_key = rel_kb
-        kb.data.foreach_set("co", data.ravel())
+        _points(kb, n, tgt.name)
+        _set_co(kb, data)
         if act in ('NEW', 'OVERWRITE'):
             kb.slider_max = 10.0
             kb.slider_min = meta["slider_min"]
@@ -352,7 +368,8 @@ _solver_cache = {}
 
 
 def clear_solver_cache():
-    """Drop the cached factorizations (the add-on is unregistered)."""
+    """Forget the kept solver (the next transfer builds and factors its system again; also when
+    the add-on is unregistered)."""
     _solver_cache.clear()
 
 
@@ -377,8 +394,14 @@ def cached_solver(Vt, Ft, Vs, Fs, corr):
     if solver is not None:
         return solver, True
     _solver_cache.clear()
+    # Factored on a worker thread, which then also does the back-substitutions, while this
+    # thread reads the keys and makes the source operators, right-hand sides and placements
+    # (issue 13's benchmark, the first run after Fit). SuperLU, not cholespy: cholespy holds the
+    # GIL while it factors and solves, so nothing runs beside it; SuperLU releases it. Measured
+    # (first run, 2-core machine with both cores free): 0.43 s with SuperLU, 0.47 s with cholespy.
     solver = TransferSolver(Vt, Ft, corr.pairs, source_vertices=Vs, source_triangles=Fs,
-                            backend="auto", motion_scale=scale, source_map=smap)
+                            backend="superlu", motion_scale=scale, source_map=smap,
+                            factor_in_background=True)
     _solver_cache[key] = solver
     return solver, False
 
@@ -398,28 +421,36 @@ def transfer_job(scene, view_layer=None, pattern=None):
                                 "source Reference to 'Undeformed mesh' (and Fit again)")
     t0 = time.perf_counter()
     names = chosen_names(settings, src, pattern)
-    order, info, poses_local, _basis = read_source_keys(src, names)
     Ms = geometry.matrix_to_numpy(src.matrix_world)
     Vs, Fs = geometry.read_rest(src)
     Vt, Ft = geometry.read_rest(tgt)
     corr = pipeline.load_correspondence(scene, src, tgt, settings, Vs, Fs, Vt, Ft)
-    if len(Vs) != poses_local.shape[1] or corr.source_counts[0] != len(Vs):
+    if corr.source_counts[0] != len(Vs):
+        raise BlenderInputError(f"Stale correspondence: made for {corr.source_counts[0]} source "
+                                f"vertices, '{src.name}' has {len(Vs)}: Fit again")
+    # The solver first (it reads nothing from the scene): a new one factors its system on a
+    # worker thread while the keys are read here and the right-hand sides are made in the work.
+    t1 = time.perf_counter()
+    solver, cached = cached_solver(Vt, Ft, Vs, Fs, corr)
+    t_build = time.perf_counter() - t1
+    before = dict(solver.timings) if cached else {}  # the solver's phase seconds add up over runs
+    order, info, poses_local, _basis = read_source_keys(src, names)
+    if len(Vs) != poses_local.shape[1]:
         raise BlenderInputError(f"Stale correspondence: made for {corr.source_counts[0]} source "
                                 f"vertices, '{src.name}' has {len(Vs)}: Fit again")
     actions, owned = plan(tgt, order, info, bool(settings.shape_keys.overwrite_user_keys))
     poses_world = affine(Ms, poses_local)
     n_src, n_tgt = len(src.data.vertices), len(tgt.data.vertices)
-    t_read = time.perf_counter() - t0
+    t_read = time.perf_counter() - t0 - t_build
     yield Step(0.3, f"Read {len(order)} shape keys")
 
     def work(progress):
-        t1 = time.perf_counter()
-        solver, cached = cached_solver(Vt, Ft, Vs, Fs, corr)
-        t_factor = time.perf_counter() - t1
+        t2 = time.perf_counter()
         progress(0.5, "Solving")
         out = solver.transfer(poses_world, progress=progress)
-        return out, time.perf_counter() - t1, t_factor, cached
-    world, t_solve, t_factor, cached = yield Work(work, "Solving shape-key transfer")
+        return out, time.perf_counter() - t2
+    world, t_transfer = yield Work(work, "Solving shape-key transfer")
+    t_solve = t_build + t_transfer
     pipeline.recheck_counts(settings, src, tgt, n_src, n_tgt)
     world = np.asarray(world)
     if not np.all(np.isfinite(world)):
@@ -430,7 +461,13 @@ def transfer_job(scene, view_layer=None, pattern=None):
     live_guard.stop(tgt)  # as a Bake: a live target is restored (Live off) before its keys are written
     res = write_keys(tgt, src, order, info, local, actions, owned)
     t_write = time.perf_counter() - t2
-    timings = {"read_s": t_read, "solve_s": t_solve, "factor_s": t_factor, "factor_cached": cached,
+    # solve_s: wall seconds in the solver (building the system, then transfer(): waiting for the
+    # factor, source operators, right-hand sides, back-substitutions, placement); phases: the
+    # solver's own seconds per phase, which overlap (the factor and the back-substitutions run
+    # on a worker thread), for this run when the solver was new (else its first run's)
+    timings = {"read_s": t_read, "solve_s": t_solve, "build_s": t_build, "factor_cached": cached,
+               "factor_s": 0.0 if cached else solver.timings.get("factor", 0.0),
+               "phases": {k: v - before.get(k, 0.0) for k, v in solver.timings.items()},
                "write_s": t_write, "total_s": time.perf_counter() - t0, "keys": len(order)}
     settings.transfer_timings = (f"{len(order)} shape keys: read {t_read:.2f} s, solve {t_solve:.2f} s, "
                                  f"write {t_write:.2f} s")

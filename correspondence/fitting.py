@@ -239,7 +239,7 @@ class _FitSystem:
         # each weight step only rewrites the diagonal
         is_fixed = np.zeros(N, dtype=bool)
         is_fixed[fixed] = True
-        self.split = FixedFreeSplit(K.tocsc(), np.flatnonzero(~is_fixed), np.asarray(fixed, dtype=np.int64))
+        self.split = FixedFreeSplit.of_matrix(K.tocsc(), np.flatnonzero(~is_fixed), np.asarray(fixed, dtype=np.int64))
         self.free, self.fixed = self.split.free, self.split.fixed
         nf = self.free.size
         self.K_ff, self.diag_pos = with_stored_diagonal(self.split.K_ff)

@@ -8,13 +8,17 @@ This module owns:
   (scipy's SuperLU in symmetric mode, always available);
 * the ``"auto"`` rule (:func:`resolve_backend`), one rule for every caller;
 * the BLAS thread limit (:func:`single_threaded_blas`), applied around every factor and solve;
-* the split of the unknowns into free and fixed ones (:class:`FixedFreeSplit`).
+* the split of the unknowns into free and fixed ones (:class:`FixedFreeSplit`);
+* a factorization on a worker thread (:class:`BackgroundFactor`, issue 13: the first transfer's
+  factor overlaps its right-hand sides).
 
 Every factor has ``name``, ``solve(B)`` for B (N,) or (N, k) -> same shape, and
 ``refactor(data)`` for new values on the same sparsity pattern (``data`` aligned with the CSC
 ``A.data`` the factor was made from; the multifrontal backend keeps its symbolic analysis).
 """
 import contextlib
+import threading
+import time
 
 import numpy as np
 import scipy.sparse as sp
@@ -207,17 +211,52 @@ class FixedFreeSplit:
 
     free (f,), fixed (q,): disjoint sorted int64 index arrays (unknowns in neither take no part:
     loose vertices, fourth vertices of skipped triangles). ``K_ff`` (f, f) CSC (sorted indices) is
-    what gets factored; ``K_fx`` (f, q) CSR moves the fixed values to the right-hand side.
+    what gets factored; ``K_fx`` (f, q) CSR moves the fixed values to the right-hand side. Made from
+    the whole matrix (:meth:`of_matrix`) or straight from element matrices (:meth:`of_elements`).
     """
 
-    def __init__(self, K, free, fixed):
+    def __init__(self, free, fixed, K_ff, K_fx):
         self.free = np.asarray(free, dtype=np.int64)
         self.fixed = np.asarray(fixed, dtype=np.int64)
         self.free_is_prefix = bool(len(self.free) == 0 or self.free[-1] == len(self.free) - 1)
-        K_f = sp.csr_matrix(K)[self.free]
-        self.K_ff = K_f[:, self.free].tocsc()
-        self.K_ff.sort_indices()
-        self.K_fx = K_f[:, self.fixed].tocsr()
+        self.K_ff, self.K_fx = K_ff, K_fx
+
+    @classmethod
+    def of_matrix(cls, K, free, fixed):
+        """The split of the assembled (N, N) sparse matrix K."""
+        free, fixed = np.asarray(free, dtype=np.int64), np.asarray(fixed, dtype=np.int64)
+        K_f = sp.csr_matrix(K)[free]
+        K_ff = K_f[:, free].tocsc()
+        K_ff.sort_indices()
+        return cls(free, fixed, K_ff, K_f[:, fixed].tocsr())
+
+    @classmethod
+    def of_elements(cls, n_unknowns, cols, K_e, free, fixed):
+        """The split of K = sum over elements e of K_e[e] at rows/columns ``cols[e]``, assembled
+        straight into its blocks (no whole matrix, no row/column selection afterwards).
+
+        cols (E, a) int unknowns per element, K_e (E, a, a) element matrices. Also returns
+        ``loc`` (E, a): each element unknown's index among the free ones (>= 0), ``-1 - i`` for
+        the i-th fixed one, a large negative number for unknowns in neither.
+        """
+        free, fixed = np.asarray(free, dtype=np.int64), np.asarray(fixed, dtype=np.int64)
+        Nf, Nx, a = len(free), len(fixed), K_e.shape[1]
+        idx = np.int32 if max(n_unknowns, K_e.size) < 2 ** 31 - 1 else np.int64
+        where = np.full(n_unknowns, np.iinfo(idx).min, dtype=idx)
+        where[free] = np.arange(Nf, dtype=idx)
+        where[fixed] = -1 - np.arange(Nx, dtype=idx)
+        loc = where[cols]
+        ri = np.repeat(loc, a, axis=1).reshape(-1)
+        ci = np.tile(loc, (1, a)).reshape(-1)
+        kv = K_e.reshape(-1)
+        ff = (ri >= 0) & (ci >= 0)
+        # CSC with sorted, summed entries (handed unsorted triplets with repeats, cholespy holds
+        # the GIL for most of its factorization: measured, 330 of 395 ms)
+        K_ff = sp.csc_matrix((kv[ff], (ri[ff], ci[ff])), shape=(Nf, Nf))
+        K_ff.sort_indices()
+        fx = (ri >= 0) & (ci < 0)
+        K_fx = sp.csr_matrix((kv[fx], (ri[fx], -1 - ci[fx])), shape=(Nf, Nx))
+        return cls(free, fixed, K_ff, K_fx), loc
 
     def reduce(self, b, x_fixed):
         """Right-hand side of the free unknowns: b (f, c) minus K_fx @ x_fixed (q, c)."""
@@ -245,3 +284,63 @@ def with_stored_diagonal(A):
     diag_pos = np.flatnonzero(A.indices == colidx)
     assert diag_pos.size == n
     return A, diag_pos
+
+
+# ------------------------------------------------------------------ a factor made on a worker thread
+# A thread only helps when the factorization releases the GIL: scipy's SuperLU does (its
+# factorization and back-substitutions run beside numpy work on the caller's thread), cholespy
+# does not (measured: a pure-Python loop on another thread stalls for 330 of a 395 ms CHOLMOD
+# factorization, and for most of each back-substitution). So the transfer with the background
+# factor is fastest with ``backend="superlu"`` on a machine with a free core (the shape-key job,
+# 22k target vertices: 0.43 s against 0.47 s with cholespy); with cholespy it costs about what the
+# one-thread path costs.
+
+class BackgroundFactor:
+    """``factorize(L, backend)`` started on a daemon thread at construction.
+
+    L: scipy sparse (N, N) SPD matrix (not modified; the caller must not modify it either until
+    :meth:`result` returns). ``timings``: optional dict; ``timings["factor"]`` is set to the
+    seconds the factorization took on the worker (not the wall time it cost the caller).
+    The backend name is resolved (and an unknown or missing backend refused, ``ValueError``)
+    at once, on the caller's thread.
+    """
+
+    def __init__(self, L, backend="auto", timings=None, positions=None):
+        self.name = resolve_backend(backend) if L.shape[0] else "none"
+        self._timings = timings
+        self._factor = None
+        self._error = None
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(L, backend, positions), daemon=True,
+                                        name="deformation-transfer-factor")
+        self._thread.start()
+
+    def _run(self, L, backend, positions):
+        t0 = time.perf_counter()
+        try:
+            # one BLAS thread: the caller's thread uses the other core (SuperLU's factorization of
+            # a 22k-vertex system: 72 ms with one thread, 100 ms with two beside numpy work)
+            with single_threaded_blas():
+                self._factor = factorize(L, backend, positions)
+        except BaseException as exc:  # re-raised on the caller's thread by result()
+            self._error = exc
+        finally:
+            if self._timings is not None:
+                self._timings["factor"] = time.perf_counter() - t0
+            self._done.set()
+
+    @property
+    def ready(self):
+        """True once the factorization has finished (successfully or not)."""
+        return self._done.is_set()
+
+    def result(self):
+        """The factorization (waits for it); raises the factorization's error, if any."""
+        self._done.wait()
+        if self._error is not None:
+            raise self._error
+        return self._factor
+
+    def solve(self, B):
+        """``result().solve(B)``: (N,) or (N, c) right-hand sides -> solutions of the same shape."""
+        return self.result().solve(B)

@@ -17,6 +17,8 @@ component has one vertex fixed internally (so the matrix is never singular) and 
 that its area-weighted centroid moves like the centroid of the source triangles paired with it.
 """
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import scipy.sparse as sp
@@ -25,11 +27,13 @@ from .errors import CorrespondenceError, MeshError
 from .gradients import invert_frames, triangle_frames
 from .mesh import (as_triangles, as_vertices, bounding_box_diagonal, degenerate_edges, degenerate_triangles,
                    triangle_areas, triangle_centroids, vertex_components)
-from .sparse import FixedFreeSplit, factorize
+from .sparse import BackgroundFactor, FixedFreeSplit, factorize, single_threaded_blas
 
 # Frames per right-hand-side batch: bounds memory on long shots (k x K x 3 x 3 doubles per batch).
 FRAME_BATCH = 16
 _OFFSET_CHUNK = 1 << 14      # (triangle, frame) entries per chunk of fourth-vertex offsets
+_IN_FLIGHT = 4               # frame batches queued for the solving thread of transfer() ...
+_IN_FLIGHT_BYTES = 64 << 20  # ... within this many bytes of right-hand sides (at least one batch)
 
 
 def _in_plane_basis(E):
@@ -125,7 +129,7 @@ class _TransferSystem:
 
     def __init__(self, target_vertices, target_triangles, pairs=None, *, source_vertices=None,
                  source_triangles=None, target_frames=None, pinned=None, backend="auto",
-                 motion_scale=1.0, source_map=None):
+                 motion_scale=1.0, source_map=None, factor_in_background=False):
         t0 = time.perf_counter()
         self.timings = {}
         if not (np.isfinite(motion_scale) and motion_scale > 0):
@@ -141,13 +145,18 @@ class _TransferSystem:
         self._setup_pairs(pairs, ok_source)
         self._setup_components()
         self._setup_pins(pinned)
-        self._build_system()
-        self.timings["build"] = time.perf_counter() - t0
         self._backend = backend
-        t1 = time.perf_counter()
-        self._factor = factorize(self._split.K_ff, backend, self._unknown_positions()[self._free])
+        # in the background, the factorization starts inside _build_system as soon as the matrix
+        # exists (timings["factor"] is then set by the worker when it is done)
+        self._factor_in_background = bool(factor_in_background)
+        self._build_system()
+        self._setup_centroids()
+        self.timings["build"] = time.perf_counter() - t0
+        if not self._factor_in_background:
+            t1 = time.perf_counter()
+            self._factor = factorize(self._split.K_ff, backend, self._unknown_positions()[self._free])
+            self.timings["factor"] = time.perf_counter() - t1
         self.backend = self._factor.name
-        self.timings["factor"] = time.perf_counter() - t1
         self._source_rhs_ready = False
         self._work = _Workspace()
 
@@ -245,7 +254,11 @@ class _TransferSystem:
         self.n_components = len(comp_ids)
         self.supported = supported
         self.n_unsupported = int((~supported).sum())
-        # Area-weighted centroid operator (reference areas): centroid_c = C @ X.
+
+    def _setup_centroids(self):
+        """Area-weighted centroid operator (reference areas): centroid_c = C @ X (components, n).
+        Only the placement uses it, so it is made after the factorization has started."""
+        V, F, ok = self.target_vertices, self.target_triangles, self.ok_triangles
         area = triangle_areas(V, F) * ok
         tri_comp = self.components[F[:, 0]]
         ok_idx = np.nonzero(ok)[0]
@@ -298,30 +311,49 @@ class _TransferSystem:
         """(N, 3) a reference position per unknown (for the factorization's ordering)."""
         raise NotImplementedError
 
-    def _build_system(self):
-        F, m, n = self.target_triangles, self.m, self.n
+    def _elements(self):
+        """Per usable target triangle (``ok_idx`` (mo,)): its unknowns ``tri_cols`` (mo, na+1)
+        (x1, x2, x3, and x4 = n + t for the full system), its rows of A ``G`` (mo, nj, na+1)
+        (G[t, j, a] multiplies unknown tri_cols[t, a]) and its element matrix of the normal matrix
+        ``K = w_t G_t^T G_t`` (mo, na+1, na+1); also the projections P (m, 3, nj)."""
+        F, n = self.target_triangles, self.n
         coef, P = self._operators(self._frames)
-        self._P = P
         na, nj = coef.shape[1], coef.shape[2]
-        self._nj = nj
-        N = self._n_unknowns()
         ok_idx = np.nonzero(self.ok_triangles)[0]
-        # Columns per triangle: x1, x2, x3 (and x4 = n + t for the full system).
-        tri_cols = [F[ok_idx, 0], F[ok_idx, 1], F[ok_idx, 2]]
+        mo = len(ok_idx)
+        tri_cols = np.empty((mo, na + 1), dtype=np.int64)
+        tri_cols[:, :3] = F[ok_idx]
         if na == 3:
-            tri_cols.append(n + ok_idx)
+            tri_cols[:, 3] = n + ok_idx
         c = coef[ok_idx]  # (mo, na, nj)
-        vals = [-c.sum(axis=1)] + [c[:, a, :] for a in range(na)]  # each (mo, nj)
-        row_ids = ok_idx[:, None] * nj + np.arange(nj)[None, :]  # (mo, nj)
-        rows = np.concatenate([row_ids.reshape(-1)] * (na + 1))
-        cols = np.concatenate([np.repeat(tc, nj) for tc in tri_cols])
-        data = np.concatenate([v.reshape(-1) for v in vals])
-        A = sp.csr_matrix((data, (rows, cols)), shape=(m * nj, N))
-        w_rows = np.repeat(self.weights, nj)
-        L = (A.T @ sp.diags(w_rows) @ A).tocsr()
+        G = np.empty((mo, nj, na + 1))
+        G[:, :, 0] = -c.sum(axis=1)
+        G[:, :, 1:] = c.transpose(0, 2, 1)
+        Gw = G * self.weights[ok_idx, None, None]
+        K = Gw[:, 0, :, None] * G[:, 0, None, :]  # one outer product per row of G
+        for j in range(1, nj):
+            K += Gw[:, j, :, None] * G[:, j, None, :]
+        return ok_idx, tri_cols, G, K, P
+
+    def _build_system(self):
+        """The normal matrix L = A^T W A split into free and fixed unknowns (``_split``: K_ff, CSC,
+        is what gets factored; K_fx), ``_At_f`` = A^T's free rows and the identity
+        right-hand side ``_b0`` of unpaired triangles.
+
+        L is assembled from the per-triangle element matrices (:meth:`_elements`) straight into
+        its free/fixed blocks: no sparse product A^T W A and no row/column selection of the
+        whole matrix afterwards. With ``factor_in_background`` the factorization starts as soon
+        as the free block exists.
+        """
+        m, N = self.m, self._n_unknowns()
+        ok_idx, tri_cols, G, K, P = self._elements()
+        self._P = P
+        nj = G.shape[1]
+        self._nj = nj
 
         # Unknown layout: vertices 0..n-1 (then fourth vertices). Fixed: pins; excluded: unsupported
         # vertices and fourth vertices of degenerate triangles (they appear in no equation).
+        n = self.n
         used = np.zeros(N, dtype=bool)
         used[:n] = self.supported
         if N > n:
@@ -329,15 +361,35 @@ class _TransferSystem:
         fixed = np.zeros(N, dtype=bool)
         fixed[self.user_pinned] = True
         fixed[self.internal_pinned] = True
-        self._split = FixedFreeSplit(L, np.nonzero(used & ~fixed)[0], np.nonzero(fixed)[0])
+        self._split, loc = FixedFreeSplit.of_elements(N, tri_cols, K, np.nonzero(used & ~fixed)[0],
+                                                      np.nonzero(fixed)[0])
         self._free, self._fixed = self._split.free, self._split.fixed
-        self._At_f = A.T.tocsr()[self._free]  # (Nf, m*nj)
+        Nf = len(self._free)
+        del tri_cols, K
+        if self._factor_in_background:  # starts now: the rest of the set-up runs beside it
+            self._factor = BackgroundFactor(self._split.K_ff, self._backend, self.timings,
+                                            self._unknown_positions()[self._free])
+
+        # A^T restricted to the free unknowns: (Nf, m*nj), entry G[t, j, a] at (loc[t, a], t*nj + j).
+        row_ids = (ok_idx[:, None] * nj + np.arange(nj)[None, :]).astype(loc.dtype)  # (mo, nj)
+        ar = np.broadcast_to(loc[:, None, :], G.shape).reshape(-1)
+        ac = np.broadcast_to(row_ids[:, :, None], G.shape).reshape(-1)
+        keep = ar >= 0
+        self._At_f = sp.csr_matrix((G.reshape(-1)[keep], (ar[keep], ac[keep])), shape=(Nf, m * nj))
         # Identity right-hand side of unpaired triangles: S = I, so target columns are P itself.
         c0 = np.zeros((m, nj, 3))
         c0[self.unpaired] = np.transpose(P[self.unpaired], (0, 2, 1))
         self._b0 = self._At_f @ c0.reshape(m * nj, 3)
-        self.system_size = len(self._free)
-        self.normal_matrix = L
+        self.system_size = Nf
+
+    @property
+    def normal_matrix(self):
+        """The whole normal matrix A^T W A (N, N) CSR over every unknown (assembled on request)."""
+        _, tri_cols, _, K, _ = self._elements()
+        N, e = self._n_unknowns(), K.shape[1]
+        rows = np.repeat(tri_cols, e, axis=1).reshape(-1)
+        cols = np.tile(tri_cols, (1, e)).reshape(-1)
+        return sp.csr_matrix((K.reshape(-1), (rows, cols)), shape=(N, N))
 
     # ----------------------------------------------------------------- right-hand sides
     def _rhs_from_gradients(self, S):
@@ -433,23 +485,38 @@ class _TransferSystem:
             X[where] = uniq.transpose(1, 0, 2).reshape(len(self.user_pinned), 3 * k)
         return X
 
-    def _solve_unplaced(self, b, k, pinned_positions=None):
-        """(n, 3k) solution for right-hand sides b (Nf, 3k): the fixed unknowns (user and internal
-        pins) at their values, loose vertices at the reference, each component right up to a
-        translation (not placed). Adds its time to ``timings["solve"]``."""
+    def _solve_free(self, b, k, pinned_positions=None):
+        """The back-substitution for right-hand sides b (Nf, 3k): ``(x_free (Nf, 3k), x_fixed
+        (n_fixed, 3k))``. Adds its time to ``timings["solve"]`` (thread-safe enough: two threads
+        only ever add to it, a rare lost update makes the figure slightly low)."""
         t0 = time.perf_counter()
         x_fixed = self._pinned_values(pinned_positions, k)
         x_free = self._factor.solve(self._split.reduce(b, x_fixed))
+        self.timings["solve"] = self.timings.get("solve", 0.0) + (time.perf_counter() - t0)
+        return x_free, x_fixed
+
+    def _unplaced(self, x_free, x_fixed, k):
+        """(n, 3k) vertices from a solution: the fixed unknowns (user and internal pins) at their
+        values, loose vertices at the reference, each component right up to a translation."""
         X = self._split.scatter(x_free, x_fixed, np.empty((self._n_unknowns(), 3 * k)))[: self.n]
         if len(self._loose):
             X[self._loose] = np.tile(self.target_vertices[self._loose], (1, k))
-        self.timings["solve"] = self.timings.get("solve", 0.0) + (time.perf_counter() - t0)
         return X
+
+    def _solve_unplaced(self, b, k, pinned_positions=None):
+        """(n, 3k) solution for right-hand sides b (Nf, 3k), not placed (see :meth:`_unplaced`)."""
+        return self._unplaced(*self._solve_free(b, k, pinned_positions), k)
 
     def _solve_rhs(self, b, k, pinned_positions, displacements, loose_displacement, out=None):
         """Solve for right-hand sides b (Nf, 3k); returns (k, n, 3), written into ``out`` if given."""
-        X = self._solve_unplaced(b, k, pinned_positions)
+        x_free, x_fixed = self._solve_free(b, k, pinned_positions)
+        return self._place(x_free, x_fixed, k, displacements, loose_displacement, out)
+
+    def _place(self, x_free, x_fixed, k, displacements, loose_displacement, out=None):
+        """The placement of a solution: every unknown, each component translated to its centroid
+        target; returns (k, n, 3), written into ``out`` if given."""
         t1 = time.perf_counter()
+        X = self._unplaced(x_free, x_fixed, k)
         # Place each free-floating component: area-weighted centroid at reference + displacement.
         target = np.tile(self.reference_centroids, (1, k))
         if displacements is not None:
@@ -559,14 +626,59 @@ class _TransferSystem:
             return (b, self.motion_scale * d.transpose(1, 0, 2), self.motion_scale * g, kb,
                     time.perf_counter() - t0)
 
-        for start in range(0, len(Xs), FRAME_BATCH):
-            b, d, g, kb, t_rhs = right_hand_side(start)
-            self.timings["rhs"] = self.timings.get("rhs", 0.0) + t_rhs
-            pp = pinned_positions if pinned_positions is None or np.ndim(pinned_positions) == 2 \
+        def pins(start, kb):
+            return pinned_positions if pinned_positions is None or np.ndim(pinned_positions) == 2 \
                 else np.asarray(pinned_positions)[start:start + kb]
-            self._solve_rhs(b, kb, pp, d, g, out=X[start:start + kb])
+
+        done = [0]
+
+        def place(start, kb, d, g, solved):
+            self._place(*solved, kb, d, g, out=X[start:start + kb])
+            done[0] += kb
             if progress is not None:
-                progress(min(1.0, (start + kb) / len(Xs)), f"solved frame {start + kb} of {len(Xs)}")
+                progress(min(1.0, done[0] / len(Xs)), f"solved frame {done[0]} of {len(Xs)}")
+
+        starts = range(0, len(Xs), FRAME_BATCH)
+        # cholespy holds the GIL in its solves: a second thread would only add hand-overs
+        if len(starts) < 2 or self._factor.name != "superlu":
+            for start in starts:
+                b, d, g, kb, t_rhs = right_hand_side(start)
+                self.timings["rhs"] = self.timings.get("rhs", 0.0) + t_rhs
+                place(start, kb, d, g, self._solve_free(b, kb, pins(start, kb)))
+            return X[0] if single else X
+        # SuperLU (it releases the GIL): two threads. A worker does the back-substitutions in
+        # order (after a background factorization), this thread the right-hand sides of the next
+        # batches and the placement of the solved ones, and, once it has made every right-hand
+        # side, it also solves queued batches the worker has not started (SuperLU's solve is
+        # reentrant; cholespy's shares one workspace). Queued batches are bounded by
+        # _IN_FLIGHT_BYTES (at least one), so memory stays bounded on long shots.
+        batch_bytes = 8.0 * self.system_size * 3 * min(FRAME_BATCH, len(Xs))
+        in_flight = int(max(1, min(_IN_FLIGHT, _IN_FLIGHT_BYTES // max(batch_bytes, 1.0))))
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="deformation-transfer-solve")
+        queued = deque()
+        # one BLAS thread around the whole pipeline: each SuperLU solve limits it again, and the
+        # nested limits of two threads then save and restore the same value
+        with single_threaded_blas():
+            try:
+                for start in starts:
+                    b, d, g, kb, t_rhs = right_hand_side(start)
+                    self.timings["rhs"] = self.timings.get("rhs", 0.0) + t_rhs
+                    pp = pins(start, kb)
+                    queued.append((start, kb, d, g, b, pp, pool.submit(self._solve_free, b, kb, pp)))
+                    del b
+                    while len(queued) >= in_flight or (queued and queued[0][-1].done()):
+                        start_, kb_, d_, g_, _, _, fut = queued.popleft()
+                        place(start_, kb_, d_, g_, fut.result())
+                while queued:
+                    if len(queued) > 1 and queued[-1][-1].cancel():
+                        start_, kb_, d_, g_, b_, pp_, _ = queued.pop()
+                        place(start_, kb_, d_, g_, self._solve_free(b_, kb_, pp_))
+                        continue
+                    start_, kb_, d_, g_, _, _, fut = queued.popleft()
+                    place(start_, kb_, d_, g_, fut.result())
+            finally:  # also on cancel (progress raised) or an error: drop what is queued, and
+                # wait for a running solve so that it ends inside the BLAS limit
+                pool.shutdown(wait=True, cancel_futures=True)
         return X[0] if single else X
 
 
