@@ -422,12 +422,7 @@ def transfer_job(scene, view_layer=None, pattern=None):
     t0 = time.perf_counter()
     names = chosen_names(settings, src, pattern)
     Ms = geometry.matrix_to_numpy(src.matrix_world)
-    Vs, Fs = geometry.read_rest(src)
-    Vt, Ft = geometry.read_rest(tgt)
-    corr = pipeline.load_correspondence(scene, src, tgt, settings, Vs, Fs, Vt, Ft)
-    if corr.source_counts[0] != len(Vs):
-        raise BlenderInputError(f"Stale correspondence: made for {corr.source_counts[0]} source "
-                                f"vertices, '{src.name}' has {len(Vs)}: Fit again")
+    Vs, Fs, Vt, Ft, corr = _reference_meshes(scene, settings, src, tgt)
     # The solver first (it reads nothing from the scene): a new one factors its system on a
     # worker thread while the keys are read here and the right-hand sides are made in the work.
     t1 = time.perf_counter()
@@ -461,18 +456,37 @@ def transfer_job(scene, view_layer=None, pattern=None):
     live_guard.stop(tgt)  # as a Bake: a live target is restored (Live off) before its keys are written
     res = write_keys(tgt, src, order, info, local, actions, owned)
     t_write = time.perf_counter() - t2
-    # solve_s: wall seconds in the solver (building the system, then transfer(): waiting for the
-    # factor, source operators, right-hand sides, back-substitutions, placement); phases: the
-    # solver's own seconds per phase, which overlap (the factor and the back-substitutions run
-    # on a worker thread), for this run when the solver was new (else its first run's)
-    timings = {"read_s": t_read, "solve_s": t_solve, "build_s": t_build, "factor_cached": cached,
-               "factor_s": 0.0 if cached else solver.timings.get("factor", 0.0),
-               "phases": {k: v - before.get(k, 0.0) for k, v in solver.timings.items()},
-               "write_s": t_write, "total_s": time.perf_counter() - t0, "keys": len(order)}
+    timings = _timings(solver, cached, before, t0, read_s=t_read, solve_s=t_solve, build_s=t_build,
+                       write_s=t_write, keys=len(order))
     settings.transfer_timings = (f"{len(order)} shape keys: read {t_read:.2f} s, solve {t_solve:.2f} s, "
                                  f"write {t_write:.2f} s")
     res.update({"timings": timings, "order": order, "result_world": world, "shape_keys": True})
     return res
+
+
+def _reference_meshes(scene, settings, src, tgt):
+    """The source's Basis and the target's rest mesh (world space) and their stored
+    correspondence, checked against the source's vertex count."""
+    from . import pipeline
+    Vs, Fs = geometry.read_rest(src)
+    Vt, Ft = geometry.read_rest(tgt)
+    corr = pipeline.load_correspondence(scene, src, tgt, settings, Vs, Fs, Vt, Ft)
+    if corr.source_counts[0] != len(Vs):
+        raise BlenderInputError(f"Stale correspondence: made for {corr.source_counts[0]} source "
+                                f"vertices, '{src.name}' has {len(Vs)}: Fit again")
+    return Vs, Fs, Vt, Ft, corr
+
+
+def _timings(solver, cached, before, t0, **seconds):
+    """The job's timings. solve_s: wall seconds in the solver (building the system, then
+    transfer(): waiting for the factor, source operators, right-hand sides, back-substitutions,
+    placement); phases: the solver's own seconds per phase, which overlap (the factor and the
+    back-substitutions run on a worker thread), for this run when the solver was new (else its
+    first run's)."""
+    return dict(seconds, factor_cached=cached,
+                factor_s=0.0 if cached else solver.timings.get("factor", 0.0),
+                phases={k: v - before.get(k, 0.0) for k, v in solver.timings.items()},
+                total_s=time.perf_counter() - t0)
 
 
 def done_message(res) -> str:

@@ -599,38 +599,13 @@ class _TransferSystem:
 
     def _transfer(self, source_frames, pinned_positions=None, progress=None):
         self._prepare_source_rhs()
-        Xs = np.asarray(source_frames, dtype=np.float64)
-        single = Xs.ndim == 2
-        Xs = Xs[None] if single else Xs
-        ns = len(self.source_vertices)
-        if Xs.ndim != 3 or Xs.shape[1:] != (ns, 3):
-            raise MeshError(f"source frames must have shape (k, {ns}, 3), got {np.shape(source_frames)}")
-        if not np.isfinite(Xs).all():
-            raise MeshError("source frames contain non-finite coordinates")
-        Fs = self.source_triangles
+        Xs, single = self._checked_source_frames(source_frames)
         X = np.empty((len(Xs), self.n, 3))
-
-        def right_hand_side(start):
-            t0 = time.perf_counter()
-            batch = Xs[start:start + FRAME_BATCH]
-            if self.source_map is not None:  # per batch: memory stays bounded
-                batch = batch @ self.source_map.T
-            kb = len(batch)
-            cols_x = np.ascontiguousarray(batch.transpose(1, 0, 2)).reshape(ns, 3 * kb)
-            N = _fourth_vertex_offsets_columns(batch, Fs, self._work)  # (m_s, 3 kb), same column layout
-            b = self._B1 @ cols_x
-            b += self._B2 @ N
-            b.reshape(-1, kb, 3)[...] += self._b0[:, None, :]
-            d = (self._D @ cols_x).reshape(self.n_components, kb, 3) - self._D_ref[:, None, :]
-            g = (self._Dglobal @ cols_x).reshape(kb, 3) - self._Dglobal_ref
-            return (b, self.motion_scale * d.transpose(1, 0, 2), self.motion_scale * g, kb,
-                    time.perf_counter() - t0)
+        done = [0]
 
         def pins(start, kb):
             return pinned_positions if pinned_positions is None or np.ndim(pinned_positions) == 2 \
                 else np.asarray(pinned_positions)[start:start + kb]
-
-        done = [0]
 
         def place(start, kb, d, g, solved):
             self._place(*solved, kb, d, g, out=X[start:start + kb])
@@ -642,16 +617,50 @@ class _TransferSystem:
         # cholespy holds the GIL in its solves: a second thread would only add hand-overs
         if len(starts) < 2 or self._factor.name != "superlu":
             for start in starts:
-                b, d, g, kb, t_rhs = right_hand_side(start)
-                self.timings["rhs"] = self.timings.get("rhs", 0.0) + t_rhs
+                b, d, g, kb = self._batch_rhs(Xs, start)
                 place(start, kb, d, g, self._solve_free(b, kb, pins(start, kb)))
-            return X[0] if single else X
-        # SuperLU (it releases the GIL): two threads. A worker does the back-substitutions in
-        # order (after a background factorization), this thread the right-hand sides of the next
-        # batches and the placement of the solved ones, and, once it has made every right-hand
-        # side, it also solves queued batches the worker has not started (SuperLU's solve is
-        # reentrant; cholespy's shares one workspace). Queued batches are bounded by
-        # _IN_FLIGHT_BYTES (at least one), so memory stays bounded on long shots.
+        else:
+            self._pipelined(Xs, starts, pins, place)
+        return X[0] if single else X
+
+    def _checked_source_frames(self, source_frames):
+        """(k, n_s, 3) float64 posed source vertices and whether one frame (n_s, 3) was given."""
+        Xs = np.asarray(source_frames, dtype=np.float64)
+        single = Xs.ndim == 2
+        Xs = Xs[None] if single else Xs
+        ns = len(self.source_vertices)
+        if Xs.ndim != 3 or Xs.shape[1:] != (ns, 3):
+            raise MeshError(f"source frames must have shape (k, {ns}, 3), got {np.shape(source_frames)}")
+        if not np.isfinite(Xs).all():
+            raise MeshError("source frames contain non-finite coordinates")
+        return Xs, single
+
+    def _batch_rhs(self, Xs, start):
+        """Right-hand sides of the frames ``Xs[start:start + FRAME_BATCH]``: ``(b (Nf, 3kb),
+        component displacements (kb, c, 3), global displacement (kb, 3), kb)``; adds to
+        ``timings["rhs"]``."""
+        t0 = time.perf_counter()
+        batch = Xs[start:start + FRAME_BATCH]
+        if self.source_map is not None:  # per batch: memory stays bounded
+            batch = batch @ self.source_map.T
+        kb, ns = len(batch), batch.shape[1]
+        cols_x = np.ascontiguousarray(batch.transpose(1, 0, 2)).reshape(ns, 3 * kb)
+        N = _fourth_vertex_offsets_columns(batch, self.source_triangles, self._work)  # (m_s, 3 kb)
+        b = self._B1 @ cols_x
+        b += self._B2 @ N
+        b.reshape(-1, kb, 3)[...] += self._b0[:, None, :]
+        d = (self._D @ cols_x).reshape(self.n_components, kb, 3) - self._D_ref[:, None, :]
+        g = (self._Dglobal @ cols_x).reshape(kb, 3) - self._Dglobal_ref
+        self.timings["rhs"] = self.timings.get("rhs", 0.0) + time.perf_counter() - t0
+        return b, self.motion_scale * d.transpose(1, 0, 2), self.motion_scale * g, kb
+
+    def _pipelined(self, Xs, starts, pins, place):
+        """SuperLU (it releases the GIL): two threads. A worker does the back-substitutions in
+        order (after a background factorization), this thread the right-hand sides of the next
+        batches and the placement of the solved ones, and, once it has made every right-hand side,
+        it also solves queued batches the worker has not started (SuperLU's solve is reentrant;
+        cholespy's shares one workspace). Queued batches are bounded by _IN_FLIGHT_BYTES (at least
+        one), so memory stays bounded on long shots."""
         batch_bytes = 8.0 * self.system_size * 3 * min(FRAME_BATCH, len(Xs))
         in_flight = int(max(1, min(_IN_FLIGHT, _IN_FLIGHT_BYTES // max(batch_bytes, 1.0))))
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="deformation-transfer-solve")
@@ -661,8 +670,7 @@ class _TransferSystem:
         with single_threaded_blas():
             try:
                 for start in starts:
-                    b, d, g, kb, t_rhs = right_hand_side(start)
-                    self.timings["rhs"] = self.timings.get("rhs", 0.0) + t_rhs
+                    b, d, g, kb = self._batch_rhs(Xs, start)
                     pp = pins(start, kb)
                     queued.append((start, kb, d, g, b, pp, pool.submit(self._solve_free, b, kb, pp)))
                     del b
@@ -679,7 +687,6 @@ class _TransferSystem:
             finally:  # also on cancel (progress raised) or an error: drop what is queued, and
                 # wait for a running solve so that it ends inside the BLAS limit
                 pool.shutdown(wait=True, cancel_futures=True)
-        return X[0] if single else X
 
 
 class TransferSolver(_TransferSystem):
