@@ -152,6 +152,153 @@ def nested_dissection(pos, rows, cols, leaf=64, axes="best"):
     return order, node, depth, label
 
 
+def _dissection_plan(pos, arow, acol, leaf):
+    """(order, bounds, parent) of the geometric nested dissection: node i eliminates the
+    permuted columns bounds[i]:bounds[i+1]; parent (n_nodes,) -1 for roots (post-order)."""
+    N = pos.shape[0]
+    order, node, depth, label = nested_dissection(pos, arow, acol, leaf)
+    nd_sorted = node[order]
+    n_nodes = int(nd_sorted[-1]) + 1
+    bounds = np.searchsorted(nd_sorted, np.arange(n_nodes + 1))
+    dep = depth[order][bounds[:-1]]
+    lab = label[order][bounds[:-1]]
+    ids = {(int(a), int(b)): i for i, (a, b) in enumerate(zip(dep, lab))}
+    parent = np.full(n_nodes, -1, np.int64)
+    for i in range(n_nodes):
+        dd, ll = int(dep[i]), int(lab[i])
+        for up in range(1, dd + 1):
+            j = ids.get((dd - up, ll >> up))
+            if j is not None:
+                parent[i] = j
+                break
+    del N
+    return order, bounds, parent
+
+
+def _postorder(parent):
+    """A post-order (N,) of the forest ``parent`` (N,) (-1 = root, parent[j] > j)."""
+    N = parent.size
+    children = [[] for _ in range(N + 1)]
+    for j in range(N - 1, -1, -1):
+        children[parent[j] if parent[j] >= 0 else N].append(j)
+    out = []
+    stack = [(N, 0)]
+    while stack:
+        v, k = stack.pop()
+        ch = children[v]
+        if k < len(ch):
+            stack.append((v, k + 1))
+            stack.append((ch[-1 - k], 0))
+        elif v < N:
+            out.append(v)
+    return np.asarray(out, np.int64)
+
+
+def _subtree_sizes(parent):
+    """(N,) number of columns in each column's subtree (itself included); parent[j] > j."""
+    N = parent.size
+    size = np.ones(N, np.int64)
+    for j, p in enumerate(parent.tolist()):
+        if p >= 0:
+            size[p] += size[j]
+    return size
+
+
+def _supernodes(parent, cc, leaf=64):
+    """Bounds (n_nodes + 1,) of the fronts for a post-ordered elimination tree.
+
+    parent: (N,) column etree (parent[j] > j, -1 = root; post-order: every subtree is the
+    contiguous range ending at its root); cc: (N,) column counts of the factor (diagonal
+    included). Whole subtrees of at most ``leaf`` columns become one front (few Python steps
+    for the many small leaves a minimum degree order has); above them, fundamental supernodes
+    (chains of equal structure) are merged with the next one when it is their parent and few
+    explicit zeros result (CHOLMOD's relaxation rule). Any partition into consecutive columns
+    is correct (the symbolic analysis computes the exact structures); this one only decides
+    the fronts' sizes."""
+    N = parent.size
+    size = _subtree_sizes(parent)
+    j = np.arange(N)
+    psize = np.where(parent >= 0, size[np.maximum(parent, 0)], leaf + 1)
+    top = (size <= leaf) & (psize > leaf)             # roots of the small subtrees
+    block_start = np.zeros(N + 1, bool)
+    block_start[(j - size + 1)[top]] = True
+    covered = np.zeros(N + 1, np.int64)
+    np.add.at(covered, (j - size + 1)[top], 1)
+    np.add.at(covered, j[top] + 1, -1)
+    covered = np.cumsum(covered[:N]) > 0
+    nchild = np.bincount(parent[parent >= 0], minlength=N)
+    same = np.zeros(N, bool)                          # column j+1 continues j's supernode
+    same[:-1] = (parent[:-1] == j[:-1] + 1) & (cc[:-1] == cc[1:] + 1) & (nchild[1:] == 1)
+    brk = np.ones(N + 1, bool)                        # a front starts at column k
+    brk[1:N] = ~same[:-1]
+    brk[1:N] &= ~(covered[1:] & ~block_start[1:N])    # inside a block: no new front
+    brk[1:N] |= block_start[1:N]
+    brk[1:N] |= covered[:-1] & ~covered[1:]           # leaving a block
+    starts = np.flatnonzero(brk[:N])
+    ends = np.r_[starts[1:], N]
+    csum = np.r_[0, np.cumsum(cc.astype(np.int64))]
+    out = [0]
+    a = 0                                             # current group [a, b)
+    for s, e in zip(starts[1:].tolist(), ends[1:].tolist()):
+        if parent[s - 1] == s and not covered[s] and not covered[s - 1]:
+            ncol = e - a
+            dense = ncol * (ncol + 1) // 2 + ncol * (int(cc[e - 1]) - 1)
+            z = 1.0 - (csum[e] - csum[a]) / dense
+            if (ncol <= 4 or (ncol <= 16 and z < 0.8) or (ncol <= 48 and z < 0.1)
+                    or z < 0.05):
+                continue                              # merged: the group grows to [a, e)
+        out.append(s)
+        a = s
+    out.append(N)
+    return np.asarray(out, np.int64)
+
+
+def _minimum_degree_plan(A):
+    """(order, bounds, None, lu) from SuperLU's minimum degree ordering of A + A^T, or None
+    when SuperLU could not factor A on its diagonal (the caller falls back to the dissection).
+
+    The ordering costs one SuperLU factorization of A; that factor (``lu``, of the values A
+    holds now) solves with A until the first numeric ``factor`` of other values. The etree and
+    column counts for the supernodes are read off its L; the exact structures are computed by
+    the symbolic analysis."""
+    import scipy.sparse.linalg as spla
+    N = A.shape[0]
+    if N < 2:
+        return None
+    try:
+        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", options=dict(SymmetricMode=True),
+                       diag_pivot_thresh=0.0)
+    except RuntimeError:
+        return None
+    if not np.array_equal(lu.perm_r, lu.perm_c):
+        return None
+    keep = bool(np.all(lu.U.diagonal() > 0))       # positive pivots: A is positive definite
+    L = lu.L.tocsc()
+    order = np.argsort(lu.perm_c)            # new position -> original unknown
+    cc = np.diff(L.indptr)
+    colidx = np.repeat(np.arange(N), cc)
+    below = np.where(L.indices > colidx, L.indices, N)
+    parent = np.full(N, N, np.int64)
+    has = cc > 0
+    parent[has] = np.minimum.reduceat(below, L.indptr[:-1][has])
+    parent[parent == N] = -1
+    cc = np.maximum(cc, 1)
+    del L, colidx, below
+    size = _subtree_sizes(parent)
+    nonroot = parent >= 0
+    j = np.arange(N)
+    # post-order: each subtree the range of columns ending at its root (SuperLU's order
+    # normally is one; otherwise re-ordered, an equivalent order with the same fill)
+    if not np.all(j[nonroot] - size[nonroot] >= (j - size)[parent[nonroot]]):
+        post = _postorder(parent)
+        inv = np.empty(N, np.int64)
+        inv[post] = j
+        order = order[post]
+        parent = np.where(parent[post] >= 0, inv[np.maximum(parent[post], 0)], -1)
+        cc = cc[post]                                 # (lu still solves with A as given)
+    return order, _supernodes(parent, cc), None, (lu if keep else None)
+
+
 class MultifrontalCholesky:
     """Symbolic analysis of an SPD pattern; ``factor(data)`` then ``solve(b)``.
 
@@ -159,15 +306,28 @@ class MultifrontalCholesky:
     what ``factor`` expects. pos: (N, 3) positions of the unknowns (for the dissection).
     """
 
-    def __init__(self, A, pos, leaf=64):
+    def __init__(self, A, pos=None, leaf=64, ordering="auto"):
         A = sp.csc_matrix(A)
         A.sort_indices()
         N = A.shape[0]
         self.N = N
         self.nnz = A.nnz
+        self.ordering = None
+        self.first_factor = self._first_data = None
         arow = A.indices.astype(np.int64)
         acol = np.repeat(np.arange(N, dtype=np.int64), np.diff(A.indptr))
-        order, node, depth, label = nested_dissection(pos, arow, acol, leaf)
+        plan = None
+        if ordering in ("auto", "minimum_degree"):
+            plan = _minimum_degree_plan(A)
+            if plan is not None:
+                order, bounds, parent, self.first_factor = plan
+                self._first_data = A.data.copy() if self.first_factor is not None else None
+                self.ordering = "minimum_degree"
+        if plan is None:
+            if pos is None:
+                raise ValueError("the nested dissection ordering needs the unknowns' positions")
+            order, bounds, parent = _dissection_plan(pos, arow, acol, leaf)
+            self.ordering = "nested_dissection"
         self.perm = order
         inv = np.empty(N, np.int64)
         inv[order] = np.arange(N)
@@ -188,25 +348,28 @@ class MultifrontalCholesky:
         self._src = o[first]
         prow, pcol = prow[self._src], pcol[self._src]
         del o, first
-        # tree nodes (contiguous ranges in the permuted order)
-        nd_sorted = node[order]
-        n_nodes = int(nd_sorted[-1]) + 1
-        bounds = np.searchsorted(nd_sorted, np.arange(n_nodes + 1))
-        dep = depth[order][bounds[:-1]]
-        lab = label[order][bounds[:-1]]
-        ids = {(int(a), int(b)): i for i, (a, b) in enumerate(zip(dep, lab))}
-        parent = np.full(n_nodes, -1, np.int64)
-        for i in range(n_nodes):
-            dd, ll = int(dep[i]), int(lab[i])
-            for up in range(1, dd + 1):
-                j = ids.get((dd - up, ll >> up))
-                if j is not None:
-                    parent[i] = j
-                    break
+        if self.first_factor is not None:
+            # SuperLU factored A as stored: its solves are this class's (which reads the
+            # lower triangle, mirrored) only for a symmetric matrix
+            n_diag = int(np.count_nonzero(prow == pcol))
+            sym = 2 * self._src.size - n_diag == A.nnz
+            if sym:
+                D = A - A.T
+                sym = D.nnz == 0 or abs(D).max() <= 1e-12 * abs(A).max()
+            if not sym:
+                self.first_factor = self._first_data = None
+        n_nodes = bounds.size - 1
         children = [[] for _ in range(n_nodes)]
-        for i in range(n_nodes):
-            if parent[i] >= 0:
-                children[parent[i]].append(i)
+        node_of = None
+        if parent is not None:
+            for i in range(n_nodes):
+                if parent[i] >= 0:
+                    children[parent[i]].append(i)
+        else:
+            # the assembly tree follows from the structure: a node's parent is the node that
+            # eliminates the first row of its update (always a later node)
+            parent = np.full(n_nodes, -1, np.int64)
+            node_of = np.repeat(np.arange(n_nodes), np.diff(bounds))
         # entry ranges per column (lower part, permuted): entries sorted by column
         col_ptr = np.searchsorted(pcol, np.arange(N + 1))
         structs = [None] * n_nodes
@@ -220,6 +383,9 @@ class MultifrontalCholesky:
             st = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
             st = st[st >= p1]
             structs[i] = st
+            if st.size and node_of is not None:
+                parent[i] = node_of[st[0]]
+                children[parent[i]].append(i)
             f_idx = np.concatenate([np.arange(p0, p1), st])
             f = f_idx.size
             loc[f_idx] = np.arange(f)
@@ -257,7 +423,7 @@ class MultifrontalCholesky:
                 first[p] = min(first[p], first[i])
                 sub[p] += sub[i]
         kids = [c for c in range(n) if self.parent[c] == n - 1]
-        if len(kids) < 2 or sub[n - 1] < min_work:   # small problems: not worth threads
+        if self.ordering != "nested_dissection" or len(kids) < 2 or sub[n - 1] < min_work:   # small problems: not worth threads
             return []
         kids = sorted(kids, key=lambda c: -sub[c])[:2]
         return [(int(first[c]), c + 1) for c in kids]
@@ -291,7 +457,14 @@ class MultifrontalCholesky:
     def factor(self, data, threads=1):
         """Numeric factorization for values ``data`` (aligned with A.data). Fronts are
         column-major; only their lower triangles are formed and used. With threads > 1
-        the root's two largest subtrees are factored concurrently (LAPACK releases the GIL)."""
+        the root's two largest subtrees are factored concurrently (LAPACK releases the GIL).
+        With the minimum degree ordering, values equal to the analysed matrix's reuse the
+        SuperLU factor the ordering made (no numeric work); other values drop it."""
+        if self.first_factor is not None:
+            if np.array_equal(np.asarray(data, dtype=np.float64), self._first_data):
+                self._factors = "first"
+                return self
+            self.first_factor = self._first_data = None
         vals = np.asarray(data, dtype=np.float64)[self._src]
         updates = {}
         factors = [None] * len(self.nodes)
@@ -314,6 +487,8 @@ class MultifrontalCholesky:
         if self._factors is None:
             raise RuntimeError("factor() first")
         b = np.asarray(b, dtype=np.float64)
+        if isinstance(self._factors, str):            # the ordering's SuperLU factor
+            return self.first_factor.solve(np.ascontiguousarray(b))
         one = b.ndim == 1
         y = (b[:, None] if one else b)[self.perm].copy()
         with single_threaded_blas():

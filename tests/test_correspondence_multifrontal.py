@@ -55,7 +55,7 @@ def test_not_positive_definite_is_a_clear_error():
 def test_threaded_factor_matches():
     A, pos = _mesh_spd(4, 1e-2, 3)
     b = np.random.default_rng(2).normal(size=A.shape[0])
-    mf = MultifrontalCholesky(A, pos, leaf=16)
+    mf = MultifrontalCholesky(A, pos, leaf=16, ordering="nested_dissection")
     mf._plan = mf._parallel_plan(min_work=0)
     assert len(mf._plan) == 2
     x1 = mf.factor(A.data, threads=1).solve(b)
