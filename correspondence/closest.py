@@ -1,0 +1,295 @@
+"""Exact closest points on a triangle surface, with an optional normal test (no bpy).
+
+``SurfaceIndex(V, F)`` is built once per surface and answers, for every query point, the
+closest point on the surface among the triangles whose unit normal n_t satisfies
+``dot(n_t, n_p) > cos(angle)`` for the point's normal n_p (or among all triangles without
+normals); ties (a point nearest to a shared edge or vertex) go to the smallest triangle id, so
+the answer never depends on the search order, hints or block sizes.
+
+Why this layout (issue 12): scanned-like meshes mix slivers, big triangles and regions of very
+different density. A search whose radius is one global bound (the largest triangle, or the
+largest sample of subdivided triangles) visits many small triangles in the dense regions. Here
+every triangle t has a bounding ball (centre c_t, radius R_t: the smallest ball holding its
+three corners), so ``dist(p, t) >= |p - c_t| - R_t``; the triangles are grouped into size
+classes (R within a factor of 2 of each other, tiny classes merged upwards), one cKDTree of
+ball centres per class. With an upper bound d on a point's distance (the previous pass's
+triangle when the caller hints it, else the nearest few centres), a triangle can only be closer
+when its centre lies within d + R_class of the point, and each class is searched with its own
+radius: small triangles with a small one, the few big ones with a big one. The candidates left
+after the ball and plane bounds are evaluated exactly (``geometry.closest_points_on_triangles``)
+in bounded blocks.
+
+Shapes: V (n, 3), F (m, 3); queries P (p, 3), normals (p, 3); answers Q (p, 3), tri (p,)
+int64 (-1 = none), dist (p,) (inf = none). Zero-area triangles are never answers.
+"""
+
+import itertools
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .errors import CorrespondenceError
+
+__all__ = ["SurfaceIndex"]
+
+# cKDTree query threads (more threads were slower here: small batches, shared cores)
+_WORKERS = 1
+_INFLATE = 1 + 1e-9          # relative safety margin on every distance bound
+
+
+def _bounding_balls(A, B, C):
+    """Smallest enclosing balls of triangles (A, B, C) (k, 3) each: centres (k, 3), radii (k,).
+
+    Obtuse (or right, or degenerate) triangles: the midpoint of the longest edge; acute ones:
+    the circumcentre. The radius is the largest distance from the centre to a corner, so the
+    ball holds the triangle whatever the rounding of the centre."""
+    ab, ac, bc = B - A, C - A, C - B
+    lab, lac, lbc = (ab * ab).sum(1), (ac * ac).sum(1), (bc * bc).sum(1)
+    centre = 0.5 * (B + C)                          # midpoint of the longest edge
+    longest_ab = (lab >= lac) & (lab >= lbc)
+    longest_ac = ~longest_ab & (lac >= lbc)
+    centre[longest_ab] = 0.5 * (A[longest_ab] + B[longest_ab])
+    centre[longest_ac] = 0.5 * (A[longest_ac] + C[longest_ac])
+    lmax = np.maximum(np.maximum(lab, lac), lbc)
+    acute = (lab + lac + lbc - lmax) > lmax
+    if acute.any():
+        a_, b_ = ab[acute], ac[acute]
+        n = np.cross(a_, b_)
+        nn = (n * n).sum(1)
+        ok = nn > 0
+        num = (np.cross(n, a_) * lac[acute][:, None] + np.cross(b_, n) * lab[acute][:, None])
+        cc = A[acute].copy()
+        cc[ok] += num[ok] / (2.0 * nn[ok, None])
+        sel = np.flatnonzero(acute)[ok]
+        centre[sel] = cc[ok]
+    R = np.sqrt(np.maximum(np.maximum(((A - centre) ** 2).sum(1), ((B - centre) ** 2).sum(1)),
+                           ((C - centre) ** 2).sum(1)))
+    return centre, R
+
+
+class SurfaceIndex:
+    """Exact closest-point queries on a fixed triangle surface (see the module docstring).
+
+    V: (n, 3), F: (m, 3). Zero-area triangles are ignored.
+
+    Bounded work: with a normal test, a point whose normal is zero or non-finite (a loose
+    vertex, or one with no area around) has no valid closest point and costs no tree query;
+    a point with no normal-compatible triangle among its ``max_k`` nearest triangle centres
+    (default ``MAX_K``) is given up (no closest point) rather than growing k up to every
+    triangle. Bounded memory: candidate (point, triangle) pairs are handled in blocks of about
+    ``_BLOCK`` entries, whatever the number of points.
+
+    Counters (for tests and benchmarks), cumulative: ``n_tree_queries`` (cKDTree calls) and
+    ``n_neighbours`` (sum over queried points of the k asked for by nearest-neighbour queries,
+    plus the candidates the radius queries returned). ``n_samples``: indexed triangles.
+    """
+
+    MAX_K = 2048
+    _BLOCK = 1 << 20          # (point, candidate) entries per block of the exact completion
+    _MIN_CLASS = 64           # size classes with fewer triangles join the next larger class
+
+    def __init__(self, V, F):
+        V = np.asarray(V, dtype=np.float64)
+        F = np.asarray(F, dtype=np.int64)
+        self.V = V
+        self.F = F
+        A, B, C = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+        c = np.cross(B - A, C - A)
+        cn = np.linalg.norm(c, axis=1)
+        valid = cn > 0
+        self.normals = np.zeros_like(c)
+        self.normals[valid] = c[valid] / cn[valid, None]
+        ids = np.flatnonzero(valid)
+        if ids.size == 0:
+            raise CorrespondenceError("surface has no triangle with non-zero area")
+        self.A = np.ascontiguousarray(A)
+        self.B = np.ascontiguousarray(B)
+        self.C = np.ascontiguousarray(C)
+        centre, R = _bounding_balls(A[ids], B[ids], C[ids])
+        R = R * _INFLATE + 1e-300
+        # absolute slack of every bound: rounding of points on the surface (distance 0)
+        self.slack = 1e-12 * float(np.abs(V[F[ids]]).max()) + 1e-300
+        self.ids = ids                                  # (mv,) triangle id of each ball
+        self.centre = centre
+        self.radius = R
+        self.tree = cKDTree(centre)                     # all balls: first candidates
+        # size classes: R within a factor of 2; a class smaller than _MIN_CLASS joins the
+        # next larger one (its search radius is then that class's, a few extra candidates)
+        level = np.floor(np.log2(R / R.min())).astype(np.int64)
+        order = np.argsort(level, kind="stable")
+        lv = level[order]
+        cuts = np.flatnonzero(np.r_[True, lv[1:] != lv[:-1]])
+        groups = np.split(order, cuts[1:])
+        classes, acc = [], []
+        for g in groups:
+            acc.append(g)
+            if sum(a.size for a in acc) >= self._MIN_CLASS:
+                classes.append(np.concatenate(acc))
+                acc = []
+        if acc:
+            if classes:
+                classes[-1] = np.concatenate([classes[-1]] + acc)
+            else:
+                classes.append(np.concatenate(acc))
+        self.classes = [(cKDTree(centre[k]), k, float(R[k].max())) for k in classes]
+        self.n_tree_queries = 0
+        self.n_neighbours = 0
+        self.n_samples = ids.size
+
+    # ---------------------------------------------------------------- evaluation
+    def _eval(self, P, tris, Np, cos_min):
+        """Distances (k, c) and points (k, c, 3) of P (k, 3) to candidate triangles (k, c)."""
+        from .geometry import closest_points_on_triangles
+        k, cc = tris.shape
+        t = tris.ravel()
+        Pr = np.repeat(P, cc, axis=0)
+        Q = closest_points_on_triangles(Pr, self.A[t], self.B[t], self.C[t])
+        d = np.sqrt(((Pr - Q) ** 2).sum(1)).reshape(k, cc)
+        if Np is not None:
+            dots = np.einsum("ij,ij->i", self.normals[t], np.repeat(Np, cc, axis=0))
+            d[(dots <= cos_min).reshape(k, cc)] = np.inf
+        return d, Q.reshape(k, cc, 3)
+
+    def _update(self, rows, tris, P, Np, cos_min, Q, tri, dist):
+        """Evaluate candidate triangles tris (r, c) for points P[rows]; keep improvements."""
+        d, q = self._eval(P[rows], tris, None if Np is None else Np[rows], cos_min)
+        r = np.arange(rows.size)
+        dmin = d.min(axis=1)
+        tie = np.where(d == dmin[:, None], tris, np.iinfo(np.int64).max)
+        tmin = tie.min(axis=1)
+        j = np.argmax(tie == tmin[:, None], axis=1)
+        dj = d[r, j]
+        cur = dist[rows]
+        better = (dj < cur) | ((dj == cur) & np.isfinite(dj) & (tris[r, j] < tri[rows]))
+        b_rows = rows[better]
+        dist[b_rows] = dj[better]
+        tri[b_rows] = tris[r, j][better]
+        Q[b_rows] = q[r, j][better]
+
+    def _update_pairs(self, rws, t_, P, Np, cos_min, Q, tri, dist):
+        """Evaluate candidate pairs (point rws, triangle t_) (rws grouped by point); keep
+        improvements (smaller distance, or the same distance and a smaller triangle id)."""
+        from .geometry import closest_points_on_triangles
+        bound = dist[rws] * _INFLATE + self.slack
+        # a triangle whose plane is already farther than the best distance cannot be closer
+        near = np.abs(np.einsum("ij,ij->i", self.normals[t_], P[rws] - self.A[t_])) <= bound
+        if Np is not None:
+            near &= np.einsum("ij,ij->i", self.normals[t_], Np[rws]) > cos_min
+        rws, t_ = rws[near], t_[near]
+        if rws.size == 0:
+            return
+        Qc = closest_points_on_triangles(P[rws], self.A[t_], self.B[t_], self.C[t_])
+        d = np.sqrt(((P[rws] - Qc) ** 2).sum(1))
+        o = np.lexsort((t_, d, rws))
+        first = o[np.r_[True, rws[o][1:] != rws[o][:-1]]]
+        df, tf, rf = d[first], t_[first], rws[first]
+        cur = dist[rf]
+        better = (df < cur) | ((df == cur) & (tf < tri[rf]))
+        sel = first[better]
+        dist[rws[sel]] = d[sel]
+        tri[rws[sel]] = t_[sel]
+        Q[rws[sel]] = Qc[sel]
+
+    # ---------------------------------------------------------------- queries
+    def query(self, P, normals=None, max_angle_deg=90.0, k=8, hint=None, max_k=None):
+        """Closest valid surface points.
+
+        P: (p, 3) query points; normals: (p, 3) normals for the normal test or None for no
+        test; max_angle_deg: the largest accepted angle between a point's normal and a
+        triangle's normal (strict; 90 means dot > 0). Returns (Q (p, 3), tri (p,) int64,
+        dist (p,)); rows with no valid triangle have tri = -1, dist = inf and Q = P.
+        hint: optional (p,) triangle ids (-1 = none), e.g. the previous pass's answer; a valid
+        hint only speeds the search up (the result is the same).
+        max_k: with normals, the largest number of nearest triangle centres tried for a first
+        valid candidate (default ``MAX_K``); points with none within it, and points whose
+        normal is zero or non-finite, get no closest point (tri = -1). Without normals every
+        point gets one.
+
+        Search: a first valid candidate at distance d (the hint, else the k nearest centres,
+        k growing x4 for points with none, up to max_k); then, per size class, every ball whose
+        centre is within d + R_class (R_class: the class's largest radius), which contains every
+        triangle that could be closer (exact).
+        """
+        P = np.asarray(P, dtype=np.float64)
+        p = P.shape[0]
+        Np = None if normals is None else np.asarray(normals, dtype=np.float64)
+        cos_min = 0.0 if max_angle_deg == 90.0 else float(np.cos(np.radians(max_angle_deg)))
+        Q = P.copy()
+        tri = np.full(p, -1, dtype=np.int64)
+        dist = np.full(p, np.inf)
+        nt = self.n_samples
+        pending = np.arange(p)
+        cap = nt
+        if Np is not None:
+            # a zero or non-finite normal has no valid triangle: no query at all
+            good = np.all(np.isfinite(Np), axis=1) & np.any(Np != 0, axis=1)
+            pending = np.flatnonzero(good)
+            cap = min(nt, int(self.MAX_K if max_k is None else max_k))
+            cap = max(cap, min(k, nt))
+        if hint is not None and pending.size:
+            hint = np.asarray(hint, dtype=np.int64).reshape(p)
+            has = pending[(hint[pending] >= 0) & (hint[pending] < self.F.shape[0])]
+            if has.size:
+                self._update(has, hint[has][:, None], P, Np, cos_min, Q, tri, dist)
+                pending = pending[~np.isfinite(dist[pending])]
+        # first valid candidates from the nearest centres
+        kk = min(k, cap)
+        while pending.size:
+            still = []
+            step = max(1, 300000 // kk)
+            for s0 in range(0, pending.size, step):
+                rows = pending[s0:s0 + step]
+                _, ci = self.tree.query(P[rows], k=kk, workers=_WORKERS)
+                self.n_tree_queries += 1
+                self.n_neighbours += rows.size * kk
+                ci = ci.reshape(rows.size, kk)
+                self._update(rows, self.ids[ci], P, Np, cos_min, Q, tri, dist)
+                still.append(rows[~np.isfinite(dist[rows])])
+            pending = np.concatenate(still)
+            if kk >= cap:
+                break                                # given up: no valid point within max_k
+            kk = min(cap, kk * 4)
+        # exact completion, in blocks of points of similar distance, per size class
+        found = np.flatnonzero(np.isfinite(dist))
+        found = found[np.argsort(dist[found], kind="stable")]
+        self._complete(found, P, Np, cos_min, Q, tri, dist)
+        return Q, tri, dist
+
+    def _complete(self, rows_all, P, Np, cos_min, Q, tri, dist):
+        """Every triangle that could be closer than the current answers of points rows_all
+        (sorted by distance). A block of points of similar distance gets its own small tree;
+        each size class's centres within (the block's largest distance + R_class) of them
+        come back from one tree-against-tree search (with their distances), and those
+        passing the ball bound are evaluated exactly."""
+        d_all = dist[rows_all]
+        r_min = self.classes[0][2]
+        step = max(1, min(4096, self._BLOCK // 256))   # first block: ~256 candidates a point
+        s0 = 0
+        while s0 < rows_all.size:
+            # the block: at most `step` points whose distances are within 30 % (+ r_min)
+            hi = min(rows_all.size, s0 + step)
+            lim = d_all[s0] * 1.3 + r_min
+            e = s0 + int(np.searchsorted(d_all[s0:hi], lim, side="right"))
+            e = max(e, s0 + 1)
+            rows = rows_all[s0:e]
+            s0 = e
+            dmax = float(d_all[e - 1])
+            pt = cKDTree(P[rows])
+            total = 0
+            for tree, members, Rc in self.classes:
+                out = pt.sparse_distance_matrix(tree, (dmax + Rc) * _INFLATE + self.slack,
+                                                output_type="ndarray")
+                self.n_tree_queries += 1
+                total += out.size
+                if out.size == 0:
+                    continue
+                rws = rows[out["i"]]
+                b = members[out["j"]]
+                # the ball bound: |p - c_t| - R_t must not exceed the best distance
+                keep = out["v"] - self.radius[b] <= dist[rws] * _INFLATE + self.slack
+                del out
+                if keep.any():
+                    self._update_pairs(rws[keep], self.ids[b[keep]], P, Np, cos_min, Q, tri, dist)
+            self.n_neighbours += total
+            # next block: about _BLOCK candidates for all classes together
+            step = int(min(65536, max(1, rows.size * self._BLOCK / max(total, 1))))
