@@ -167,28 +167,34 @@ class SurfaceIndex:
         Q[b_rows] = q[r, j][better]
 
     def _update_pairs(self, rws, t_, P, Np, cos_min, Q, tri, dist):
-        """Evaluate candidate pairs (point rws, triangle t_) (rws grouped by point); keep
+        """Evaluate candidate pairs (point rws, triangle t_) (each pair at most once); keep
         improvements (smaller distance, or the same distance and a smaller triangle id)."""
         from .geometry import closest_points_on_triangles
         bound = dist[rws] * _INFLATE + self.slack
+        nrm = self.normals[t_]
         # a triangle whose plane is already farther than the best distance cannot be closer
-        near = np.abs(np.einsum("ij,ij->i", self.normals[t_], P[rws] - self.A[t_])) <= bound
+        near = np.abs(np.einsum("ij,ij->i", nrm, P[rws] - self.A[t_])) <= bound
         if Np is not None:
-            near &= np.einsum("ij,ij->i", self.normals[t_], Np[rws]) > cos_min
+            near &= np.einsum("ij,ij->i", nrm, Np[rws]) > cos_min
         rws, t_ = rws[near], t_[near]
         if rws.size == 0:
             return
-        Qc = closest_points_on_triangles(P[rws], self.A[t_], self.B[t_], self.C[t_])
-        d = np.sqrt(((P[rws] - Qc) ** 2).sum(1))
-        o = np.lexsort((t_, d, rws))
-        first = o[np.r_[True, rws[o][1:] != rws[o][:-1]]]
-        df, tf, rf = d[first], t_[first], rws[first]
-        cur = dist[rf]
-        better = (df < cur) | ((df == cur) & (tf < tri[rf]))
-        sel = first[better]
-        dist[rws[sel]] = d[sel]
-        tri[rws[sel]] = t_[sel]
-        Q[rws[sel]] = Qc[sel]
+        Pr = P[rws]
+        Qc = closest_points_on_triangles(Pr, self.A[t_], self.B[t_], self.C[t_])
+        d = np.sqrt(((Pr - Qc) ** 2).sum(1))
+        # per point: the smallest distance, then among those the smallest triangle id; it
+        # replaces the current answer when closer, or as close with a smaller id
+        best = dist.copy()
+        np.minimum.at(best, rws, d)
+        at_best = d == best[rws]
+        bt = np.full(dist.size, np.iinfo(np.int64).max)
+        np.minimum.at(bt, rws[at_best], t_[at_best])
+        win = (at_best & (t_ == bt[rws])
+               & ((best[rws] < dist[rws]) | (t_ < tri[rws])))
+        w = rws[win]
+        dist[w] = d[win]
+        tri[w] = t_[win]
+        Q[w] = Qc[win]
 
     # ---------------------------------------------------------------- queries
     def query(self, P, normals=None, max_angle_deg=90.0, k=8, hint=None, max_k=None):
@@ -276,6 +282,7 @@ class SurfaceIndex:
             dmax = float(d_all[e - 1])
             pt = cKDTree(P[rows])
             total = 0
+            cand_r, cand_t = [], []
             for tree, members, Rc in self.classes:
                 out = pt.sparse_distance_matrix(tree, (dmax + Rc) * _INFLATE + self.slack,
                                                 output_type="ndarray")
@@ -288,8 +295,11 @@ class SurfaceIndex:
                 # the ball bound: |p - c_t| - R_t must not exceed the best distance
                 keep = out["v"] - self.radius[b] <= dist[rws] * _INFLATE + self.slack
                 del out
-                if keep.any():
-                    self._update_pairs(rws[keep], self.ids[b[keep]], P, Np, cos_min, Q, tri, dist)
+                cand_r.append(rws[keep])
+                cand_t.append(self.ids[b[keep]])
             self.n_neighbours += total
+            if cand_r:
+                self._update_pairs(np.concatenate(cand_r), np.concatenate(cand_t), P, Np,
+                                   cos_min, Q, tri, dist)
             # next block: about _BLOCK candidates for all classes together
             step = int(min(65536, max(1, rows.size * self._BLOCK / max(total, 1))))
