@@ -67,6 +67,63 @@ def _bounding_balls(A, B, C):
     return centre, R
 
 
+def _safe_ratio(num, den):
+    """clip(num / den, 0, 1) with 0 where den == 0 (as geometry.closest_points_on_triangles)."""
+    ok = den != 0
+    return np.clip(np.divide(num, np.where(ok, den, 1.0)) * ok, 0.0, 1.0)
+
+
+def closest_points_fast(P, A, B, C):
+    """Closest point to each P[i] on triangle (A[i], B[i], C[i]), (k, 3) each -> Q (k, 3).
+
+    The same Voronoi-region formulas, region order and rounding as
+    ``geometry.closest_points_on_triangles`` (so the same points, bit for bit), evaluated for
+    every row and selected with ``np.where`` instead of masked gathers: about twice as fast on
+    the many candidate pairs of a query. Triangles with no interior solution (zero
+    denominator outside every boundary region) go to the reference function."""
+    ab = B - A
+    ac = C - A
+    ap = P - A
+    d1 = np.einsum("ij,ij->i", ab, ap)
+    d2 = np.einsum("ij,ij->i", ac, ap)
+    bp = P - B
+    d3 = np.einsum("ij,ij->i", ab, bp)
+    d4 = np.einsum("ij,ij->i", ac, bp)
+    cp = P - C
+    d5 = np.einsum("ij,ij->i", ab, cp)
+    d6 = np.einsum("ij,ij->i", ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    den = va + vb + vc
+    Q = A + ab * _safe_ratio(vb, den)[:, None] + ac * _safe_ratio(vc, den)[:, None]
+    rA = (d1 <= 0) & (d2 <= 0)
+    rB = ~rA & (d3 >= 0) & (d4 <= d3)
+    rC = ~rA & ~rB & (d6 >= 0) & (d5 <= d6)
+    done = rA | rB | rC
+    rAB = ~done & (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    done |= rAB
+    rAC = ~done & (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    done |= rAC
+    e43, e56 = d4 - d3, d5 - d6
+    rBC = ~done & (va <= 0) & (e43 >= 0) & (e56 >= 0)
+    done |= rBC
+    if rBC.any():
+        Q = np.where(rBC[:, None], B + (C - B) * _safe_ratio(e43, e43 + e56)[:, None], Q)
+    if rAC.any():
+        Q = np.where(rAC[:, None], A + ac * _safe_ratio(d2, d2 - d6)[:, None], Q)
+    if rAB.any():
+        Q = np.where(rAB[:, None], A + ab * _safe_ratio(d1, d1 - d3)[:, None], Q)
+    Q = np.where(rC[:, None], C, Q)
+    Q = np.where(rB[:, None], B, Q)
+    Q = np.where(rA[:, None], A, Q)
+    bad = ~done & ~(den > 0)
+    if bad.any():
+        from .geometry import closest_points_on_triangles
+        Q[bad] = closest_points_on_triangles(P[bad], A[bad], B[bad], C[bad])
+    return Q
+
+
 class SurfaceIndex:
     """Exact closest-point queries on a fixed triangle surface (see the module docstring).
 
@@ -87,6 +144,8 @@ class SurfaceIndex:
     MAX_K = 2048
     _BLOCK = 1 << 20          # (point, candidate) entries per block of the exact completion
     _MIN_CLASS = 64           # size classes with fewer triangles join the next larger class
+    _CLASS_RATIO = 2.0        # largest / smallest bounding radius within a size class
+    _SPREAD = 1.3             # largest / smallest distance (+ the smallest class radius) in a block
 
     def __init__(self, V, F):
         V = np.asarray(V, dtype=np.float64)
@@ -115,7 +174,7 @@ class SurfaceIndex:
         self.tree = cKDTree(centre)                     # all balls: first candidates
         # size classes: R within a factor of 2; a class smaller than _MIN_CLASS joins the
         # next larger one (its search radius is then that class's, a few extra candidates)
-        level = np.floor(np.log2(R / R.min())).astype(np.int64)
+        level = np.floor(np.log(R / R.min()) / np.log(self._CLASS_RATIO)).astype(np.int64)
         order = np.argsort(level, kind="stable")
         lv = level[order]
         cuts = np.flatnonzero(np.r_[True, lv[1:] != lv[:-1]])
@@ -180,7 +239,7 @@ class SurfaceIndex:
         if rws.size == 0:
             return
         Pr = P[rws]
-        Qc = closest_points_on_triangles(Pr, self.A[t_], self.B[t_], self.C[t_])
+        Qc = closest_points_fast(Pr, self.A[t_], self.B[t_], self.C[t_])
         d = np.sqrt(((Pr - Qc) ** 2).sum(1))
         # per point: the smallest distance, then among those the smallest triangle id; it
         # replaces the current answer when closer, or as close with a smaller id
@@ -274,7 +333,7 @@ class SurfaceIndex:
         while s0 < rows_all.size:
             # the block: at most `step` points whose distances are within 30 % (+ r_min)
             hi = min(rows_all.size, s0 + step)
-            lim = d_all[s0] * 1.3 + r_min
+            lim = d_all[s0] * self._SPREAD + r_min
             e = s0 + int(np.searchsorted(d_all[s0:hi], lim, side="right"))
             e = max(e, s0 + 1)
             rows = rows_all[s0:e]

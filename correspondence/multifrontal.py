@@ -176,22 +176,15 @@ def _dissection_plan(pos, arow, acol, leaf):
 
 
 def _postorder(parent):
-    """A post-order (N,) of the forest ``parent`` (N,) (-1 = root, parent[j] > j)."""
+    """A post-order (N,) of the forest ``parent`` (N,) (-1 = root, parent[j] > j): the
+    reversed depth-first pre-order from a virtual root above the roots (every node after all
+    its descendants, every subtree contiguous)."""
+    from scipy.sparse.csgraph import depth_first_order
     N = parent.size
-    children = [[] for _ in range(N + 1)]
-    for j in range(N - 1, -1, -1):
-        children[parent[j] if parent[j] >= 0 else N].append(j)
-    out = []
-    stack = [(N, 0)]
-    while stack:
-        v, k = stack.pop()
-        ch = children[v]
-        if k < len(ch):
-            stack.append((v, k + 1))
-            stack.append((ch[-1 - k], 0))
-        elif v < N:
-            out.append(v)
-    return np.asarray(out, np.int64)
+    src = np.where(parent >= 0, parent, N)
+    G = sp.csr_matrix((np.ones(N), (src, np.arange(N))), shape=(N + 1, N + 1))
+    pre = depth_first_order(G, N, directed=True, return_predecessors=False)
+    return np.ascontiguousarray(pre[1:][::-1]).astype(np.int64)
 
 
 def _subtree_sizes(parent):
@@ -341,7 +334,7 @@ class MultifrontalCholesky:
         pcol = np.where(upper, pr, pc)
         del pr, pc
         ekey = pcol * N + prow                      # column-major: by column, then row
-        o = np.lexsort((upper, ekey))
+        o = np.argsort(2 * ekey + upper)            # (lower-stored first on ties)
         ekey = ekey[o]
         first = np.r_[True, ekey[1:] != ekey[:-1]] if ekey.size else np.zeros(0, bool)
         del ekey, upper
