@@ -146,6 +146,8 @@ class SurfaceIndex:
     _MIN_CLASS = 64           # size classes with fewer triangles join the next larger class
     _CLASS_RATIO = 2.0        # largest / smallest bounding radius within a size class
     _SPREAD = 1.3             # largest / smallest distance (+ the smallest class radius) in a block
+    _MARGIN = 0.25            # cached candidate sets reach (1 + _MARGIN) d + the smallest radius
+    _CACHE_PAIRS = 1 << 23    # at most this many cached (point, triangle) pairs
 
     def __init__(self, V, F):
         V = np.asarray(V, dtype=np.float64)
@@ -194,6 +196,7 @@ class SurfaceIndex:
         self.n_tree_queries = 0
         self.n_neighbours = 0
         self.n_samples = ids.size
+        self._cache = None       # (anchors (p, 3), rho (p,), ptr (p + 1,), balls): see query
 
     # ---------------------------------------------------------------- evaluation
     def _eval(self, P, tris, Np, cos_min):
@@ -314,22 +317,112 @@ class SurfaceIndex:
             if kk >= cap:
                 break                                # given up: no valid point within max_k
             kk = min(cap, kk * 4)
-        # exact completion, in blocks of points of similar distance, per size class
+        # exact completion: from the previous query's candidate sets where they still cover
+        # the search ball (warm start), else in blocks of points of similar distance
         found = np.flatnonzero(np.isfinite(dist))
+        cache = self._cached_rows(P)
+        new_anchor = np.full((p, 3), np.nan)
+        new_rho = np.full(p, -np.inf)
+        if cache is not None:
+            anchor, rho, ptr, balls = cache
+            moved = np.sqrt(((P[found] - anchor[found]) ** 2).sum(1))
+            hit = dist[found] * _INFLATE + self.slack + moved <= rho[found]
+            hits = found[hit]
+            found = found[~hit]
+            if hits.size:
+                self._from_cache(hits, ptr, balls, P, Np, cos_min, Q, tri, dist)
+                new_anchor[hits] = anchor[hits]
+                new_rho[hits] = rho[hits]
         found = found[np.argsort(dist[found], kind="stable")]
-        self._complete(found, P, Np, cos_min, Q, tri, dist)
+        fresh = self._complete(found, P, Np, cos_min, Q, tri, dist)
+        # the new cache: kept sets of the hits, fresh sets of the others
+        rows_f, anchor_f, rho_f, cnt_f, balls_f = fresh
+        new_anchor[rows_f] = anchor_f
+        new_rho[rows_f] = rho_f
+        cnt = np.zeros(p, np.int64)
+        src = np.zeros(p, np.int64)
+        cnt[rows_f] = cnt_f
+        fresh_start = np.zeros(p, np.int64)
+        fresh_start[rows_f] = np.cumsum(cnt_f) - cnt_f
+        if cache is not None and hits.size:
+            cnt[hits] = ptr[hits + 1] - ptr[hits]
+            src[hits] = ptr[hits]
+        src[rows_f] = fresh_start[rows_f] + (0 if cache is None else balls.size)
+        pool = balls_f if cache is None else np.concatenate([balls, balls_f])
+        total = int(cnt.sum())
+        if total <= self._CACHE_PAIRS:
+            nptr = np.r_[0, np.cumsum(cnt)]
+            pos = np.arange(total) - np.repeat(nptr[:-1], cnt) + np.repeat(src, cnt)
+            self._cache = (P.copy(), new_anchor, new_rho, nptr, pool[pos])
+        else:
+            self._cache = None
         return Q, tri, dist
+
+    def _cached_rows(self, P):
+        """The cache (anchors, rho, ptr, balls) as rows of P (p, 3), or None: row i of P is row
+        i of the previous query when both have as many points, else the previous query's row
+        at exactly the same position (a subset, e.g. the final measurement); rows without one
+        get rho = -inf (never a hit)."""
+        if self._cache is None:
+            return None
+        P_last, anchor, rho, ptr, balls = self._cache
+        p = P.shape[0]
+        if P_last.shape[0] == p:
+            return anchor, rho, ptr, balls
+        if p == 0 or P_last.shape[0] == 0:
+            return None
+        key = np.dtype((np.void, 24))
+        last = np.ascontiguousarray(P_last).view(key).ravel()
+        new = np.ascontiguousarray(P).view(key).ravel()
+        o = np.argsort(last)
+        j = np.minimum(np.searchsorted(last[o], new), last.size - 1)
+        src = o[j]
+        ok = last[src] == new
+        cnt = np.where(ok, ptr[src + 1] - ptr[src], 0)
+        nptr = np.r_[0, np.cumsum(cnt)]
+        total = int(nptr[-1])
+        pos = np.arange(total) - np.repeat(nptr[:-1], cnt) + np.repeat(ptr[src], cnt)
+        return (np.where(ok[:, None], anchor[src], np.nan), np.where(ok, rho[src], -np.inf),
+                nptr, balls[pos])
+
+    def _from_cache(self, hits, ptr, balls, P, Np, cos_min, Q, tri, dist):
+        """Complete points ``hits`` from their cached candidate balls (the previous search's,
+        which cover every ball that can still be closer), in blocks of about _BLOCK pairs."""
+        cnt = ptr[hits + 1] - ptr[hits]
+        csum = np.cumsum(cnt)
+        s0 = 0
+        while s0 < hits.size:
+            base = csum[s0] - cnt[s0]
+            e = max(s0 + 1, int(np.searchsorted(csum, base + self._BLOCK, side="right")))
+            h, c = hits[s0:e], cnt[s0:e]
+            s0 = e
+            n = int(c.sum())
+            if n == 0:
+                continue
+            off = np.r_[0, np.cumsum(c)[:-1]]
+            pos = np.arange(n) - np.repeat(off, c) + np.repeat(ptr[h], c)
+            b = balls[pos]
+            rws = np.repeat(h, c)
+            diff = P[rws] - self.centre[b]
+            keep = (np.sqrt(np.einsum("ij,ij->i", diff, diff)) - self.radius[b]
+                    <= dist[rws] * _INFLATE + self.slack)
+            if keep.any():
+                self._update_pairs(rws[keep], self.ids[b[keep]], P, Np, cos_min, Q, tri, dist)
 
     def _complete(self, rows_all, P, Np, cos_min, Q, tri, dist):
         """Every triangle that could be closer than the current answers of points rows_all
         (sorted by distance). A block of points of similar distance gets its own small tree;
-        each size class's centres within (the block's largest distance + R_class) of them
-        come back from one tree-against-tree search (with their distances), and those
-        passing the ball bound are evaluated exactly."""
+        each size class's centres within (the block's largest distance + margin + R_class) of
+        them come back from one tree-against-tree search (with their distances); those passing
+        the ball bound are evaluated exactly, and those within the margin are returned as the
+        points' candidate sets for the next query: (rows, anchors (r, 3), radii rho (r,),
+        counts (r,), balls (sum of counts,)), grouped by row in the order of rows."""
         d_all = dist[rows_all]
         r_min = self.classes[0][2]
         step = max(1, min(4096, self._BLOCK // 256))   # first block: ~256 candidates a point
         s0 = 0
+        out_rows, out_cnt, out_balls = [], [], []
+        rho_all = d_all * (1.0 + self._MARGIN) + r_min
         while s0 < rows_all.size:
             # the block: at most `step` points whose distances are within 30 % (+ r_min)
             hi = min(rows_all.size, s0 + step)
@@ -337,28 +430,49 @@ class SurfaceIndex:
             e = s0 + int(np.searchsorted(d_all[s0:hi], lim, side="right"))
             e = max(e, s0 + 1)
             rows = rows_all[s0:e]
+            rho = rho_all[s0:e]
             s0 = e
-            dmax = float(d_all[e - 1])
+            rmax = float(rho[-1])
             pt = cKDTree(P[rows])
             total = 0
-            cand_r, cand_t = [], []
+            cand_r, cand_t, keep_i, keep_b = [], [], [], []
             for tree, members, Rc in self.classes:
-                out = pt.sparse_distance_matrix(tree, (dmax + Rc) * _INFLATE + self.slack,
+                out = pt.sparse_distance_matrix(tree, (rmax + Rc) * _INFLATE + self.slack,
                                                 output_type="ndarray")
                 self.n_tree_queries += 1
                 total += out.size
                 if out.size == 0:
                     continue
-                rws = rows[out["i"]]
+                i = out["i"]
                 b = members[out["j"]]
-                # the ball bound: |p - c_t| - R_t must not exceed the best distance
-                keep = out["v"] - self.radius[b] <= dist[rws] * _INFLATE + self.slack
+                lower = out["v"] - self.radius[b]
                 del out
-                cand_r.append(rws[keep])
-                cand_t.append(self.ids[b[keep]])
+                # cached for the next query: within the margin
+                near = lower <= rho[i]
+                keep_i.append(i[near])
+                keep_b.append(b[near])
+                # evaluated now: the ball bound |p - c_t| - R_t <= the best distance
+                rws = rows[i]
+                now = lower <= dist[rws] * _INFLATE + self.slack
+                cand_r.append(rws[now])
+                cand_t.append(self.ids[b[now]])
             self.n_neighbours += total
             if cand_r:
                 self._update_pairs(np.concatenate(cand_r), np.concatenate(cand_t), P, Np,
                                    cos_min, Q, tri, dist)
+                ki = np.concatenate(keep_i)
+                kb = np.concatenate(keep_b)
+                o = np.argsort(ki, kind="stable")
+                out_balls.append(kb[o])
+                out_cnt.append(np.bincount(ki, minlength=rows.size))
+            else:
+                out_cnt.append(np.zeros(rows.size, np.int64))
+            out_rows.append(rows)
             # next block: about _BLOCK candidates for all classes together
             step = int(min(65536, max(1, rows.size * self._BLOCK / max(total, 1))))
+        if not out_rows:
+            z = np.zeros(0, np.int64)
+            return z, np.zeros((0, 3)), np.zeros(0), z, z
+        rows = np.concatenate(out_rows)
+        return (rows, P[rows].copy(), rho_all, np.concatenate(out_cnt).astype(np.int64),
+                np.concatenate(out_balls) if out_balls else np.zeros(0, np.int64))

@@ -128,3 +128,56 @@ def test_midpoint_subdivided_fitting_system_matches_splu():
     x = MultifrontalCholesky(A, pos, leaf=16).factor(A.data).solve(b)
     ref = spla.splu(A).solve(b)
     assert np.abs(x - ref).max() <= 1e-7 * np.abs(ref).max()
+
+
+def test_minimum_degree_ordering_matches_the_dissection_and_reuses_its_first_factor():
+    """Issue 12: the default ordering is SuperLU's minimum degree (far less fill than the
+    geometric dissection on the fitting's wide stencil); its SuperLU factor solves the analysed
+    values, a new numeric factor the others. Truth: scipy's spsolve."""
+    from deformation_transfer.correspondence import multifrontal
+    A, pos = _mesh_spd(3, 1e-2, 8)
+    b = np.random.default_rng(9).normal(size=(A.shape[0], 2))
+    md = MultifrontalCholesky(A, pos)
+    nd = MultifrontalCholesky(A, pos, ordering="nested_dissection")
+    assert md.ordering == "minimum_degree" and nd.ordering == "nested_dissection"
+    assert md.first_factor is not None
+    ref = spla.spsolve(A, b)
+    for mf in (md, nd):
+        x = mf.factor(A.data).solve(b)
+        assert np.abs(x - ref).max() <= 1e-9 * np.abs(ref).max()
+    A2 = A.copy()
+    A2.setdiag(A2.diagonal() + 0.5)
+    x2 = md.factor(A2.data).solve(b)
+    assert md.first_factor is None                      # other values: numeric factor
+    np.testing.assert_allclose(A2 @ x2, b, atol=1e-9 * np.abs(b).max())
+    # fronts: a partition of the columns into consecutive ranges, children before parents
+    bounds = [(p0, p1) for p0, p1, *_ in md.nodes]
+    assert bounds[0][0] == 0 and bounds[-1][1] == A.shape[0]
+    assert all(a[1] == b_[0] for a, b_ in zip(bounds[:-1], bounds[1:]))
+    assert all(md.parent[i] == -1 or md.parent[i] > i for i in range(len(md.nodes)))
+    # the post-order helper: every node after its descendants, subtrees contiguous
+    rng = np.random.default_rng(1)
+    parent = np.array([rng.integers(j + 1, 60) if j < 59 and rng.random() < 0.9 else -1
+                       for j in range(60)])
+    post = multifrontal._postorder(parent)
+    assert sorted(post.tolist()) == list(range(60))
+    rank = np.empty(60, int)
+    rank[post] = np.arange(60)
+    size = multifrontal._subtree_sizes(parent)
+    for j in range(60):
+        if parent[j] >= 0:
+            assert rank[j] < rank[parent[j]]
+            assert rank[j] - size[j] >= rank[parent[j]] - size[parent[j]]
+
+
+def test_indefinite_or_one_sided_matrices_do_not_use_the_superlu_factor():
+    A, pos = _mesh_spd(2, 1.0, 0)
+    A = A.copy()
+    A.setdiag(-A.diagonal())
+    mf = MultifrontalCholesky(A, pos)
+    assert mf.first_factor is None
+    with pytest.raises(CorrespondenceError, match="positive definite"):
+        mf.factor(A.data)
+    A, pos = _mesh_spd(3, 1e-2, 4)
+    B = _one_sided(A, 0.5, 5)
+    assert MultifrontalCholesky(B, pos).first_factor is None

@@ -1,0 +1,94 @@
+"""The closest-point index of correspondence/closest.py (issue 12: scan-like meshes) against
+brute force: slivers next to big triangles, duplicate faces, points on the surface (ties), the
+warm start between passes (cached candidate sets) and subset queries."""
+import numpy as np
+
+from deformation_transfer.correspondence.closest import SurfaceIndex, closest_points_fast
+from deformation_transfer.correspondence.geometry import (
+    closest_points_on_triangles, triangle_normals)
+from deformation_transfer.correspondence._shapes import icosphere, blob
+from deformation_transfer.procedural.scanlike import scanlike
+
+
+def _brute(P, V, F, N=None):
+    """(dist (p,), tri (p,)): exact minimum over every non-degenerate triangle, ties to the
+    smallest triangle id; tri = -1 / dist = inf where the normal test leaves none."""
+    m = F.shape[0]
+    Pr = np.repeat(P, m, axis=0)
+    t = np.tile(np.arange(m), P.shape[0])
+    Q = closest_points_on_triangles(Pr, V[F[t, 0]], V[F[t, 1]], V[F[t, 2]])
+    d = np.sqrt(((Pr - Q) ** 2).sum(1)).reshape(P.shape[0], m)
+    tn = triangle_normals(V, F)
+    d[:, ~np.any(tn != 0, axis=1)] = np.inf                     # zero-area: never answers
+    if N is not None:
+        d[(N @ tn.T) <= 0] = np.inf
+    dmin = d.min(axis=1)
+    tri = np.where(np.isfinite(dmin), np.argmax(d == dmin[:, None], axis=1), -1)
+    return dmin, tri
+
+
+def _scan_sphere(seed=0):
+    D, F = icosphere(3)
+    V = blob(D)
+    V2, F2 = scanlike(V, F, seed=seed, duplicates=0.02)      # slivers, big ones, duplicates
+    return V2, F2
+
+
+def test_scanlike_surface_matches_brute_force_with_ties_to_the_smallest_id():
+    V, F = _scan_sphere()
+    rng = np.random.default_rng(0)
+    P = np.vstack([rng.normal(size=(150, 3)) * 1.1,
+                   V[rng.integers(0, len(V), 40)],                        # on the surface
+                   V[F[:30]].mean(axis=1)])                               # (duplicate) faces
+    N = np.vstack([P[:150] + rng.normal(size=(150, 3)) * 0.3, P[150:]])
+    idx = SurfaceIndex(V, F)
+    for normals in (None, N):
+        Q, tri, d = idx.query(P, normals)
+        d0, t0 = _brute(P, V, F, normals)
+        np.testing.assert_array_equal(tri, t0)
+        np.testing.assert_allclose(d, d0, rtol=0, atol=1e-13)
+        ok = tri >= 0
+        np.testing.assert_allclose(np.linalg.norm(P[ok] - Q[ok], axis=1), d[ok], atol=1e-13)
+
+
+def test_warm_start_between_passes_changes_no_answer():
+    """Points that move a little (and some a lot) between queries: every pass equals a fresh
+    index's answer bit for bit and the brute force; a subset query (same positions, fewer
+    points) too. The warm passes reuse the cached candidate sets (fewer tree searches)."""
+    V, F = _scan_sphere(1)
+    rng = np.random.default_rng(2)
+    P = rng.normal(size=(200, 3))
+    P *= (rng.uniform(0.8, 1.3, 200) / np.linalg.norm(P, axis=1))[:, None]
+    N = P.copy()
+    warm = SurfaceIndex(V, F)
+    tri = None
+    for step in (0.0, 1e-3, 1e-2, 0.2, 1e-4, 0.0):
+        P = P + rng.normal(size=P.shape) * step
+        N = N + rng.normal(size=N.shape) * step
+        before = warm.n_neighbours
+        Qw, tw, dw = warm.query(P, N, hint=tri)
+        Qf, tf, df = SurfaceIndex(V, F).query(P, N)
+        np.testing.assert_array_equal(tw, tf)
+        np.testing.assert_array_equal(dw, df)
+        np.testing.assert_array_equal(Qw, Qf)
+        d0, t0 = _brute(P, V, F, N)
+        np.testing.assert_array_equal(tw, t0)
+        tri = tw
+    assert warm.n_neighbours == before           # the last pass did not move: no tree search
+    sub = np.arange(0, 200, 3)
+    Qs, ts, ds = warm.query(P[sub], None, hint=tri[sub])
+    Qf, tf, df = SurfaceIndex(V, F).query(P[sub], None)
+    np.testing.assert_array_equal(ts, tf)
+    np.testing.assert_array_equal(ds, df)
+
+
+def test_fast_evaluation_is_bit_identical_to_the_reference():
+    rng = np.random.default_rng(3)
+    k = 3000
+    P, A, B, C = rng.normal(size=(4, k, 3))
+    B[:50] = A[:50]                                             # degenerate triangles
+    C[50:100] = A[50:100] + 2.0 * (B[50:100] - A[50:100])
+    A[100:150] = B[100:150] = C[100:150]
+    P[150:200] = A[150:200]                                     # on a corner
+    np.testing.assert_array_equal(closest_points_fast(P, A, B, C),
+                                  closest_points_on_triangles(P, A, B, C))
