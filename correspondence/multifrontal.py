@@ -18,9 +18,10 @@ from scipy.linalg.blas import dsyrk, dtrsm
 from scipy.linalg.lapack import dpotrf
 
 try:  # optional: small dense kernels are much faster without BLAS threading overhead
-    from threadpoolctl import threadpool_limits as _threadpool_limits
+    from threadpoolctl import ThreadpoolController as _ThreadpoolController
 except Exception:  # pragma: no cover - depends on the environment
-    _threadpool_limits = None
+    _ThreadpoolController = None
+_controller = None        # one library scan per process (a scan costs ~10 ms)
 
 from .errors import CorrespondenceError
 
@@ -33,10 +34,13 @@ _SMALL_UPDATE = 100
 
 def single_threaded_blas():
     """Context manager limiting BLAS to one thread (no-op without threadpoolctl)."""
-    if _threadpool_limits is None:
+    global _controller
+    if _ThreadpoolController is None:
         return contextlib.nullcontext()
     try:
-        return _threadpool_limits(limits=1, user_api="blas")
+        if _controller is None:
+            _controller = _ThreadpoolController()
+        return _controller.limit(limits=1, user_api="blas")
     except Exception:  # pragma: no cover
         return contextlib.nullcontext()
 
@@ -197,7 +201,7 @@ def _subtree_sizes(parent):
     return size
 
 
-def _supernodes(parent, cc, leaf=64):
+def _supernodes(parent, cc, leaf=128):
     """Bounds (n_nodes + 1,) of the fronts for a post-ordered elimination tree.
 
     parent: (N,) column etree (parent[j] > j, -1 = root; post-order: every subtree is the
@@ -399,10 +403,10 @@ class MultifrontalCholesky:
             return cm, []
         if cm.size <= _SMALL_UPDATE:
             return cm, None
-        br = np.flatnonzero(np.diff(cm) != 1) + 1
-        st = np.r_[0, br]
-        en = np.r_[br, cm.size]
-        return cm, list(zip(st.tolist(), en.tolist(), cm[st].tolist()))
+        br = (np.flatnonzero(cm[1:] - cm[:-1] != 1) + 1).tolist()
+        st = [0] + br
+        en = br + [cm.size]
+        return cm, list(zip(st, en, cm[st].tolist()))
 
     def _parallel_plan(self, min_work=1e8):
         """Two disjoint subtrees (node ranges) that can be factored concurrently, or []."""
