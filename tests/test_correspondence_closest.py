@@ -7,7 +7,7 @@ from deformation_transfer.correspondence.closest import SurfaceIndex, closest_po
 from deformation_transfer.correspondence.geometry import (
     closest_points_on_triangles, triangle_normals)
 from deformation_transfer.correspondence._shapes import icosphere, blob
-from deformation_transfer.procedural.scanlike import scanlike
+from deformation_transfer.tooling.procedural.scanlike import scanlike
 
 
 def _brute(P, V, F, N=None):
