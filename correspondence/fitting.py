@@ -74,7 +74,8 @@ class FitSettings:
         face the same way; only their size ratio is used.
     settle: after the schedule, repeat its last weight until the closest points stop moving:
         RMS displacement of the closest points between two passes below ``settle_tolerance``
-        (fraction of the other mesh's bounding-box diagonal), at most ``settle_passes`` extra
+        (fraction of the other mesh's bounding-box diagonal), or a pass that moved the vertices
+        (those with a closest point) by less than that, at most ``settle_passes`` extra
         passes. False: exactly the thesis's schedule.
     """
 
@@ -355,8 +356,10 @@ def _settle(system, surface, x, partner, Ff, n, settings, backend, targets, has_
 
     Each pass recomputes the closest points of the current fit (normalised units) and solves
     again; it stops when the RMS movement of the closest points since the previous pass is below
-    ``settings.settle_tolerance`` (fraction of the other mesh's diagonal) or after
-    ``settings.settle_passes`` passes. When the set of vertices with a closest point is
+    ``settings.settle_tolerance`` (fraction of the other mesh's diagonal), when the pass's solve
+    moved the vertices that have a closest point by less than that (RMS; their closest points,
+    projections onto the surface, then move no more: no further query is needed to see it), or
+    after ``settings.settle_passes`` passes. When the set of vertices with a closest point is
     unchanged the matrix is too, and the factor of the previous pass is reused (solve only).
     Returns (x, last_tri, targets, has_target, n_without, closest-point seconds, info dict).
     """
@@ -383,6 +386,7 @@ def _settle(system, surface, x, partner, Ff, n, settings, backend, targets, has_
         reuse = changed == 0 and backend == "multifrontal" and system._mf is not None
         targets, has_target, last_tri = new_targets, new_has, tri
         n_without = int(n - has_target.sum())
+        x_before = x[:n][has_target]
         x, tf, ts = system.solve(x, partner, wc, targets, has_target, backend, reuse_factor=reuse)
         if not np.all(np.isfinite(x)):
             raise CorrespondenceError(
@@ -392,6 +396,11 @@ def _settle(system, surface, x, partner, Ff, n, settings, backend, targets, has_
         timings[f"settle_closest_points_{p}"] = tc
         timings[f"settle_factor_{p}"] = tf
         timings[f"settle_solve_{p}"] = ts
+        if x_before.size:
+            step = float(np.sqrt(np.mean(((x[:n][has_target] - x_before) ** 2).sum(1))))
+            if step < settings.settle_tolerance:
+                movement = step
+                break
     return x, last_tri, targets, has_target, n_without, t_closest, {
         "settle_passes": passes, "settle_movement": movement}
 

@@ -16,7 +16,8 @@ import numpy as np
 
 from scipy.spatial import cKDTree
 
-from .geometry import as_mesh, bbox_diagonal, closest_points_on_triangles
+from .geometry import as_mesh, bbox_diagonal
+from .closest import closest_points_fast as closest_points_on_triangles  # bit-identical, faster
 
 __all__ = ["FitQuality", "fit_quality", "gap_colors", "coverage_sentence", "describe_regions",
            "UNPAIRED_COLOR", "GAP_FULL_SCALE", "GAP_COLORS"]
