@@ -66,7 +66,7 @@ class FitSettings:
     max_normal_angle_deg: largest angle between normals for closest points and pairs.
     align: pre-map the fitted reference by the marker similarity (see module docstring).
     backend: sparse Cholesky for the fitting system: "auto" (= "multifrontal", numpy/LAPACK
-        fronts on a geometric nested dissection, see multifrontal.py), "multifrontal",
+        fronts on a minimum degree order, see multifrontal.py), "multifrontal",
         "cholespy" (CHOLMOD, when importable) or "superlu".
     orient: automatic orientation: the transfer expresses the source's deformation in the
         target's frame using the marker similarity (orientation.py); the markers must then fix

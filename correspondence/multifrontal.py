@@ -2,10 +2,14 @@
 
 Why: the fitting matrix (fitted vertices + fourth vertices, neighbours sharing a vertex) is
 refactored five times per fit. SuperLU and the bundled cholespy (reference BLAS) spend most
-of their time in slow dense kernels; here the fill-reducing order is a geometric nested
-dissection (the unknowns have positions), the elimination tree is the dissection tree, and
-every front is factored with numpy's optimised dense Cholesky / triangular solve / GEMM.
-The symbolic analysis is done once per sparsity pattern; ``factor(values)`` is numeric only.
+of their time in slow dense kernels; here every front is factored with numpy's optimised dense
+Cholesky / triangular solve / GEMM. The fill-reducing order (``ordering="auto"``, issue 12) is
+SuperLU's minimum degree on A + A^T: one SuperLU factorization of the analysed values gives the
+order, the elimination tree and column counts (from its L) and the solves for those values; the
+fronts are small whole subtrees and relaxed supernodes above them. ``"nested_dissection"``
+(also the fallback): a geometric nested dissection (the unknowns have positions) whose tree is
+the elimination tree. The symbolic analysis is done once per sparsity pattern;
+``factor(values)`` is numeric only.
 
 Shapes: the matrix is (N, N) SPD given as scipy CSC with sorted indices; positions (N, 3).
 """
@@ -300,7 +304,12 @@ class MultifrontalCholesky:
     """Symbolic analysis of an SPD pattern; ``factor(data)`` then ``solve(b)``.
 
     A: scipy CSC (N, N), symmetric pattern, sorted indices; its ``data`` array layout is
-    what ``factor`` expects. pos: (N, 3) positions of the unknowns (for the dissection).
+    what ``factor`` expects. pos: (N, 3) positions of the unknowns (for the dissection; may be
+    None with the minimum degree order). ordering: "auto" / "minimum_degree" (SuperLU's minimum
+    degree; falls back to the dissection when SuperLU pivots off the diagonal) or
+    "nested_dissection". ``self.ordering`` says which was used; ``self.first_factor``: the
+    SuperLU factor of A's own values while they are the ones factored (None for an indefinite
+    or not symmetric A).
     """
 
     def __init__(self, A, pos=None, leaf=64, ordering="auto"):
