@@ -277,14 +277,20 @@ def _minimum_degree_plan(A):
     L = lu.L.tocsc()
     order = np.argsort(lu.perm_c)            # new position -> original unknown
     cc = np.diff(L.indptr)
-    colidx = np.repeat(np.arange(N), cc)
-    below = np.where(L.indices > colidx, L.indices, N)
+    ptr = L.indptr[:-1]
+    # etree parent: the smallest row below the diagonal of each column of L. SuperLU stores the
+    # (unit) diagonal first in every column; the rows of one column are otherwise unsorted.
+    if np.all(cc > 0) and np.array_equal(L.indices[ptr], np.arange(N)):
+        below = L.indices.copy()             # (its own index dtype: small)
+        below[ptr] = N
+    else:
+        below = np.where(L.indices > np.repeat(np.arange(N), cc), L.indices, N)
     parent = np.full(N, N, np.int64)
     has = cc > 0
-    parent[has] = np.minimum.reduceat(below, L.indptr[:-1][has])
+    parent[has] = np.minimum.reduceat(below, ptr[has])
     parent[parent == N] = -1
     cc = np.maximum(cc, 1)
-    del L, colidx, below
+    del L, below, ptr
     size = _subtree_sizes(parent)
     nonroot = parent >= 0
     j = np.arange(N)
