@@ -201,11 +201,10 @@ class SurfaceIndex:
     # ---------------------------------------------------------------- evaluation
     def _eval(self, P, tris, Np, cos_min):
         """Distances (k, c) and points (k, c, 3) of P (k, 3) to candidate triangles (k, c)."""
-        from .geometry import closest_points_on_triangles
         k, cc = tris.shape
         t = tris.ravel()
         Pr = np.repeat(P, cc, axis=0)
-        Q = closest_points_on_triangles(Pr, self.A[t], self.B[t], self.C[t])
+        Q = closest_points_fast(Pr, self.A[t], self.B[t], self.C[t])
         d = np.sqrt(((Pr - Q) ** 2).sum(1)).reshape(k, cc)
         if Np is not None:
             dots = np.einsum("ij,ij->i", self.normals[t], np.repeat(Np, cc, axis=0))
@@ -231,7 +230,6 @@ class SurfaceIndex:
     def _update_pairs(self, rws, t_, P, Np, cos_min, Q, tri, dist):
         """Evaluate candidate pairs (point rws, triangle t_) (each pair at most once); keep
         improvements (smaller distance, or the same distance and a smaller triangle id)."""
-        from .geometry import closest_points_on_triangles
         bound = dist[rws] * _INFLATE + self.slack
         nrm = self.normals[t_]
         # a triangle whose plane is already farther than the best distance cannot be closer

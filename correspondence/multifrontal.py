@@ -205,7 +205,7 @@ def _subtree_sizes(parent):
     return size
 
 
-def _supernodes(parent, cc, leaf=128):
+def _supernodes(parent, cc, leaf=128, size=None):
     """Bounds (n_nodes + 1,) of the fronts for a post-ordered elimination tree.
 
     parent: (N,) column etree (parent[j] > j, -1 = root; post-order: every subtree is the
@@ -217,7 +217,8 @@ def _supernodes(parent, cc, leaf=128):
     is correct (the symbolic analysis computes the exact structures); this one only decides
     the fronts' sizes."""
     N = parent.size
-    size = _subtree_sizes(parent)
+    if size is None:
+        size = _subtree_sizes(parent)
     j = np.arange(N)
     psize = np.where(parent >= 0, size[np.maximum(parent, 0)], leaf + 1)
     top = (size <= leaf) & (psize > leaf)             # roots of the small subtrees
@@ -303,7 +304,8 @@ def _minimum_degree_plan(A):
         order = order[post]
         parent = np.where(parent[post] >= 0, inv[np.maximum(parent[post], 0)], -1)
         cc = cc[post]                                 # (lu still solves with A as given)
-    return order, _supernodes(parent, cc), None, (lu if keep else None)
+        size = size[post]                             # subtree sizes do not depend on labels
+    return order, _supernodes(parent, cc, size=size), None, (lu if keep else None)
 
 
 class MultifrontalCholesky:
