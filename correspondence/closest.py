@@ -16,14 +16,14 @@ ball centres per class. With an upper bound d on a point's distance (the previou
 triangle when the caller hints it, else the nearest few centres), a triangle can only be closer
 when its centre lies within d + R_class of the point, and each class is searched with its own
 radius: small triangles with a small one, the few big ones with a big one. The candidates left
-after the ball and plane bounds are evaluated exactly (``geometry.closest_points_on_triangles``)
-in bounded blocks.
+after the ball and plane bounds are evaluated exactly (``closest_points_fast``, bit-identical to
+``geometry.closest_points_on_triangles``) in bounded blocks. Warm start: each point's candidate
+set (with a margin) is kept; a later query whose point stays inside that ball reuses it, with no
+tree search (the fit's later passes and its final measurement move the points little).
 
 Shapes: V (n, 3), F (m, 3); queries P (p, 3), normals (p, 3); answers Q (p, 3), tri (p,)
 int64 (-1 = none), dist (p,) (inf = none). Zero-area triangles are never answers.
 """
-
-import itertools
 
 import numpy as np
 from scipy.spatial import cKDTree

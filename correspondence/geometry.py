@@ -6,6 +6,7 @@ The closest-point index ``SurfaceIndex`` lives in closest.py (re-exported here).
 """
 
 import numpy as np
+
 from .errors import CorrespondenceError
 
 __all__ = [
