@@ -11,7 +11,7 @@ different density. A search whose radius is one global bound (the largest triang
 largest sample of subdivided triangles) visits many small triangles in the dense regions. Here
 every triangle t has a bounding ball (centre c_t, radius R_t: the smallest ball holding its
 three corners), so ``dist(p, t) >= |p - c_t| - R_t``; the triangles are grouped into size
-classes (R within a factor of 2 of each other, tiny classes merged upwards), one cKDTree of
+classes (R within a factor of 4 of each other, tiny classes merged upwards), one cKDTree of
 ball centres per class. With an upper bound d on a point's distance (the previous pass's
 triangle when the caller hints it, else the nearest few centres), a triangle can only be closer
 when its centre lies within d + R_class of the point, and each class is searched with its own
@@ -144,7 +144,7 @@ class SurfaceIndex:
     MAX_K = 2048
     _BLOCK = 1 << 20          # (point, candidate) entries per block of the exact completion
     _MIN_CLASS = 64           # size classes with fewer triangles join the next larger class
-    _CLASS_RATIO = 2.0        # largest / smallest bounding radius within a size class
+    _CLASS_RATIO = 4.0        # largest / smallest bounding radius within a size class
     _SPREAD = 1.3             # largest / smallest distance (+ the smallest class radius) in a block
     _MARGIN = 0.25            # cached candidate sets reach (1 + _MARGIN) d + the smallest radius
     _CACHE_PAIRS = 1 << 23    # at most this many cached (point, triangle) pairs
