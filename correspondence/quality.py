@@ -16,9 +16,10 @@ import numpy as np
 
 from scipy.spatial import cKDTree
 
-from .errors import StaleCorrespondenceError
 from ..solver.mesh import bounding_box_diagonal
-from .geometry import as_mesh, closest_points_on_triangles
+from .closest import closest_points_fast
+from .errors import StaleCorrespondenceError
+from .geometry import as_mesh
 
 __all__ = ["FitQuality", "fit_quality", "gap_colors", "coverage_sentence", "describe_regions",
            "UNPAIRED_COLOR", "GAP_FULL_SCALE", "GAP_COLORS"]
@@ -79,7 +80,7 @@ def near_surface_distance(P, V, F, k=2):
     owner = np.repeat(np.repeat(np.arange(len(P)), k), cnt)
     offs = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
     tris = tri_of[np.repeat(start[cand_v], cnt) + offs]
-    Q = closest_points_on_triangles(P[owner], V[F[tris, 0]], V[F[tris, 1]], V[F[tris, 2]])
+    Q = closest_points_fast(P[owner], V[F[tris, 0]], V[F[tris, 1]], V[F[tris, 2]])
     d = np.linalg.norm(P[owner] - Q, axis=1)
     out = np.full(len(P), np.inf)
     np.minimum.at(out, owner, d)

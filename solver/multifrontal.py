@@ -2,10 +2,14 @@
 
 Why: the fitting matrix (fitted vertices + fourth vertices, neighbours sharing a vertex) is
 refactored five times per fit. SuperLU and the bundled cholespy (reference BLAS) spend most
-of their time in slow dense kernels; here the fill-reducing order is a geometric nested
-dissection (the unknowns have positions), the elimination tree is the dissection tree, and
-every front is factored with numpy's optimised dense Cholesky / triangular solve / GEMM.
-The symbolic analysis is done once per sparsity pattern; ``factor(values)`` is numeric only.
+of their time in slow dense kernels; here every front is factored with numpy's optimised dense
+Cholesky / triangular solve / GEMM. The fill-reducing order (``ordering="auto"``, issue 12) is
+SuperLU's minimum degree on A + A^T: one SuperLU factorization of the analysed values gives the
+order, the elimination tree and column counts (from its L) and the solves for those values; the
+fronts are small whole subtrees and relaxed supernodes above them. ``"nested_dissection"``
+(also the fallback): a geometric nested dissection (the unknowns have positions) whose tree is
+the elimination tree. The symbolic analysis is done once per sparsity pattern;
+``factor(values)`` is numeric only.
 
 Shapes: the matrix is (N, N) SPD given as scipy CSC with sorted indices; positions (N, 3).
 The BLAS thread limit (one thread: the fronts are small) is the caller's: ``sparse.MultifrontalFactor``.
@@ -164,7 +168,7 @@ def _permuted_lower(pr, pc, N):
     prow = np.where(upper, pc, pr)
     pcol = np.where(upper, pr, pc)
     ekey = pcol * N + prow                      # column-major: by column, then row
-    o = np.lexsort((upper, ekey))
+    o = np.argsort(2 * ekey + upper)            # (lower-stored first on ties)
     ekey = ekey[o]
     first = np.r_[True, ekey[1:] != ekey[:-1]] if ekey.size else np.zeros(0, bool)
     src = o[first]
@@ -195,37 +199,212 @@ def _elimination_tree(nd_sorted, dep_sorted, lab_sorted):
     return bounds, parent, children
 
 
+def _dissection_plan(pos, arow, acol, leaf):
+    """(order, bounds, parent) of the geometric nested dissection: node i eliminates the
+    permuted columns bounds[i]:bounds[i+1]; parent (n_nodes,) -1 for roots (post-order)."""
+    order, node, depth, label = nested_dissection(pos, arow, acol, leaf)
+    bounds, parent, _children = _elimination_tree(node[order], depth[order], label[order])
+    return order, bounds, parent
+
+
+def _postorder(parent):
+    """A post-order (N,) of the forest ``parent`` (N,) (-1 = root, parent[j] > j): the
+    reversed depth-first pre-order from a virtual root above the roots (every node after all
+    its descendants, every subtree contiguous)."""
+    from scipy.sparse.csgraph import depth_first_order
+    N = parent.size
+    src = np.where(parent >= 0, parent, N)
+    G = sp.csr_matrix((np.ones(N), (src, np.arange(N))), shape=(N + 1, N + 1))
+    pre = depth_first_order(G, N, directed=True, return_predecessors=False)
+    return np.ascontiguousarray(pre[1:][::-1]).astype(np.int64)
+
+
+def _subtree_sizes(parent):
+    """(N,) number of columns in each column's subtree (itself included); parent[j] > j."""
+    N = parent.size
+    size = np.ones(N, np.int64)
+    for j, p in enumerate(parent.tolist()):
+        if p >= 0:
+            size[p] += size[j]
+    return size
+
+
+def _supernodes(parent, cc, leaf=128, size=None):
+    """Bounds (n_nodes + 1,) of the fronts for a post-ordered elimination tree.
+
+    parent: (N,) column etree (parent[j] > j, -1 = root; post-order: every subtree is the
+    contiguous range ending at its root); cc: (N,) column counts of the factor (diagonal
+    included). Whole subtrees of at most ``leaf`` columns become one front (few Python steps
+    for the many small leaves a minimum degree order has); above them, fundamental supernodes
+    (chains of equal structure) are merged with the next one when it is their parent and few
+    explicit zeros result (CHOLMOD's relaxation rule). Any partition into consecutive columns
+    is correct (the symbolic analysis computes the exact structures); this one only decides
+    the fronts' sizes."""
+    N = parent.size
+    if size is None:
+        size = _subtree_sizes(parent)
+    j = np.arange(N)
+    psize = np.where(parent >= 0, size[np.maximum(parent, 0)], leaf + 1)
+    top = (size <= leaf) & (psize > leaf)             # roots of the small subtrees
+    block_start = np.zeros(N + 1, bool)
+    block_start[(j - size + 1)[top]] = True
+    covered = np.zeros(N + 1, np.int64)
+    np.add.at(covered, (j - size + 1)[top], 1)
+    np.add.at(covered, j[top] + 1, -1)
+    covered = np.cumsum(covered[:N]) > 0
+    nchild = np.bincount(parent[parent >= 0], minlength=N)
+    same = np.zeros(N, bool)                          # column j+1 continues j's supernode
+    same[:-1] = (parent[:-1] == j[:-1] + 1) & (cc[:-1] == cc[1:] + 1) & (nchild[1:] == 1)
+    brk = np.ones(N + 1, bool)                        # a front starts at column k
+    brk[1:N] = ~same[:-1]
+    brk[1:N] &= ~(covered[1:] & ~block_start[1:N])    # inside a block: no new front
+    brk[1:N] |= block_start[1:N]
+    brk[1:N] |= covered[:-1] & ~covered[1:]           # leaving a block
+    starts = np.flatnonzero(brk[:N])
+    ends = np.r_[starts[1:], N]
+    csum = np.r_[0, np.cumsum(cc.astype(np.int64))]
+    out = [0]
+    a = 0                                             # current group [a, b)
+    for s, e in zip(starts[1:].tolist(), ends[1:].tolist()):
+        if parent[s - 1] == s and not covered[s] and not covered[s - 1]:
+            ncol = e - a
+            dense = ncol * (ncol + 1) // 2 + ncol * (int(cc[e - 1]) - 1)
+            z = 1.0 - (csum[e] - csum[a]) / dense
+            if (ncol <= 4 or (ncol <= 16 and z < 0.8) or (ncol <= 48 and z < 0.1)
+                    or z < 0.05):
+                continue                              # merged: the group grows to [a, e)
+        out.append(s)
+        a = s
+    out.append(N)
+    return np.asarray(out, np.int64)
+
+
+def _minimum_degree_plan(A):
+    """(order, bounds, None, lu) from SuperLU's minimum degree ordering of A + A^T, or None
+    when SuperLU could not factor A on its diagonal (the caller falls back to the dissection).
+
+    The ordering costs one SuperLU factorization of A; that factor (``lu``, of the values A
+    holds now) solves with A until the first numeric ``factor`` of other values. The etree and
+    column counts for the supernodes are read off its L; the exact structures are computed by
+    the symbolic analysis."""
+    import scipy.sparse.linalg as spla
+    N = A.shape[0]
+    if N < 2:
+        return None
+    try:
+        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", options=dict(SymmetricMode=True),
+                       diag_pivot_thresh=0.0)
+    except RuntimeError:
+        return None
+    if not np.array_equal(lu.perm_r, lu.perm_c):
+        return None
+    keep = bool(np.all(lu.U.diagonal() > 0))       # positive pivots: A is positive definite
+    L = lu.L.tocsc()
+    order = np.argsort(lu.perm_c)            # new position -> original unknown
+    cc = np.diff(L.indptr)
+    ptr = L.indptr[:-1]
+    # etree parent: the smallest row below the diagonal of each column of L. SuperLU stores the
+    # (unit) diagonal first in every column; the rows of one column are otherwise unsorted.
+    if np.all(cc > 0) and np.array_equal(L.indices[ptr], np.arange(N)):
+        below = L.indices.copy()             # (its own index dtype: small)
+        below[ptr] = N
+    else:
+        below = np.where(L.indices > np.repeat(np.arange(N), cc), L.indices, N)
+    parent = np.full(N, N, np.int64)
+    has = cc > 0
+    parent[has] = np.minimum.reduceat(below, ptr[has])
+    parent[parent == N] = -1
+    cc = np.maximum(cc, 1)
+    del L, below, ptr
+    size = _subtree_sizes(parent)
+    nonroot = parent >= 0
+    j = np.arange(N)
+    # post-order: each subtree the range of columns ending at its root (SuperLU's order
+    # normally is one; otherwise re-ordered, an equivalent order with the same fill)
+    if not np.all(j[nonroot] - size[nonroot] >= (j - size)[parent[nonroot]]):
+        post = _postorder(parent)
+        inv = np.empty(N, np.int64)
+        inv[post] = j
+        order = order[post]
+        parent = np.where(parent[post] >= 0, inv[np.maximum(parent[post], 0)], -1)
+        cc = cc[post]                                 # (lu still solves with A as given)
+        size = size[post]                             # subtree sizes do not depend on labels
+    return order, _supernodes(parent, cc, size=size), None, (lu if keep else None)
+
+
 class MultifrontalCholesky:
     """Symbolic analysis of an SPD pattern; ``factor(data)`` then ``solve(b)``.
 
     A: scipy CSC (N, N), symmetric pattern, sorted indices; its ``data`` array layout is
-    what ``factor`` expects. pos: (N, 3) positions of the unknowns (for the dissection).
+    what ``factor`` expects. pos: (N, 3) positions of the unknowns (for the dissection; may be
+    None with the minimum degree order). ordering: "auto" / "minimum_degree" (SuperLU's minimum
+    degree; falls back to the dissection when SuperLU pivots off the diagonal) or
+    "nested_dissection". ``self.ordering`` says which was used; ``self.first_factor``: the
+    SuperLU factor of A's own values while they are the ones factored (None for an indefinite
+    or not symmetric A).
     """
 
-    def __init__(self, A, pos, leaf=64):
+    def __init__(self, A, pos=None, leaf=64, ordering="auto"):
         A = sp.csc_matrix(A)
         A.sort_indices()
         N = A.shape[0]
         self.N = N
         self.nnz = A.nnz
+        self._plan = None  # the concurrent subtrees of factor(threads > 1), made on first use
         arow = A.indices.astype(np.int64)
         acol = np.repeat(np.arange(N, dtype=np.int64), np.diff(A.indptr))
-        order, node, depth, label = nested_dissection(pos, arow, acol, leaf)
+        order, bounds, parent = self._ordering(A, pos, leaf, ordering, arow, acol)
         self.perm = order
         inv = np.empty(N, np.int64)
         inv[order] = np.arange(N)
         self._src, prow, pcol = _permuted_lower(inv[arow], inv[acol], N)
         del arow, acol
-        bounds, self.parent, children = _elimination_tree(node[order], depth[order], label[order])
-        self._setup_fronts(prow, pcol, bounds, children)
+        if self.first_factor is not None and not self._symmetric(A, prow, pcol):
+            # SuperLU factored A as stored: its solves are this class's (which reads the lower
+            # triangle, mirrored) only for a symmetric matrix
+            self.first_factor = self._first_data = None
+        self._setup_fronts(prow, pcol, bounds, parent)
         self._factors = None
 
-    def _setup_fronts(self, prow, pcol, bounds, children):
+    def _ordering(self, A, pos, leaf, ordering, arow, acol):
+        """(order, bounds, parent or None) of the chosen fill-reducing ordering; sets
+        ``ordering``, ``first_factor`` and the values it factored."""
+        self.first_factor = self._first_data = None
+        if ordering in ("auto", "minimum_degree"):
+            plan = _minimum_degree_plan(A)
+            if plan is not None:
+                order, bounds, parent, self.first_factor = plan
+                self._first_data = A.data.copy() if self.first_factor is not None else None
+                self.ordering = "minimum_degree"
+                return order, bounds, parent
+        if pos is None:
+            raise MeshError("the nested dissection ordering needs the unknowns' positions")
+        self.ordering = "nested_dissection"
+        return _dissection_plan(pos, arow, acol, leaf)
+
+    def _symmetric(self, A, prow, pcol):
+        n_diag = int(np.count_nonzero(prow == pcol))
+        if 2 * self._src.size - n_diag != A.nnz:
+            return False
+        D = A - A.T
+        return D.nnz == 0 or abs(D).max() <= 1e-12 * abs(A).max()
+
+    def _setup_fronts(self, prow, pcol, bounds, parent):
         """Per tree node (post-order) its front: the node's columns p0:p1 plus the rows below
         (``structs``), where its matrix entries go (``flat``) and how its children's updates map
-        into it. prow/pcol: the permuted lower entries sorted by column."""
-        N = self.N
-        n_nodes = len(children)
+        into it. prow/pcol: the permuted lower entries sorted by column. parent None (the minimum
+        degree order): the assembly tree follows from the structure, a node's parent being the
+        node that eliminates the first row of its update (always a later node)."""
+        N, n_nodes = self.N, bounds.size - 1
+        children = [[] for _ in range(n_nodes)]
+        node_of = None
+        if parent is not None:
+            for i in range(n_nodes):
+                if parent[i] >= 0:
+                    children[parent[i]].append(i)
+        else:
+            parent = np.full(n_nodes, -1, np.int64)
+            node_of = np.repeat(np.arange(n_nodes), np.diff(bounds))
         col_ptr = np.searchsorted(pcol, np.arange(N + 1))
         structs = [None] * n_nodes
         self.nodes = []
@@ -238,6 +417,9 @@ class MultifrontalCholesky:
             st = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
             st = st[st >= p1]
             structs[i] = st
+            if st.size and node_of is not None:
+                parent[i] = node_of[st[0]]
+                children[parent[i]].append(i)
             f_idx = np.concatenate([np.arange(p0, p1), st])
             f = f_idx.size
             loc[f_idx] = np.arange(f)
@@ -247,6 +429,7 @@ class MultifrontalCholesky:
             self.nodes.append((p0, p1, f, flat, np.arange(e0, e1), child_maps, kids))
             loc[f_idx] = -1
         self.structs = structs
+        self.parent = parent
 
     @staticmethod
     def _runs(cm):
@@ -256,10 +439,10 @@ class MultifrontalCholesky:
             return cm, []
         if cm.size <= _SMALL_UPDATE:
             return cm, None
-        br = np.flatnonzero(np.diff(cm) != 1) + 1
-        st = np.r_[0, br]
-        en = np.r_[br, cm.size]
-        return cm, list(zip(st.tolist(), en.tolist(), cm[st].tolist()))
+        br = (np.flatnonzero(cm[1:] - cm[:-1] != 1) + 1).tolist()
+        st = [0] + br
+        en = br + [cm.size]
+        return cm, list(zip(st, en, cm[st].tolist()))
 
     def _parallel_plan(self, min_work=1e8):
         """Two disjoint subtrees (node ranges) that can be factored concurrently, or []."""
@@ -273,7 +456,7 @@ class MultifrontalCholesky:
                 first[p] = min(first[p], first[i])
                 sub[p] += sub[i]
         kids = [c for c in range(n) if self.parent[c] == n - 1]
-        if len(kids) < 2 or sub[n - 1] < min_work:   # small problems: not worth threads
+        if self.ordering != "nested_dissection" or len(kids) < 2 or sub[n - 1] < min_work:   # small problems: not worth threads
             return []
         kids = sorted(kids, key=lambda c: -sub[c])[:2]
         return [(int(first[c]), c + 1) for c in kids]
@@ -295,8 +478,7 @@ class MultifrontalCholesky:
             npv = p1 - p0
             L11, info = dpotrf(F[:npv, :npv], lower=1, clean=1, overwrite_a=0)
             if info != 0:
-                raise MeshError("the system is not positive definite (numerically singular); "
-                                "check for unpaired loose geometry")
+                raise MeshError("the system is not positive definite (numerically singular)")
             if f > npv:
                 L21 = dtrsm(1.0, L11, F[npv:, :npv], side=1, lower=1, trans_a=1)
                 updates[i] = dsyrk(-1.0, L21, beta=1.0, c=F[npv:, npv:], lower=1, overwrite_c=1)
@@ -307,19 +489,27 @@ class MultifrontalCholesky:
     def factor(self, data, threads=1):
         """Numeric factorization for values ``data`` (aligned with A.data). Fronts are
         column-major; only their lower triangles are formed and used. With threads > 1
-        the root's two largest subtrees are factored concurrently (LAPACK releases the GIL)."""
+        the root's two largest subtrees are factored concurrently (LAPACK releases the GIL).
+        With the minimum degree ordering, values equal to the analysed matrix's reuse the
+        SuperLU factor the ordering made (no numeric work); other values drop it."""
+        if self.first_factor is not None:
+            if np.array_equal(np.asarray(data, dtype=np.float64), self._first_data):
+                self._factors = "first"
+                return self
+            self.first_factor = self._first_data = None
         vals = np.asarray(data, dtype=np.float64)[self._src]
         updates = {}
         factors = [None] * len(self.nodes)
-        if not hasattr(self, "_plan"):
-            self._plan = self._parallel_plan()
-        if threads > 1 and self._plan:
-            from concurrent.futures import ThreadPoolExecutor
-            with ThreadPoolExecutor(max_workers=len(self._plan)) as ex:
-                futs = [ex.submit(self._factor_range, lo, hi, vals, updates, factors)
-                        for lo, hi in self._plan]
-                for fu in futs:
-                    fu.result()
+        if threads > 1:
+            if self._plan is None:
+                self._plan = self._parallel_plan()
+            if self._plan:
+                from concurrent.futures import ThreadPoolExecutor
+                with ThreadPoolExecutor(max_workers=len(self._plan)) as ex:
+                    futs = [ex.submit(self._factor_range, lo, hi, vals, updates, factors)
+                            for lo, hi in self._plan]
+                    for fu in futs:
+                        fu.result()
         self._factor_range(0, len(self.nodes), vals, updates, factors)
         self._factors = factors
         return self
@@ -329,6 +519,8 @@ class MultifrontalCholesky:
         if self._factors is None:
             raise RuntimeError("factor() first")
         b = np.asarray(b, dtype=np.float64)
+        if isinstance(self._factors, str):            # the ordering's SuperLU factor
+            return self.first_factor.solve(np.ascontiguousarray(b))
         one = b.ndim == 1
         y = (b[:, None] if one else b)[self.perm].copy()
         self._substitute(y)
