@@ -14,7 +14,8 @@ from ..solver.mesh import triangle_normals, vertex_normals
 from .geometry import closest_points, SurfaceIndex
 from .pairing import pair_triangles
 from .store import Correspondence, mesh_fingerprint
-from .fitting import FitSettings, fit_correspondence, parse_markers, similarity_from_markers
+from .correspond import fit_correspondence
+from .fitting import FitSettings, parse_markers, similarity_from_markers
 from .orientation import marker_similarity, check_orientable, source_map
 from .options import parse_fit_settings, parse_weights
 

@@ -356,6 +356,33 @@ class SurfaceIndex:
         Q = P.copy()
         tri = np.full(p, -1, dtype=np.int64)
         dist = np.full(p, np.inf)
+        self._first_candidates(P, Np, cos_min, Q, tri, dist, k, hint, max_k)
+        # exact completion: from the previous query's candidate sets where they still cover
+        # the search ball (warm start), else in blocks of points of similar distance
+        found = np.flatnonzero(np.isfinite(dist))
+        cache = self._cached_rows(P)
+        new_anchor = np.full((p, 3), np.nan)
+        new_rho = np.full(p, -np.inf)
+        hits = np.zeros(0, np.int64)
+        if cache is not None:
+            anchor, rho, ptr, balls = cache
+            moved = np.sqrt(((P[found] - anchor[found]) ** 2).sum(1))
+            hit = dist[found] * _INFLATE + self.slack + moved <= rho[found]
+            hits = found[hit]
+            found = found[~hit]
+            if hits.size:
+                self._from_cache(hits, ptr, balls, P, Np, cos_min, Q, tri, dist)
+                new_anchor[hits] = anchor[hits]
+                new_rho[hits] = rho[hits]
+        found = found[np.argsort(dist[found], kind="stable")]
+        fresh = self._complete(found, P, Np, cos_min, Q, tri, dist)
+        self._store_cache(P, cache, hits, fresh, new_anchor, new_rho)
+        return Q, tri, dist
+
+    def _first_candidates(self, P, Np, cos_min, Q, tri, dist, k, hint, max_k):
+        """A first valid candidate per point (the hint, else the k nearest centres, k growing x4
+        for points with none, up to max_k), written into Q, tri, dist (see :meth:`query`)."""
+        p = P.shape[0]
         nt = self.n_samples
         pending = np.arange(p)
         cap = nt
@@ -371,7 +398,6 @@ class SurfaceIndex:
             if has.size:
                 self._update(has, hint[has][:, None], P, Np, cos_min, Q, tri, dist)
                 pending = pending[~np.isfinite(dist[pending])]
-        # first valid candidates from the nearest centres
         kk = min(k, cap)
         while pending.size:
             still = []
@@ -388,25 +414,11 @@ class SurfaceIndex:
             if kk >= cap:
                 break                                # given up: no valid point within max_k
             kk = min(cap, kk * 4)
-        # exact completion: from the previous query's candidate sets where they still cover
-        # the search ball (warm start), else in blocks of points of similar distance
-        found = np.flatnonzero(np.isfinite(dist))
-        cache = self._cached_rows(P)
-        new_anchor = np.full((p, 3), np.nan)
-        new_rho = np.full(p, -np.inf)
-        if cache is not None:
-            anchor, rho, ptr, balls = cache
-            moved = np.sqrt(((P[found] - anchor[found]) ** 2).sum(1))
-            hit = dist[found] * _INFLATE + self.slack + moved <= rho[found]
-            hits = found[hit]
-            found = found[~hit]
-            if hits.size:
-                self._from_cache(hits, ptr, balls, P, Np, cos_min, Q, tri, dist)
-                new_anchor[hits] = anchor[hits]
-                new_rho[hits] = rho[hits]
-        found = found[np.argsort(dist[found], kind="stable")]
-        fresh = self._complete(found, P, Np, cos_min, Q, tri, dist)
-        # the new cache: kept sets of the hits, fresh sets of the others
+
+    def _store_cache(self, P, cache, hits, fresh, new_anchor, new_rho):
+        """The cache for the next query: the kept candidate sets of the warm-start hits, the
+        fresh sets of the others (none when they would exceed _CACHE_PAIRS pairs)."""
+        p = P.shape[0]
         rows_f, anchor_f, rho_f, cnt_f, balls_f = fresh
         new_anchor[rows_f] = anchor_f
         new_rho[rows_f] = rho_f
@@ -416,10 +428,11 @@ class SurfaceIndex:
         fresh_start = np.zeros(p, np.int64)
         fresh_start[rows_f] = np.cumsum(cnt_f) - cnt_f
         if cache is not None and hits.size:
+            ptr = cache[2]
             cnt[hits] = ptr[hits + 1] - ptr[hits]
             src[hits] = ptr[hits]
-        src[rows_f] = fresh_start[rows_f] + (0 if cache is None else balls.size)
-        pool = balls_f if cache is None else np.concatenate([balls, balls_f])
+        src[rows_f] = fresh_start[rows_f] + (0 if cache is None else cache[3].size)
+        pool = balls_f if cache is None else np.concatenate([cache[3], balls_f])
         total = int(cnt.sum())
         if total <= self._CACHE_PAIRS:
             nptr = np.r_[0, np.cumsum(cnt)]
@@ -427,7 +440,6 @@ class SurfaceIndex:
             self._cache = (P.copy(), new_anchor, new_rho, nptr, pool[pos])
         else:
             self._cache = None
-        return Q, tri, dist
 
     def _cached_rows(self, P):
         """The cache (anchors, rho, ptr, balls) as rows of P (p, 3), or None: row i of P is row
@@ -480,6 +492,40 @@ class SurfaceIndex:
             if keep.any():
                 self._update_pairs(rws[keep], self.ids[b[keep]], P, Np, cos_min, Q, tri, dist)
 
+    def _block_candidates(self, rows, rho, P, Np, cos_min, Q, tri, dist):
+        """One block of :meth:`_complete`: the size classes' balls near points ``rows`` (one
+        tree-against-tree search per class), those passing the ball bound evaluated exactly;
+        returns (ki, kb, total): the (block row, ball) pairs within the margin rho (for the next
+        query's cache; None when there were none) and the number of neighbour pairs seen."""
+        rmax = float(rho[-1])
+        pt = cKDTree(P[rows])
+        total = 0
+        cand_r, cand_t, keep_i, keep_b = [], [], [], []
+        for tree, members, Rc in self.classes:
+            out = pt.sparse_distance_matrix(tree, (rmax + Rc) * _INFLATE + self.slack,
+                                            output_type="ndarray")
+            self.n_tree_queries += 1
+            total += out.size
+            if out.size == 0:
+                continue
+            i = out["i"]
+            b = members[out["j"]]
+            lower = out["v"] - self.radius[b]
+            del out
+            # cached for the next query: within the margin
+            near = lower <= rho[i]
+            keep_i.append(i[near])
+            keep_b.append(b[near])
+            # evaluated now: the ball bound |p - c_t| - R_t <= the best distance
+            rws = rows[i]
+            now = lower <= dist[rws] * _INFLATE + self.slack
+            cand_r.append(rws[now])
+            cand_t.append(self.ids[b[now]])
+        if not cand_r:
+            return None, None, total
+        self._update_pairs(np.concatenate(cand_r), np.concatenate(cand_t), P, Np, cos_min, Q, tri, dist)
+        return np.concatenate(keep_i), np.concatenate(keep_b), total
+
     def _complete(self, rows_all, P, Np, cos_min, Q, tri, dist):
         """Every triangle that could be closer than the current answers of points rows_all
         (sorted by distance). A block of points of similar distance gets its own small tree;
@@ -503,36 +549,9 @@ class SurfaceIndex:
             rows = rows_all[s0:e]
             rho = rho_all[s0:e]
             s0 = e
-            rmax = float(rho[-1])
-            pt = cKDTree(P[rows])
-            total = 0
-            cand_r, cand_t, keep_i, keep_b = [], [], [], []
-            for tree, members, Rc in self.classes:
-                out = pt.sparse_distance_matrix(tree, (rmax + Rc) * _INFLATE + self.slack,
-                                                output_type="ndarray")
-                self.n_tree_queries += 1
-                total += out.size
-                if out.size == 0:
-                    continue
-                i = out["i"]
-                b = members[out["j"]]
-                lower = out["v"] - self.radius[b]
-                del out
-                # cached for the next query: within the margin
-                near = lower <= rho[i]
-                keep_i.append(i[near])
-                keep_b.append(b[near])
-                # evaluated now: the ball bound |p - c_t| - R_t <= the best distance
-                rws = rows[i]
-                now = lower <= dist[rws] * _INFLATE + self.slack
-                cand_r.append(rws[now])
-                cand_t.append(self.ids[b[now]])
+            ki, kb, total = self._block_candidates(rows, rho, P, Np, cos_min, Q, tri, dist)
             self.n_neighbours += total
-            if cand_r:
-                self._update_pairs(np.concatenate(cand_r), np.concatenate(cand_t), P, Np,
-                                   cos_min, Q, tri, dist)
-                ki = np.concatenate(keep_i)
-                kb = np.concatenate(keep_b)
+            if ki is not None:
                 o = np.argsort(ki, kind="stable")
                 out_balls.append(kb[o])
                 out_cnt.append(np.bincount(ki, minlength=rows.size))

@@ -44,7 +44,7 @@ from .geometry import as_mesh, SurfaceIndex
 from .orientation import check_orientable, marker_similarity, orientation_record, similarity_from_markers
 from .pairing import pair_triangles
 
-__all__ = ["FitSettings", "fit_correspondence", "fitted_markers", "parse_markers", "similarity_from_markers"]
+__all__ = ["FitSettings", "FitInputs", "fit_direct", "fitted_markers", "parse_markers", "similarity_from_markers"]
 
 _TIKHONOV = 1e-9
 
@@ -406,49 +406,28 @@ def fit_stats(pairs, Vs, Fs, Vt, Ft, M, dist, L, **counts):
     return stats
 
 
-def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None, coarse=None):
-    """Fit one reference mesh onto the other and pair their triangles.
+def fit_direct(fit, progress=None, t_start=None):
+    """The direct fit (thesis ch. 3) of checked inputs ``fit`` (:class:`FitInputs`): the fitted
+    mesh deformed onto the other by the weight schedule (then settled), its triangles paired.
 
-    Vs: (ns, 3), Fs: (ms, 3) source reference mesh; Vt: (nt, 3), Ft: (mt, 3) target
-    reference mesh (any units, placements, resolutions; several components, holes,
-    degenerate triangles allowed). markers: (K, 2) (source_vertex, target_vertex).
-    settings: FitSettings or None (defaults). progress: optional callable
-    ``progress(fraction in [0, 1], message)``; exceptions it raises propagate.
-    coarse: None = coarse-to-fine above ``multiresolution.COARSE_ABOVE`` fitted triangles
-    (through a proxy, see multiresolution.py), False = always the direct fit, an int = the
-    proxy's triangle count (coarse-to-fine whenever the fitted mesh is larger).
-
-    Returns a ``Correspondence`` (pairs, fitted vertices in the other mesh's frame and
-    units, which mesh was fitted, coverage statistics, phase timings in seconds).
-    Raises CorrespondenceError / MarkerError (ValueError) on bad input.
+    progress: optional ``progress(fraction in [0, 1], message)``; exceptions it raises propagate.
+    t_start: perf_counter() when the caller started (the total time includes validation).
+    Returns a ``Correspondence`` (pairs, fitted vertices in the other mesh's frame and units,
+    which mesh was fitted, coverage statistics, phase timings in seconds).
     """
-    from . import multiresolution                    # issue 14: production-size meshes
-
-    t_start = time.perf_counter()
-    settings = (settings or FitSettings()).validated()
+    t_start = time.perf_counter() if t_start is None else t_start
 
     def report(frac, msg):
         if progress is not None:
             progress(float(frac), msg)
 
-    report(0.0, "checking meshes")
-    fit = _FitInputs(Vs, Fs, Vt, Ft, markers, settings)
-    fit.timings["validate"] = time.perf_counter() - t_start
-    proxy = multiresolution.proxy_size(fit.Ff.shape[0], coarse)
-    if proxy:
-        corr = multiresolution.fit_coarse_to_fine(fit.Vs, fit.Fs, fit.Vt, fit.Ft, fit.M, settings, fit.fitted,
-                                                  proxy, progress, t_start)
-        # the orientation is the full meshes' (the proxy fit's own is of the proxies)
-        orientation_stats, corr.orientation = orientation_record(fit.similarity, fit.Vs, fit.M, settings.orient)
-        corr.stats.update(orientation_stats)
-        return corr
     fit.normalise()
     report(0.05, "building the fitting system")
     fit.build()
     x, state = _run_schedule(fit, report)
     report(0.87, "pairing triangles")
     t0 = time.perf_counter()
-    pairs = pair_fitted(x[:fit.n], fit.Vo_n, fit.fitted, fit.Vs, fit.Fs, fit.Vt, fit.Ft, settings)
+    pairs = pair_fitted(x[:fit.n], fit.Vo_n, fit.fitted, fit.Vs, fit.Fs, fit.Vt, fit.Ft, fit.settings)
     fit.timings["pairing"] = time.perf_counter() - t0
     report(0.95, "measuring the fit")
     corr = _measured_correspondence(fit, x[:fit.n], pairs, state, t_start)
@@ -456,17 +435,19 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None, co
     return corr
 
 
-class _FitInputs:
+class FitInputs:
     """The checked inputs of one direct fit and what is derived from them step by step.
 
-    After ``__init__``: meshes (Vs, Fs, Vt, Ft float64/int64), M (q, 2) deduplicated markers,
+    ``settings``: FitSettings or None (the defaults), validated here. After ``__init__``: meshes (Vs, Fs, Vt, Ft float64/int64), M (q, 2) deduplicated markers,
     ``fitted`` "source" | "target", Vf/Ff the fitted mesh, Vo/Fo the other, fv/ov (p,) marker
     vertices and partners, ``similarity`` (orientation.py), ``timings``. ``normalise()`` adds
     center (3,), L (the other mesh's diagonal), Vo_n, partner (p, 3), Vref (n, 3) in the fit's
     normalised units; ``build()`` adds ``system`` (_FitSystem) and ``surface`` (SurfaceIndex).
     """
 
-    def __init__(self, Vs, Fs, Vt, Ft, markers, settings):
+    def __init__(self, Vs, Fs, Vt, Ft, markers, settings=None):
+        t0 = time.perf_counter()
+        settings = (settings or FitSettings()).validated()
         self.settings = settings
         self.timings = {}
         self.Vs, self.Fs = as_mesh(Vs, Fs, "source")
@@ -490,6 +471,7 @@ class _FitInputs:
                                       "mesh has zero size (all vertices coincide)")
         if not bounding_box_diagonal(self.Vf) > 0:
             raise CorrespondenceError(f"the {fitted} mesh has zero size (all vertices coincide)")
+        self.timings["validate"] = time.perf_counter() - t0
 
     def normalise(self):
         """Alignment and normalisation (module docstring): the other mesh centred and divided by

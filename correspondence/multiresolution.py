@@ -2,7 +2,7 @@
 
 A fit does not need every vertex of a million-triangle sculpt to place correspondences that a
 proxy of a few ten thousand triangles already pins down. Above ``COARSE_ABOVE`` fitted
-triangles, ``fit_correspondence`` hands the work to :func:`fit_coarse_to_fine`:
+triangles, ``correspond.fit_correspondence`` hands the work to :func:`fit_coarse_to_fine`:
 
 1. **Proxy** (:func:`cluster_decimate`): vertex clustering on a uniform grid; a cell never
    spans two connected components, and a cell whose normals spread widely is split in two
@@ -51,6 +51,7 @@ from ..solver.gradients import invert_frames, triangle_frames
 from ..solver.mesh import (bounding_box_diagonal, degenerate_triangles, triangle_areas, triangle_quality,
                            vertex_normals)
 from .geometry import SurfaceIndex
+from .fitting import FitInputs, fit_direct, fit_stats, fitted_markers, pair_fitted
 
 __all__ = ["COARSE_ABOVE", "PROXY_TRIANGLES", "proxy_size", "cluster_decimate",
            "interpolation", "fit_coarse_to_fine"]
@@ -316,7 +317,6 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
     its validation: meshes checked (float64 / int64), M (q,2) deduplicated markers, settings
     validated, fitted "source" | "target", proxy_triangles > 0. Returns a Correspondence.
     """
-    from .fitting import fitted_markers, pair_fitted
 
     t_start = time.perf_counter() if t_start is None else t_start
     timings = {}
@@ -365,7 +365,6 @@ def _proxy_fit(meshes, M, settings, fitted, proxy_triangles, fv, ov, report, tim
     """The direct fit of the fitted mesh's proxy (and of the other mesh's, when that is dense),
     interpolated to the full fitted mesh. Returns (X (n_f, 3) in the other mesh's frame and units,
     the proxy fit's Correspondence, (Vc, Fc) the fitted proxy)."""
-    from .fitting import fit_correspondence
     from .orientation import similarity_from_markers
     Vs, Fs, Vt, Ft = meshes
     col = 0 if fitted == "source" else 1
@@ -395,9 +394,9 @@ def _proxy_fit(meshes, M, settings, fitted, proxy_triangles, fv, ov, report, tim
     t0 = time.perf_counter()
     cset = replace(settings, fitted=fitted)
     if fitted == "source":
-        cc = fit_correspondence(Vc, Fc, Voc, Foc, Mc, cset, coarse_progress, coarse=False)
+        cc = fit_direct(FitInputs(Vc, Fc, Voc, Foc, Mc, cset), coarse_progress)
     else:
-        cc = fit_correspondence(Voc, Foc, Vc, Fc, Mc, cset, coarse_progress, coarse=False)
+        cc = fit_direct(FitInputs(Voc, Foc, Vc, Fc, Mc, cset), coarse_progress)
     timings["coarse_fit"] = time.perf_counter() - t0
     for k, v in cc.timings.items():
         timings[f"coarse_{k}"] = v
@@ -416,7 +415,6 @@ def _coarse_correspondence(meshes, M, settings, fitted, x, tri, surface, frame, 
     """The Correspondence of a coarse-to-fine fit: x (n_f, 3) the refined fit in the normalised
     frame ``frame`` = (center (3,), L), tri (n_f,) its last closest triangles, statistics as the
     direct fit's plus the proxy's."""
-    from .fitting import fit_stats
     from .store import Correspondence, mesh_fingerprint
     Vs, Fs, Vt, Ft = meshes
     Vf, Ff = (Vs, Fs) if fitted == "source" else (Vt, Ft)

@@ -232,8 +232,6 @@ KNOWN_PROBLEMS = {
 #: (importing module, imported module): imports (all inside functions) that close a cycle;
 #: the cycle check leaves them out.
 KNOWN_BACK_EDGES = {
-    # part B: the coarse-to-fine fit calls the direct fit, which hands large meshes to it
-    ("correspondence.multiresolution", "correspondence.fitting"): "B",
 }
 
 
