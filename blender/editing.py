@@ -189,8 +189,9 @@ def _propagate_batches(scene, view_layer, s, obj, frames, V, ep, inv, sink, time
     """Generator step of :func:`propagate_job`: read, propagate and hand to ``sink`` (result local
     space, ``inv`` its inverse world matrix) the frames batch by batch; ``times`` gets read_s and
     solve_s added. Returns the core's timings. Refuses an object that does not move."""
+    from ..solver.mesh import bounding_box_diagonal
     n = len(obj.data.vertices)
-    scale = max(float(np.linalg.norm(V.max(0) - V.min(0))), 1e-12)
+    scale = max(bounding_box_diagonal(V), 1e-12)
     first, moved, core = None, 0.0, {}
     for b0 in range(0, len(frames), BATCH_FRAMES):
         batch = frames[b0:b0 + BATCH_FRAMES]

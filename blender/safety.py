@@ -224,7 +224,8 @@ def float32_offset_warning(obj, local_vertices) -> str:
     V = np.asarray(local_vertices, dtype=np.float64)
     if not len(V):
         return ""
-    size = float(np.linalg.norm(V.max(0) - V.min(0)))
+    from ..solver.mesh import bounding_box_diagonal
+    size = bounding_box_diagonal(V)
     far = float(np.abs(V).max())
     err = far * 2.0 ** -24
     if size <= 0 or err <= 1e-5 * size:

@@ -112,7 +112,7 @@ def fit_quality(corr, Vs, Fs, Vt, Ft, markers=None, n_regions=5):
     diag = max(bounding_box_diagonal(Vo), 1e-300)
     used = np.zeros(X.shape[0], dtype=bool)
     used[Ff.ravel()] = True
-    own = getattr(corr, "fitted_gaps", None)
+    own = corr.fitted_gaps
     if own is not None and np.shape(own) == (X.shape[0],):
         gap_f = np.asarray(own, dtype=np.float64).copy()
     else:

@@ -248,6 +248,8 @@ class Correspondence:
         timings: dict of phase seconds (empty for an identity correspondence).
         settings: dict of the FitSettings used (empty for identity).
         markers: (q, 2) int64 marker pairs used.
+        fitted_gaps: None, or right after a fit (n_fitted,) its vertices' distances to the other
+            surface (fractions of its diagonal), which ``quality.fit_quality`` reuses.
         source_fingerprint / target_fingerprint: see ``mesh_fingerprint``.
     """
 
@@ -269,6 +271,9 @@ class Correspondence:
         self.target_fingerprint = target_fingerprint
         # issue 12: how the fit-time marker rotation was corrected (see orientation.py)
         self.orientation = dict(orientation or {})
+        # (n_fitted,) the fit's own exact distance of each fitted vertex to the other surface
+        # (fraction of its diagonal; NaN off the surface), set by the fit, not stored in files
+        self.fitted_gaps = None
 
     # ------------------------------------------------------------------ construction
     @classmethod

@@ -222,12 +222,13 @@ def _edit_step(data, transferred, steps, stats):
     Returns ``(edit_index, sculpt (nt, 3), edited (k, nt, 3), moved (nt,) bool)``; the edit's
     checks go into ``stats``."""
     from ...solver.errors import DeformationTransferError
+    from ...solver.mesh import bounding_box_diagonal
     from ...tooling.procedural import bump
     Vt, Ft = data.target_world, data.target.triangles
     k = len(transferred)
     edit_index = k // 2
     lm = data.target.landmarks[EDIT_LANDMARK]
-    diag = float(np.linalg.norm(Vt.max(0) - Vt.min(0)))
+    diag = bounding_box_diagonal(Vt)
     height, radius = 0.04 * diag, 0.12 * diag
     sculpt = bump(transferred[edit_index], Ft, lm, height, radius)
     steps.say(f"propagating an edit of frame {edit_index + 1} (a bump at the {EDIT_LANDMARK} landmark)")
