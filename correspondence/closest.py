@@ -67,6 +67,27 @@ def _bounding_balls(A, B, C):
     return centre, R
 
 
+def _region_terms(P, A, B, C):
+    """The Voronoi-region quantities of the closest point on triangles (A, B, C) to P, (k, 3)
+    each: edges ab, ac (k, 3), the dot products d1..d6 (k,) of the edges with P - A, P - B,
+    P - C, and the barycentric numerators va, vb, vc (k,) (Ericson's formulation)."""
+    ab = B - A
+    ac = C - A
+    ap = P - A
+    bp = P - B
+    cp = P - C
+    d1 = np.einsum("ij,ij->i", ab, ap)
+    d2 = np.einsum("ij,ij->i", ac, ap)
+    d3 = np.einsum("ij,ij->i", ab, bp)
+    d4 = np.einsum("ij,ij->i", ac, bp)
+    d5 = np.einsum("ij,ij->i", ab, cp)
+    d6 = np.einsum("ij,ij->i", ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    return ab, ac, (d1, d2, d3, d4, d5, d6), (va, vb, vc)
+
+
 def closest_points_on_triangles(P, A, B, C):
     """Closest point to each P[i] on triangle (A[i], B[i], C[i]).
 
@@ -75,20 +96,7 @@ def closest_points_on_triangles(P, A, B, C):
     :func:`closest_points_fast` (its degenerate rows); one function because the regions are
     tested in one order that the fast path must reproduce bit for bit.
     """
-    ab = B - A
-    ac = C - A
-    ap = P - A
-    d1 = np.einsum("ij,ij->i", ab, ap)
-    d2 = np.einsum("ij,ij->i", ac, ap)
-    bp = P - B
-    d3 = np.einsum("ij,ij->i", ab, bp)
-    d4 = np.einsum("ij,ij->i", ac, bp)
-    cp = P - C
-    d5 = np.einsum("ij,ij->i", ab, cp)
-    d6 = np.einsum("ij,ij->i", ac, cp)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
+    ab, ac, (d1, d2, d3, d4, d5, d6), (va, vb, vc) = _region_terms(P, A, B, C)
 
     def safe_div(num, den):
         out = np.zeros_like(num)
@@ -155,20 +163,7 @@ def closest_points_fast(P, A, B, C):
     every row and selected with ``np.where`` instead of masked gathers: about twice as fast on
     the many candidate pairs of a query. Triangles with no interior solution (zero
     denominator outside every boundary region) go to the reference function."""
-    ab = B - A
-    ac = C - A
-    ap = P - A
-    d1 = np.einsum("ij,ij->i", ab, ap)
-    d2 = np.einsum("ij,ij->i", ac, ap)
-    bp = P - B
-    d3 = np.einsum("ij,ij->i", ab, bp)
-    d4 = np.einsum("ij,ij->i", ac, bp)
-    cp = P - C
-    d5 = np.einsum("ij,ij->i", ab, cp)
-    d6 = np.einsum("ij,ij->i", ac, cp)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
+    ab, ac, (d1, d2, d3, d4, d5, d6), (va, vb, vc) = _region_terms(P, A, B, C)
     den = va + vb + vc
     Q = A + ab * _safe_ratio(vb, den)[:, None] + ac * _safe_ratio(vc, den)[:, None]
     rA = (d1 <= 0) & (d2 <= 0)
