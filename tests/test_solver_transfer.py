@@ -63,6 +63,14 @@ def test_reduced_system_equals_full_sumner_system():
     assert np.abs(Xr - Xf).max() < 1e-9 * bounding_box_diagonal(V)
     # Not trivially equal: the result is far from the reference.
     assert np.abs(Xr - V).max() > 0.1
+    # The factored blocks hold no stored zeros (the full system's element matrices have exact
+    # zeros; kept, they made SuperLU's ordering fill ~10x more), and equal the whole normal
+    # matrix's blocks.
+    for s in (reduced, full):
+        K = s._split.K_ff
+        assert K.nnz and np.all(K.data != 0)
+        L = s.normal_matrix.tocsr()[s._free][:, s._free]
+        assert abs(K - L).max() <= 1e-12 * abs(L).max()
 
 
 def test_reduced_equals_full_with_per_triangle_frames():
