@@ -24,9 +24,6 @@ from .errors import MeshError
 
 __all__ = ["nested_dissection", "MultifrontalCholesky"]
 
-# child updates up to this size are scattered in one fancy-indexing call, larger ones one
-# contiguous column run at a time (fewer Python calls vs. less memory traffic)
-_SMALL_UPDATE = 100
 
 
 def _undirected_edges(rows, cols, N):
@@ -158,21 +155,45 @@ def nested_dissection(pos, rows, cols, leaf=64, axes="best"):
     return order, node, depth, label
 
 
-def _permuted_lower(pr, pc, N):
+def _one_sided(A):
+    """(k, r, c): the stored entries of the canonical CSC matrix A (N, N) whose mirror is not
+    stored: their indices k in ``A.data`` (sorted) and positions (r, c), int64. Empty for a
+    structurally symmetric A (the usual case: one transpose and a comparison)."""
+    P = sp.csc_matrix((np.ones(A.nnz, np.int8), A.indices, A.indptr), shape=A.shape)
+    PT = P.T.tocsc()
+    PT.sort_indices()
+    if np.array_equal(PT.indptr, A.indptr) and np.array_equal(PT.indices, A.indices):
+        z = np.zeros(0, np.int64)
+        return z, z, z
+    D = (P - PT).tocoo()
+    sel = D.data > 0                                # stored at (r, c), not at (c, r)
+    r, c = D.row[sel].astype(np.int64), D.col[sel].astype(np.int64)
+    N = A.shape[0]
+    keys = np.repeat(np.arange(N, dtype=np.int64), np.diff(A.indptr)) * N + A.indices
+    k = np.searchsorted(keys, c * N + r)            # CSC order: keys ascending
+    o = np.argsort(k)
+    return k[o], r[o], c[o]
+
+
+def _permuted_lower(A, inv):
     """The lower triangle of the permuted matrix over the union of the stored pattern and its
-    transpose (an entry stored on one side only is mirrored). pr, pc: (nnz,) permuted row and
-    column of each stored entry (CSC order). Returns (src (e,) index of each lower entry's value in
-    the stored data -- for an entry stored on both sides the permuted-lower one --, prow (e,),
-    pcol (e,)) sorted by column, then row."""
-    upper = pr < pc
-    prow = np.where(upper, pc, pr)
-    pcol = np.where(upper, pr, pc)
-    ekey = pcol * N + prow                      # column-major: by column, then row
-    o = np.argsort(2 * ekey + upper)            # (lower-stored first on ties)
-    ekey = ekey[o]
-    first = np.r_[True, ekey[1:] != ekey[:-1]] if ekey.size else np.zeros(0, bool)
-    src = o[first]
-    return src, prow[src], pcol[src]
+    transpose (an entry stored on one side only is mirrored). A: canonical CSC (N, N) (sorted
+    indices, no duplicates); inv (N,): the new position of each unknown. Returns (src (e,) index
+    of each lower entry's value in ``A.data`` -- for an entry stored on both sides the one stored
+    at the permuted-lower position --, prow (e,), pcol (e,)) sorted by column, then row.
+
+    Only the entries stored at a lower (or diagonal) permuted position and the one-sided ones
+    take part (about half of the entries; no duplicate positions), so one sort of their keys."""
+    N = A.shape[0]
+    pr = inv[A.indices]
+    pc = np.repeat(inv, np.diff(A.indptr))
+    keep = pr >= pc
+    keep[_one_sided(A)[0]] = True                   # mirrored where it lands in the upper part
+    src = np.flatnonzero(keep)
+    pr, pc = pr[src], pc[src]
+    prow, pcol = np.maximum(pr, pc), np.minimum(pr, pc)
+    o = np.argsort(pcol * N + prow)                 # column-major: by column, then row
+    return src[o], prow[o], pcol[o]
 
 
 def _elimination_tree(nd_sorted, dep_sorted, lab_sorted):
@@ -351,22 +372,22 @@ class MultifrontalCholesky:
         self.N = N
         self.nnz = A.nnz
         self._plan = None  # the concurrent subtrees of factor(threads > 1), made on first use
-        arow = A.indices.astype(np.int64)
-        acol = np.repeat(np.arange(N, dtype=np.int64), np.diff(A.indptr))
-        order, bounds, parent = self._ordering(A, pos, leaf, ordering, arow, acol)
+        order, bounds, parent = self._ordering(A, pos, leaf, ordering)
         self.perm = order
         inv = np.empty(N, np.int64)
         inv[order] = np.arange(N)
-        self._src, prow, pcol = _permuted_lower(inv[arow], inv[acol], N)
-        del arow, acol
+        self._src, prow, pcol = _permuted_lower(A, inv)
         if self.first_factor is not None and not self._symmetric(A, prow, pcol):
             # SuperLU factored A as stored: its solves are this class's (which reads the lower
             # triangle, mirrored) only for a symmetric matrix
             self.first_factor = self._first_data = None
+        self._lower_cache = {}   # update size u -> its lower triangle's indices (_lower_entries)
         self._setup_fronts(prow, pcol, bounds, parent)
+        # the factorization needs only the flat indices
+        self._lower_cache = {u: (None, None, flat) for u, (_r, _c, flat) in self._lower_cache.items()}
         self._factors = None
 
-    def _ordering(self, A, pos, leaf, ordering, arow, acol):
+    def _ordering(self, A, pos, leaf, ordering):
         """(order, bounds, parent or None) of the chosen fill-reducing ordering; sets
         ``ordering``, ``first_factor`` and the values it factored."""
         self.first_factor = self._first_data = None
@@ -380,7 +401,8 @@ class MultifrontalCholesky:
         if pos is None:
             raise MeshError("the nested dissection ordering needs the unknowns' positions")
         self.ordering = "nested_dissection"
-        return _dissection_plan(pos, arow, acol, leaf)
+        acol = np.repeat(np.arange(A.shape[0], dtype=np.int64), np.diff(A.indptr))
+        return _dissection_plan(pos, A.indices.astype(np.int64), acol, leaf)
 
     def _symmetric(self, A, prow, pcol):
         n_diag = int(np.count_nonzero(prow == pcol))
@@ -425,24 +447,33 @@ class MultifrontalCholesky:
             loc[f_idx] = np.arange(f)
             flat = (pcol[e0:e1] - p0) * f + loc[prow[e0:e1]]     # (row, col), column-major
             kids = [c for c in children[i] if structs[c].size]   # children with an update
-            child_maps = [self._runs(loc[structs[c]]) for c in kids]
+            child_maps = [self._update_map(loc[structs[c]], f) for c in kids]
             self.nodes.append((p0, p1, f, flat, np.arange(e0, e1), child_maps, kids))
             loc[f_idx] = -1
         self.structs = structs
         self.parent = parent
 
-    @staticmethod
-    def _runs(cm):
-        """Contiguous runs of a child's (increasing) positions in its parent front:
-        (positions, [(c0, c1, a), ...]) meaning child columns c0:c1 -> parent a:a+c1-c0."""
-        if cm.size == 0:
-            return cm, []
-        if cm.size <= _SMALL_UPDATE:
-            return cm, None
-        br = (np.flatnonzero(cm[1:] - cm[:-1] != 1) + 1).tolist()
-        st = [0] + br
-        en = br + [cm.size]
-        return cm, list(zip(st, en, cm[st].tolist()))
+    def _update_map(self, cm, f):
+        """Where a child's update (u, u) goes in its parent front (f, f): cm (u,) its rows'
+        (increasing) positions in the front. Returns (pidx, u): the column-major flat positions in
+        the front of the update's lower triangle, in the update's column-major order (the order of
+        :meth:`_lower_entries`); int32 when the front allows."""
+        u = cm.size
+        r, c, _ = self._lower_entries(u)
+        dt = np.int32 if f * f < 2 ** 31 else np.int64
+        cm = cm.astype(dt)
+        return cm[r] * dt(f) + cm[c], u
+
+    def _lower_entries(self, u):
+        """(r, c, flat) of the lower triangle of a (u, u) matrix in column-major order: column r,
+        row c >= r, flat = r * u + c its column-major flat index (cached per size u)."""
+        got = self._lower_cache.get(u)
+        if got is None:
+            dt = np.int32 if u * u < 2 ** 31 else np.int64
+            r, c = np.triu_indices(u)
+            r, c = r.astype(dt), c.astype(dt)
+            got = self._lower_cache[u] = (r, c, r * dt(u) + c)
+        return got
 
     def _parallel_plan(self, min_work=1e8):
         """Two disjoint subtrees (node ranges) that can be factored concurrently, or []."""
@@ -467,14 +498,12 @@ class MultifrontalCholesky:
             if factors[i] is not None:
                 continue
             F = np.zeros((f, f), order="F")
-            F.T.ravel()[flat] = vals[erange]
-            for (cm, runs), c in zip(child_maps, kids):
-                U = updates.pop(c)
-                if runs is None:                 # small update: one scatter of the whole block
-                    F[cm[:, None], cm[None, :]] += U
-                else:
-                    for c0, c1, a in runs:       # lower triangle, one column run at a time
-                        F[cm[c0:], a:a + (c1 - c0)] += U[c0:, c0:c1]
+            Fflat = F.T.ravel()                  # column-major view of F
+            Fflat[flat] = vals[erange]
+            for (pidx, u), c in zip(child_maps, kids):
+                # extend-add of the child's lower triangle (its positions are distinct: one
+                # unbuffered scatter; each entry sums its children in the same order as before)
+                np.add.at(Fflat, pidx, updates.pop(c).T.ravel().take(self._lower_entries(u)[2]))
             npv = p1 - p0
             L11, info = dpotrf(F[:npv, :npv], lower=1, clean=1, overwrite_a=0)
             if info != 0:

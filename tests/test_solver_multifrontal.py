@@ -86,24 +86,21 @@ def _one_sided(A, keep_upper, seed):
     return B
 
 
-@pytest.mark.parametrize("small_update", [100, 0])
+@pytest.mark.parametrize("ordering", ["nested_dissection", "minimum_degree"])
 @pytest.mark.parametrize("keep_upper", [0.0, 0.9])
-def test_pattern_stored_on_one_side_only(keep_upper, small_update, monkeypatch):
+def test_pattern_stored_on_one_side_only(keep_upper, ordering):
     """Regression (issue 14): a matrix whose values are symmetric but whose pattern is not (an
     entry stored below the diagonal only, or above only) crashed the factorization with
     "operands could not be broadcast together" (the dissection saw the upper entries only, so
     a child front's update had a row that its parent front lacks) or lost the one-sided
-    entries. small_update=0 scatters every child update by column runs (the path of the
-    large fronts that crashed; small ones silently wrote to the wrong entry).
-    Truth: scipy's sparse LU of the symmetric matrix."""
-    from deformation_transfer.solver import multifrontal
-    monkeypatch.setattr(multifrontal, "_SMALL_UPDATE", small_update)
+    entries. Both orderings (every child update is scattered by its lower triangle's flat
+    positions in the parent front). Truth: scipy's sparse LU of the symmetric matrix."""
     A, pos = _mesh_spd(3, 1e-2, 4)
     B = _one_sided(A, keep_upper, 5)
     assert (sp.csc_matrix(B != 0) != sp.csc_matrix(B.T != 0)).nnz > 0   # really one-sided
     b = np.random.default_rng(6).normal(size=(A.shape[0], 2))
     ref = spla.spsolve(A.tocsc(), b)
-    x = MultifrontalCholesky(B, pos, leaf=16).factor(B.data).solve(b)
+    x = MultifrontalCholesky(B, pos, leaf=16, ordering=ordering).factor(B.data).solve(b)
     assert np.abs(x - ref).max() <= 1e-9 * np.abs(ref).max()
 
 
@@ -181,3 +178,38 @@ def test_indefinite_or_one_sided_matrices_do_not_use_the_superlu_factor():
     A, pos = _mesh_spd(3, 1e-2, 4)
     B = _one_sided(A, 0.5, 5)
     assert MultifrontalCholesky(B, pos).first_factor is None
+
+
+@pytest.mark.parametrize("one_sided", [0.0, 0.3])
+def test_permuted_lower_triangle_against_a_dense_truth(one_sided):
+    """The permuted lower triangle the fronts read (issue 12: built from the lower-stored and
+    one-sided entries only): every position of the union of the pattern and its transpose on or
+    below the permuted diagonal, once, sorted by column then row, taking its value from the entry
+    stored there (else the mirror). Truth: a dense loop over the positions."""
+    from deformation_transfer.solver import multifrontal
+    rng = np.random.default_rng(3)
+    N = 40
+    M = sp.random(N, N, density=0.15, random_state=4, format="coo")
+    M = ((M + M.T) != 0).tocoo()
+    pairs = [(i, j) for i, j in zip(M.row, M.col) if i < j]
+    drop = {p if rng.random() < 0.5 else p[::-1] for p in pairs if rng.random() < one_sided}
+    keep = [(i, j) for i, j in zip(M.row, M.col) if (i, j) not in drop] + [(i, i) for i in range(N)]
+    r, c = np.array(keep).T
+    A = sp.csc_matrix((np.ones(r.size), (r, c)), shape=(N, N))
+    A.sort_indices()
+    stored = {}                                       # (row, col) -> index in A.data
+    for col in range(N):
+        for k in range(A.indptr[col], A.indptr[col + 1]):
+            stored[(int(A.indices[k]), col)] = k
+    inv = rng.permutation(N)
+    order = np.argsort(inv)
+    want = []
+    for pc in range(N):
+        for pr in range(pc, N):
+            i, j = int(order[pr]), int(order[pc])     # original (row, col) of that position
+            k = stored.get((i, j), stored.get((j, i)))
+            if k is not None:
+                want.append((k, pr, pc))
+    src, prow, pcol = multifrontal._permuted_lower(A, inv)
+    assert (len(drop) > 0) == (one_sided > 0)
+    assert list(zip(src.tolist(), prow.tolist(), pcol.tolist())) == want
