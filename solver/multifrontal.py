@@ -384,7 +384,7 @@ class MultifrontalCholesky:
         self._lower_cache = {}   # update size u -> its lower triangle's indices (_lower_entries)
         self._setup_fronts(prow, pcol, bounds, parent)
         # the factorization needs only the flat indices
-        self._lower_cache = {u: (None, None, flat) for u, (_r, _c, flat) in self._lower_cache.items()}
+        self._lower_cache = {u: (None, flat) for u, (_mask, flat) in self._lower_cache.items()}
         self._factors = None
 
     def _ordering(self, A, pos, leaf, ordering):
@@ -459,20 +459,20 @@ class MultifrontalCholesky:
         the front of the update's lower triangle, in the update's column-major order (the order of
         :meth:`_lower_entries`); int32 when the front allows."""
         u = cm.size
-        r, c, _ = self._lower_entries(u)
         dt = np.int32 if f * f < 2 ** 31 else np.int64
         cm = cm.astype(dt)
-        return cm[r] * dt(f) + cm[c], u
+        # entry (row c, column r <= c) of the update goes to front column cm[r], row cm[c]
+        return (cm[:, None] * dt(f) + cm)[self._lower_entries(u)[0]], u
 
     def _lower_entries(self, u):
-        """(r, c, flat) of the lower triangle of a (u, u) matrix in column-major order: column r,
-        row c >= r, flat = r * u + c its column-major flat index (cached per size u)."""
+        """(mask, flat) of the lower triangle of a (u, u) matrix in column-major order: mask
+        (u, u) bool, True at [r, c] for r <= c (column r, row c), and flat = r * u + c its
+        column-major flat indices, in that order (cached per size u)."""
         got = self._lower_cache.get(u)
         if got is None:
-            dt = np.int32 if u * u < 2 ** 31 else np.int64
-            r, c = np.triu_indices(u)
-            r, c = r.astype(dt), c.astype(dt)
-            got = self._lower_cache[u] = (r, c, r * dt(u) + c)
+            mask = np.triu(np.ones((u, u), bool))
+            flat = np.flatnonzero(mask)
+            got = self._lower_cache[u] = (mask, flat.astype(np.int32) if u * u < 2 ** 31 else flat)
         return got
 
     def _parallel_plan(self, min_work=1e8):
@@ -503,7 +503,7 @@ class MultifrontalCholesky:
             for (pidx, u), c in zip(child_maps, kids):
                 # extend-add of the child's lower triangle (its positions are distinct: one
                 # unbuffered scatter; each entry sums its children in the same order as before)
-                np.add.at(Fflat, pidx, updates.pop(c).T.ravel().take(self._lower_entries(u)[2]))
+                np.add.at(Fflat, pidx, updates.pop(c).T.ravel().take(self._lower_entries(u)[1]))
             npv = p1 - p0
             L11, info = dpotrf(F[:npv, :npv], lower=1, clean=1, overwrite_a=0)
             if info != 0:
