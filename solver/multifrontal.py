@@ -501,8 +501,9 @@ class MultifrontalCholesky:
             Fflat = F.T.ravel()                  # column-major view of F
             Fflat[flat] = vals[erange]
             for (pidx, u), c in zip(child_maps, kids):
-                # extend-add of the child's lower triangle (its positions are distinct: one
-                # unbuffered scatter; each entry sums its children in the same order as before)
+                # extend-add: the child's lower triangle at its flat positions in this front
+                # (distinct within one child: one scatter-add; an entry sums its children in
+                # child order)
                 np.add.at(Fflat, pidx, updates.pop(c).T.ravel().take(self._lower_entries(u)[1]))
             npv = p1 - p0
             L11, info = dpotrf(F[:npv, :npv], lower=1, clean=1, overwrite_a=0)
