@@ -249,18 +249,17 @@ class FixedFreeSplit:
         ri = np.repeat(loc, a, axis=1).reshape(-1)
         ci = np.tile(loc, (1, a)).reshape(-1)
         kv = K_e.reshape(-1)
-        ff = (ri >= 0) & (ci >= 0)
+        # Element entries that are exactly 0 (the full system's fourth-vertex terms) are left
+        # out: kept, they are structural nonzeros, and SuperLU's minimum degree order then fills
+        # ~10x more (measured: full-system lion factor 0.24 s with them, 0.028 s without).
+        nz = kv != 0
+        ff = (ri >= 0) & (ci >= 0) & nz
         # CSC with sorted, summed entries (handed unsorted triplets with repeats, cholespy holds
         # the GIL for most of its factorization: measured, 330 of 395 ms)
         K_ff = sp.csc_matrix((kv[ff], (ri[ff], ci[ff])), shape=(Nf, Nf))
-        # Exact zeros (element entries that are 0, e.g. the full system's fourth-vertex terms)
-        # go: kept, they are structural nonzeros, and SuperLU's minimum degree order then fills
-        # ~10x more (measured: full-system lion factor 0.24 s with them, 0.028 s without).
-        K_ff.eliminate_zeros()
         K_ff.sort_indices()
-        fx = (ri >= 0) & (ci < 0)
+        fx = (ri >= 0) & (ci < 0) & nz
         K_fx = sp.csr_matrix((kv[fx], (ri[fx], -1 - ci[fx])), shape=(Nf, Nx))
-        K_fx.eliminate_zeros()
         return cls(free, fixed, K_ff, K_fx), loc
 
     def reduce(self, b, x_fixed):
