@@ -134,9 +134,14 @@ class CholespyFactor:
     def refactor(self, data):
         from cholespy import CholeskySolverD, MatrixType
         A = self._A
+        # COO triplets (as the first version did): handed a CSC matrix, cholespy 2.2 corrupted
+        # the heap on small systems (a 3x3 block: "mremap_chunk(): invalid pointer" under
+        # PYTHONMALLOC=debug, a segfault in Blender 4.3.2)
+        rows = A.indices.astype(np.int32)
+        cols = np.repeat(np.arange(self.n, dtype=np.int32), np.diff(A.indptr))
         try:
-            self._solver = CholeskySolverD(self.n, A.indptr.astype(np.int32), A.indices.astype(np.int32),
-                                           np.ascontiguousarray(data, dtype=np.float64), MatrixType.CSC)
+            self._solver = CholeskySolverD(self.n, rows, cols,
+                                           np.ascontiguousarray(data, dtype=np.float64), MatrixType.COO)
         except Exception as exc:
             raise MeshError(f"the system could not be factored ({exc})") from exc
         return self
