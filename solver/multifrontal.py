@@ -377,7 +377,7 @@ class MultifrontalCholesky:
         inv = np.empty(N, np.int64)
         inv[order] = np.arange(N)
         self._src, prow, pcol = _permuted_lower(A, inv)
-        if self.first_factor is not None and not self._symmetric(A, prow, pcol):
+        if self.first_factor is not None and not self._symmetric(A):
             # SuperLU factored A as stored: its solves are this class's (which reads the lower
             # triangle, mirrored) only for a symmetric matrix
             self.first_factor = self._first_data = None
@@ -404,10 +404,12 @@ class MultifrontalCholesky:
         acol = np.repeat(np.arange(A.shape[0], dtype=np.int64), np.diff(A.indptr))
         return _dissection_plan(pos, A.indices.astype(np.int64), acol, leaf)
 
-    def _symmetric(self, A, prow, pcol):
-        n_diag = int(np.count_nonzero(prow == pcol))
-        if 2 * self._src.size - n_diag != A.nnz:
-            return False
+    @staticmethod
+    def _symmetric(A):
+        """Whether A equals its transpose to round-off (1e-12 of its largest entry). SuperLU's
+        factor solves A as stored, this class the lower triangle mirrored: the same system up
+        to round-off then, also where a sparse product left an exact 0.0 on one side only of
+        an entry that is ~1e-17 on the other (the fitting matrices have a few dozen)."""
         D = A - A.T
         return D.nnz == 0 or abs(D).max() <= 1e-12 * abs(A).max()
 
