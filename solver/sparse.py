@@ -3,8 +3,8 @@
 This module owns:
 
 * the factorization backends, by name (:data:`BACKENDS`): ``"multifrontal"`` (numpy/LAPACK fronts
-  on a geometric nested dissection, :mod:`.multifrontal`; always available, needs the unknowns'
-  positions), ``"cholespy"`` (CHOLMOD through the optional cholespy package) and ``"superlu"``
+  on SuperLU's minimum degree order, a geometric nested dissection of the unknowns' positions as
+  the fallback, :mod:`.multifrontal`; always available), ``"cholespy"`` (CHOLMOD through the optional cholespy package) and ``"superlu"``
   (scipy's SuperLU in symmetric mode, always available);
 * the ``"auto"`` rule (:func:`resolve_backend`), one rule for every caller;
 * the BLAS thread limit (:func:`single_threaded_blas`), applied around every factor and solve;
