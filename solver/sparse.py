@@ -247,7 +247,8 @@ class FixedFreeSplit:
         free, fixed = np.asarray(free, dtype=np.int64), np.asarray(fixed, dtype=np.int64)
         Nf, Nx, a = len(free), len(fixed), K_e.shape[1]
         idx = np.int32 if max(n_unknowns, K_e.size) < 2 ** 31 - 1 else np.int64
-        where = np.full(n_unknowns, np.iinfo(idx).min, dtype=idx)
+        unused = np.iinfo(idx).min
+        where = np.full(n_unknowns, unused, dtype=idx)
         where[free] = np.arange(Nf, dtype=idx)
         where[fixed] = -1 - np.arange(Nx, dtype=idx)
         loc = where[cols]
@@ -263,7 +264,7 @@ class FixedFreeSplit:
         # the GIL for most of its factorization: measured, 330 of 395 ms)
         K_ff = sp.csc_matrix((kv[ff], (ri[ff], ci[ff])), shape=(Nf, Nf))
         K_ff.sort_indices()
-        fx = (ri >= 0) & (ci < 0) & nz
+        fx = (ri >= 0) & (ci < 0) & (ci != unused) & nz  # (an unused unknown is in neither block)
         K_fx = sp.csr_matrix((kv[fx], (ri[fx], -1 - ci[fx])), shape=(Nf, Nx))
         return cls(free, fixed, K_ff, K_fx), loc
 
