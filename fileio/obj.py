@@ -31,6 +31,7 @@ import numpy as np
 
 from ._common import (FileFormatError, atomic_write, decode_text, fromstring_checked,
                       read_bytes)
+from ._numbers import parse_decimals, parse_face_corners
 
 __all__ = ["ObjMesh", "read_obj", "write_obj", "obj_faces_text", "triangulate_fan",
            "normalize_polygons",
@@ -285,13 +286,22 @@ def _read_obj_fast(data: bytes):
         data = data[3:]
     if b"\r" in data:
         data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
-    if b"\\\n" in data or b"\n " in data or b"\n\t" in data or data[:1] in (b" ", b"\t"):
+    if data[:1] in (b" ", b"\t"):
         return None
     buf = np.frombuffer(data, np.uint8)
     n = buf.size
     if n < 2:
         return None
     nl = np.flatnonzero(buf == 10)
+    if nl.size:        # no line continuation ('\\' before a newline), no indented line
+        if nl[0] == 0:
+            after = buf[nl[:-1] + 1] if nl[-1] == n - 1 else buf[nl + 1]
+            before = buf[nl[1:] - 1]
+        else:
+            after = buf[nl[:-1] + 1] if nl[-1] == n - 1 else buf[nl + 1]
+            before = buf[nl - 1]
+        if (before == 92).any() or (after == 32).any() or (after == 9).any():
+            return None
     starts = np.concatenate([[0], nl + 1])
     ends = np.concatenate([nl, [n]])
     long_ = (ends - starts) >= 2
@@ -309,9 +319,9 @@ def _read_obj_fast(data: bytes):
         return None
     va, vfirst = _lines_bytes(data, buf, starts, ends, vl)
     va[vfirst] = 32
-    vals = fromstring_checked(va.tobytes(), np.float64)
+    vals = parse_decimals(va, vfirst, 3)
     del va
-    if vals is None or vals.size != 3 * nv:
+    if vals is None:
         return None
     V = vals.reshape(nv, 3)
     if not np.isfinite(V).all():
@@ -332,6 +342,11 @@ def _fast_face_corners(fa, ffirst):
     """(counts (P,), raw corner indices (L,)) of the 'f' lines' bytes ``fa`` (uint8, each line
     starting at ``ffirst`` with its 'f', ending in a newline), or None for a layout the fast
     reader leaves to the per-line one."""
+    fa[ffirst] = 32
+    fast = parse_face_corners(fa, ffirst)
+    if fast is not None:
+        return fast
+    fa[ffirst] = 102
     # "f" + single-space separated corners: spaces per line = corners; anything else
     # (tabs, double or trailing spaces, an empty face) goes to the per-line reader
     sp_ = fa == 32

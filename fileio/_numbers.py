@@ -1,0 +1,413 @@
+"""Vectorised parsing of decimal numbers in text (numpy only, no bpy): the OBJ reader's fast path.
+
+numpy's own text parsers (``np.fromstring(sep=" ")``, ``float()`` per token, ``np.array(tokens,
+float)``) all run at about 40 MB/s; these work on the bytes as arrays instead (about 5x faster):
+
+* the separators are found with one byte comparison and one ``flatnonzero``;
+* each token's digit runs are read eight ASCII digits at a time as little-endian ``uint64`` words
+  (an unaligned strided view of the bytes, gathered at each run's end) and combined with the
+  three-multiplication "SWAR" digit reduction;
+* a decimal ``M * 10**e`` becomes the float64 that ``float()`` gives (correct rounding): exactly
+  by one IEEE operation when ``M <= 2**53`` and ``|e| <= 22`` (both exact as doubles: Clinger's
+  fast path), otherwise by a double-double quotient or product (Dekker's exact products) whose error
+  is below ``2**-100`` relative, accepted only when that approximation is farther than ``2**-90``
+  relative from a rounding boundary (a midpoint between two doubles); the few tokens left (about
+  none in real files: near-ties, more than 19 digits, exponents beyond the table, results
+  near under/overflow) are parsed by ``float()`` itself.
+
+Anything that is not a plain decimal number (``inf``, ``nan``, ``1_0``, ``0x1p3``, stray
+characters) makes the functions return None: the caller then uses its slower readers, which also
+word the errors, so results and messages stay exactly those of the per-line reader.
+
+Arrays: the text is a ``(n,) uint8`` array; results are ``(k,)`` float64 / int64.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["parse_decimals", "parse_face_corners"]
+
+_U = np.uint64
+_H = _U(0x8080808080808080)
+_ZEROS = _U(0x3030303030303030)
+_M1, _K1 = _U(0x0F0F0F0F0F0F0F0F), _U(2561)
+_M2, _K2 = _U(0x00FF00FF00FF00FF), _U(6553601)
+_M3, _K3 = _U(0x0000FFFF0000FFFF), _U(42949672960001)
+_S8, _S16, _S32 = _U(8), _U(16), _U(32)
+# _KEEP[c]: the c high bytes of a word (the last c characters of an 8-byte window)
+_KEEP = np.array([((1 << 64) - 1) << (8 * (8 - c)) & ((1 << 64) - 1) if c else 0
+                  for c in range(9)], dtype=np.uint64)
+_POW10_U = np.array([10 ** k for k in range(20)], dtype=np.uint64)
+_PAD = 32                       # bytes of '0' before the text: every window starts inside
+
+# 10**k as double-double (hi + lo, error < 2**-106 relative) for k = 0..300, and hi's Dekker halves
+_KMAX = 300
+_P_HI = np.array([float(10 ** k) for k in range(_KMAX + 1)])
+_P_LO = np.array([float(10 ** k - int(float(10 ** k))) for k in range(_KMAX + 1)])
+_SPLIT = 134217729.0            # 2**27 + 1
+_c = _P_HI * _SPLIT
+_P_HH = _c - (_c - _P_HI)
+_P_HL = _P_HI - _P_HH
+del _c
+_TWO53 = float(2 ** 53)
+_MARGIN = 2.0 ** -90
+_TINY, _HUGE = 2.0 ** -960, 2.0 ** 1000
+
+
+_CHUNK = 1 << 20                # text bytes per block: the temporaries stay in the caches
+
+
+def _padded(buf):
+    """``buf`` after _PAD bytes of '0' and before 8 more, and its (n,) unaligned uint64 view:
+    ``words[p]`` is the little-endian word of the 8 bytes from ``p`` (text offset ``p - _PAD``)."""
+    out = np.empty(buf.size + _PAD + 8, np.uint8)
+    out[:_PAD] = 48
+    out[_PAD:_PAD + buf.size] = buf
+    out[_PAD + buf.size:] = 32
+    words = np.ndarray(shape=(out.size - 7,), dtype=np.uint64, buffer=out, strides=(1,))
+    return out, words
+
+
+def _blocks(line_first, n):
+    """``(a, b, lo, hi)``: lines ``a..b-1`` of a text of ``n`` bytes whose lines start at
+    ``line_first`` ((L,) increasing), bytes ``lo..hi-1``, about _CHUNK bytes a block."""
+    L = line_first.size
+    cuts = np.unique(np.concatenate([[0], np.searchsorted(line_first, np.arange(_CHUNK, n, _CHUNK)),
+                                     [L]]))
+    bounds = np.append(line_first, n)
+    return [(int(a), int(b), int(bounds[a]), int(bounds[b])) for a, b in zip(cuts[:-1], cuts[1:])
+            if b > a]
+
+
+def _eight_digits(w):
+    """(k,) uint64 values of words of 8 ASCII digits (first = most significant, lowest byte)."""
+    w = w - _ZEROS
+    w = ((w & _M1) * _K1) >> _S8
+    w = ((w & _M2) * _K2) >> _S16
+    return ((w & _M3) * _K3) >> _S32
+
+
+def _runs(words, end, length, n_words, estimate=False):
+    """(k,) uint64 values of the digit runs ending at ``end`` (exclusive, padded offsets) of
+    ``length`` digits each (0..8*n_words; 0 gives 0); windows of 8 read backwards from the end.
+    ``estimate``: return ``(values, float64 approximations)`` (right where the uint64 wraps)."""
+    value = approx = None
+    for i in range(n_words):
+        keep = _KEEP[np.clip(length - 8 * i, 0, 8)]
+        w = (words[end - 8 * (i + 1)] & keep) | (_ZEROS & ~keep)
+        v = _eight_digits(w)
+        if value is None:
+            value = v
+            if estimate:
+                approx = v.astype(np.float64)
+        else:
+            value = value + v * _POW10_U[8 * i]
+            if estimate:
+                approx = approx + v.astype(np.float64) * float(10 ** (8 * i))
+    return (value, approx) if estimate else value
+
+
+def _windows(max_len):
+    return max(1, -(-int(max_len) // 8))
+
+
+_DOTS = _U(0x2E2E2E2E2E2E2E2E)
+_LOW7 = _U(0x7F7F7F7F7F7F7F7F)
+# _FIRST[c]: the c low bytes of a word (the first c characters from its address)
+_FIRST = np.array([(1 << (8 * c)) - 1 for c in range(9)], dtype=np.uint64)
+
+
+def _first_byte(words, at, length, pattern):
+    """Index (0..7) of the first byte equal to ``pattern``'s in the words at ``at`` ((k,) padded
+    offsets), among their first ``length`` ((k,) 0..8) bytes; 8 where there is none."""
+    t = words[at] ^ pattern
+    nonzero = (((t & _LOW7) + _LOW7) | t) & _H       # high bit of each byte != 0 (exact)
+    hit = ~nonzero & _H & _FIRST[length]
+    low = hit & (~hit + _U(1))                       # lowest set bit (0 when none)
+    # its bit index from the float exponent (exact: a power of two), byte = (bit - 7) / 8
+    bit = (low.astype(np.float64).view(np.uint64) >> _U(52)).view(np.int64) - 1023
+    return np.where(hit == 0, 8, (bit - 7) >> 3)
+
+
+# ----------------------------------------------------------------------------- face corners
+
+def parse_face_corners(fa, line_first):
+    """The corners of OBJ face lines: ``fa`` (n,) uint8 holds the lines, each starting with two
+    spaces (the 'f' made a space, then its own), corners separated by single spaces, ending in a
+    newline;
+    ``line_first`` (P,) each line's first offset.  A corner is ``a``, ``a/b``, ``a//c`` or
+    ``a/b/c`` with the same number of slashes in every corner of a block; only ``a`` is read.
+    Returns ``(counts (P,) int64, a (L,) int64 as written)``, or None for anything else
+    (negative indices, tabs, double or trailing spaces, other characters, > 16 digits): the caller
+    then uses its general reader."""
+    P = line_first.size
+    if P == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    _, words = _padded(fa)
+    counts = np.empty(P, np.int64)
+    parts = []
+    for a, b, lo, hi in _blocks(line_first, fa.size):
+        got = _corners_block(fa[lo:hi], words, lo + _PAD, b - a)
+        if got is None:
+            return None
+        counts[a:b] = got[0]
+        parts.append(got[1])
+    return counts, np.concatenate(parts)
+
+
+def _corners_block(t, words, base, n_lines):
+    if t[0] != 32 or t[-1] != 10:
+        return None
+    if np.count_nonzero(t < 32) != n_lines or np.count_nonzero(t > 57):
+        return None                                  # only '\n' below ' ', nothing above '9'
+    pos = np.flatnonzero(t <= 32)
+    gap = np.diff(pos)
+    # adjacent separators only where a line starts: '\n', the 'f' made a space, its separator
+    if np.count_nonzero(gap == 1) != 2 * n_lines - 1:
+        return None
+    nl = np.flatnonzero(t[pos] == 10)               # each line's newline among the separators
+    counts = np.diff(nl, prepend=-1) - 2            # c corners: 2 leading + (c - 1) + newline
+    tok = np.flatnonzero(gap > 1)
+    s = pos[tok] + 1
+    e = pos[tok + 1]
+    n_slash = np.count_nonzero(t < 48) - pos.size   # bytes in '!'..'/' (must all be '/')
+    if n_slash:
+        sl = np.flatnonzero(t == 47)
+        if sl.size != n_slash or n_slash % s.size:
+            return None
+        per = n_slash // s.size
+        if per > 2:
+            return None
+        sl = sl.reshape(-1, per)
+        if (sl[:, 0] <= s).any() or (sl[:, -1] >= e).any():
+            return None
+        e = sl[:, 0]                                 # the vertex index ends at the first '/'
+    length = e - s
+    max_len = int(length.max())
+    if max_len > 16:
+        return None
+    return counts, _runs(words, e + base, length, _windows(max_len)).view(np.int64)
+
+
+# ----------------------------------------------------------------------------- decimals
+
+def parse_decimals(buf, line_first, per_line: int = 3):
+    """Decimal numbers (``[+-]digits[.digits][(e|E)[+-]digits]``, one of the two digit runs may
+    be empty) of the text ``buf`` ((n,) uint8, lines starting with whitespace, ending in a
+    newline, numbers whitespace separated), as float64 identical to ``float()`` of each token.
+
+    ``line_first``: (L,) offset of each line's first byte: every line must hold exactly
+    ``per_line`` numbers.  Returns the (per_line * L,) float64 array, or None when a token is not
+    such a number or a line has another count (the caller's slow path decides).
+    """
+    L = line_first.size
+    out = np.empty(per_line * L, np.float64)
+    if L == 0:
+        return out
+    _, words = _padded(buf)
+    for a, b, lo, hi in _blocks(line_first, buf.size):
+        x = _decimals_block(buf[lo:hi], words, lo + _PAD, line_first[a:b] - lo, per_line)
+        if x is None:
+            return None
+        out[a * per_line:b * per_line] = x
+    return out
+
+
+def _decimals_block(t, words, base, line_first, per_line):
+    """parse_decimals of one block ``t`` of whole lines (``words`` offsets: ``base`` + offset)."""
+    n = t.size
+    if t[0] > 32 or t[-1] != 10:
+        return None
+    pos = np.flatnonzero(t <= 32)                    # separators
+    n_sep = pos.size
+    ctrl = np.count_nonzero(t < 32)                  # only \t \n \v \f \r may be there
+    if ctrl != line_first.size and ctrl != np.count_nonzero((t - np.uint8(9)) < 5):
+        return None
+    gap = np.diff(pos)
+    tok = np.flatnonzero(gap > 1)
+    s = pos[tok] + 1                                   # token starts
+    e = pos[tok + 1]                                   # token ends (exclusive)
+    del pos, gap, tok
+    k = s.size
+    if k != per_line * line_first.size:
+        return None
+    line_end = np.append(line_first[1:], n)
+    if (s[::per_line] < line_first).any() or (e[per_line - 1::per_line] > line_end).any():
+        return None
+    c0 = t[s]
+    neg = c0 == 45
+    signed = neg | (c0 == 43)
+    mant0 = s + signed                                 # first mantissa byte
+    # exponent markers ('e'/'E', the only bytes above '9' allowed), at most one per token
+    mant_end = e.copy()
+    exp_val = None
+    n_esign = 0
+    ep = np.flatnonzero(t > 57)
+    if ep.size:
+        ce = t[ep]
+        if not ((ce == 101) | (ce == 69)).all():
+            return None
+        et = np.searchsorted(s, ep, side="right") - 1
+        if (np.diff(et) == 0).any():
+            return None
+        mant_end[et] = ep
+        es = t[ep + 1]
+        eneg = es == 45
+        esign = eneg | (es == 43)
+        n_esign = int(np.count_nonzero(esign))
+        x0 = ep + 1 + esign
+        xlen = e[et] - x0
+        if xlen.min() < 1 or xlen.max() > 8:
+            return None
+        xv = _runs(words, e[et] + base, xlen, 1).view(np.int64)
+        exp_val = np.zeros(k, np.int64)
+        exp_val[et] = np.where(eneg, -xv, xv)
+    del ep
+    # the decimal point: the first '.' among the mantissa's first 24 bytes (tokens longer are
+    # left to float())
+    mlen = mant_end - mant0
+    dot = mant_end.copy()
+    at = mant0 + base
+    j = _first_byte(words, at, np.minimum(mlen, 8), _DOTS)
+    found = j < 8
+    dot = np.where(found, mant0 + j, mant_end)
+    todo = np.flatnonzero(~found & (mlen > 8))
+    for i in (1, 2):
+        if todo.size == 0:
+            break
+        left = mlen[todo] - 8 * i
+        j = _first_byte(words, at[todo] + 8 * i, np.minimum(left, 8), _DOTS)
+        found = j < 8
+        dot[todo[found]] = mant0[todo[found]] + 8 * i + j[found]
+        todo = todo[~found & (left > 8)]
+    n_dot = k - int(np.count_nonzero(dot == mant_end))
+    # every byte below '0' is a separator, a sign at a token's start or after its 'e', or the
+    # point found above: none other (a second point, a stray sign, '/', ',' ...)
+    if np.count_nonzero(t < 48) != n_sep + int(np.count_nonzero(signed)) + n_esign + n_dot:
+        return None
+    int_len = dot - mant0
+    frac_len = mant_end - np.minimum(dot + 1, mant_end)
+    if (int_len + frac_len < 1).any():
+        return None
+    slow = None
+    if todo.size:                                      # a mantissa of more than 24 bytes
+        slow = np.zeros(k, bool)
+        slow[todo] = True
+    max_int, max_frac = int(int_len.max()), int(frac_len.max())
+    if max_int > 19 or max_frac > 24:                  # leave such tokens to float()
+        long_ = (int_len > 19) | (frac_len > 24)
+        slow = long_ if slow is None else slow | long_
+        int_len = np.where(long_, 0, int_len)
+        frac_len = np.where(long_, 0, frac_len)
+        max_int, max_frac = min(max_int, 19), min(max_frac, 24)
+    if max_int <= 1:                                   # one digit (or none) before the point
+        ival = (words[dot + (base - 8)] >> _U(56)) - _U(48)
+        if not (int_len == 1).all():
+            ival = np.where(int_len == 1, ival, _U(0))
+    else:
+        ival = _runs(words, dot + base, int_len, _windows(max_int))
+    if max_frac == 0:
+        M = ival
+        e10 = np.zeros(k, np.int64)
+    else:
+        wide = max_int + max_frac > 19
+        got = _runs(words, mant_end + base, frac_len, _windows(max_frac), estimate=wide)
+        fval = got[0] if wide else got
+        if wide:       # M = ival * 10**frac_len + fval must fit in uint64: checked in float
+            est = ival.astype(np.float64) * _P_HI[frac_len] + got[1]
+            over = est >= 9.9e18
+            if over.any():
+                slow = over if slow is None else slow | over
+                ival = np.where(over, _U(0), ival)
+                fval = np.where(over, _U(0), fval)
+        M = ival * _POW10_U[np.minimum(frac_len, 19)] + fval
+        e10 = -frac_len
+    if exp_val is not None:
+        e10 = e10 + exp_val
+    x, ok = _to_float(M, e10)
+    if slow is not None:
+        ok &= ~slow
+    x = (x.view(np.uint64) | (neg.view(np.uint8).astype(np.uint64) << _U(63))).view(np.float64)
+    if not ok.all():
+        text = t.tobytes()
+        for i in np.flatnonzero(~ok).tolist():
+            x[i] = float(text[s[i]:e[i]])
+    return x
+
+
+_EXP = _U(0x7FF0000000000000)
+_MANT = _U(0x000FFFFFFFFFFFFF)
+_ULP = _U(52 << 52)
+
+
+def _to_float(M, e10):
+    """RN(M * 10**e10) of (k,) uint64 M (< 10**19) and int64 e10, as (x (k,) float64, ok (k,)
+    bool): where ok is False x is not certified (the caller parses those tokens itself)."""
+    k = M.size
+    Mf = M.astype(np.float64)
+    ae = np.abs(e10)
+    easy = (Mf <= _TWO53) & (ae <= 22)
+    n_easy = int(np.count_nonzero(easy))
+    if n_easy:
+        P = _P_HI[np.minimum(ae, 22)]
+        if (e10 <= 0).all():
+            x = Mf / P
+        else:
+            x = np.where(e10 < 0, Mf / P, Mf * P)
+        ok = easy
+    else:
+        x = np.empty(k, np.float64)
+        ok = np.zeros(k, bool)
+    if n_easy == k:
+        return x, ok
+    hard = ~easy
+    div = hard & (e10 < 0) & (e10 >= -_KMAX)
+    mul = hard & (e10 >= 0) & (e10 <= 22)
+    for sel, divide in ((div, True), (mul, False)):
+        n_sel = int(np.count_nonzero(sel))
+        if not n_sel:
+            continue
+        idx = np.flatnonzero(sel) if n_sel < k else slice(None)
+        m = M[idx]
+        mh = Mf[idx]
+        ml = (m - mh.astype(np.uint64)).view(np.int64).astype(np.float64)   # m = mh + ml exactly
+        kk = ae[idx]
+        ph_, phh, phl = _P_HI[kk], _P_HH[kk], _P_HL[kk]
+        if divide:
+            q1 = mh / ph_
+            c = q1 * _SPLIT
+            qh = c - (c - q1)
+            ql = q1 - qh
+            p = q1 * ph_
+            pe = ((qh * phh - p) + qh * phl + ql * phh) + ql * phl      # q1*ph_ = p + pe exactly
+            r = ((mh - p) - pe + ml) - q1 * _P_LO[kk]                   # ~ m - q1 * 10**kk
+            q2 = r / ph_
+            hi = q1 + q2
+            lo = q2 - (hi - q1)
+        else:                                                            # 10**kk exact here
+            c = mh * _SPLIT
+            mhh = c - (c - mh)
+            mhl = mh - mhh
+            p = mh * ph_
+            pe = ((mhh * phh - p) + mhh * phl + mhl * phh) + mhl * phl
+            t = pe + ml * ph_
+            hi = p + t
+            lo = t - (hi - p)
+        # certified when hi + lo is farther than 2**-90 hi from the midpoints around hi (the
+        # one below is a quarter of hi's ulp away when hi is a power of two)
+        bits = hi.view(np.uint64)
+        ulp = ((bits & _EXP) - _ULP).view(np.float64)   # hi's ulp (hi normal, >= 2**-960)
+        margin = hi * _MARGIN
+        alo = np.abs(lo)
+        good = alo < ulp * 0.5 - margin
+        low_half = ((bits & _MANT) == 0) & (lo < 0)
+        if low_half.any():
+            good &= ~low_half | (alo < ulp * 0.25 - margin)
+        good &= (hi >= _TINY) & (hi < _HUGE)
+        x[idx] = hi
+        ok[idx] = good
+    zero = M == 0
+    if zero.any():
+        x[zero] = 0.0
+        ok[zero] = True
+    return x, ok
