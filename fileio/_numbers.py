@@ -37,6 +37,8 @@ _S8, _S16, _S32 = _U(8), _U(16), _U(32)
 # _KEEP[c]: the c high bytes of a word (the last c characters of an 8-byte window)
 _KEEP = np.array([((1 << 64) - 1) << (8 * (8 - c)) & ((1 << 64) - 1) if c else 0
                   for c in range(9)], dtype=np.uint64)
+# _KEEP_AT[i][L]: the bytes of window i (8 bytes, i-th back from a run's end) in a run of L digits
+_KEEP_AT = [_KEEP[np.clip(np.arange(25) - 8 * i, 0, 8)] for i in range(3)]
 _POW10_U = np.array([10 ** k for k in range(20)], dtype=np.uint64)
 _PAD = 32                       # bytes of '0' before the text: every window starts inside
 
@@ -93,7 +95,7 @@ def _runs(words, end, length, n_words, estimate=False):
     ``estimate``: return ``(values, float64 approximations)`` (right where the uint64 wraps)."""
     value = approx = None
     for i in range(n_words):
-        keep = _KEEP[np.clip(length - 8 * i, 0, 8)]
+        keep = _KEEP_AT[i][length]
         w = (words[end - 8 * (i + 1)] & keep) | (_ZEROS & ~keep)
         v = _eight_digits(w)
         if value is None:
@@ -112,6 +114,7 @@ def _windows(max_len):
 
 
 _DOTS = _U(0x2E2E2E2E2E2E2E2E)
+_SLASHES = _U(0x2F2F2F2F2F2F2F2F)
 _LOW7 = _U(0x7F7F7F7F7F7F7F7F)
 # _FIRST[c]: the c low bytes of a word (the first c characters from its address)
 _FIRST = np.array([(1 << (8 * c)) - 1 for c in range(9)], dtype=np.uint64)
@@ -120,7 +123,12 @@ _FIRST = np.array([(1 << (8 * c)) - 1 for c in range(9)], dtype=np.uint64)
 def _first_byte(words, at, length, pattern):
     """Index (0..7) of the first byte equal to ``pattern``'s in the words at ``at`` ((k,) padded
     offsets), among their first ``length`` ((k,) 0..8) bytes; 8 where there is none."""
-    t = words[at] ^ pattern
+    return _first_in_word(words[at], length, pattern)
+
+
+def _first_in_word(w, length, pattern):
+    """_first_byte of the (k,) uint64 words ``w`` themselves."""
+    t = w ^ pattern
     nonzero = (((t & _LOW7) + _LOW7) | t) & _H       # high bit of each byte != 0 (exact)
     hit = ~nonzero & _H & _FIRST[length]
     low = hit & (~hit + _U(1))                       # lowest set bit (0 when none)
@@ -169,24 +177,22 @@ def _corners_block(t, words, base, n_lines):
     counts = np.diff(nl, prepend=-1) - 2            # c corners: 2 leading + (c - 1) + newline
     tok = np.flatnonzero(gap > 1)
     s = pos[tok] + 1
-    e = pos[tok + 1]
-    n_slash = np.count_nonzero(t < 48) - pos.size   # bytes in '!'..'/' (must all be '/')
-    if n_slash:
-        sl = np.flatnonzero(t == 47)
-        if sl.size != n_slash or n_slash % s.size:
-            return None
-        per = n_slash // s.size
-        if per > 2:
-            return None
-        sl = sl.reshape(-1, per)
-        if (sl[:, 0] <= s).any() or (sl[:, -1] >= e).any():
-            return None
-        e = sl[:, 0]                                 # the vertex index ends at the first '/'
-    length = e - s
-    max_len = int(length.max())
-    if max_len > 16:
+    length = pos[tok + 1] - s
+    w = words[s + base]                              # each corner's first 8 bytes
+    if np.count_nonzero(t < 48) > pos.size:          # bytes in '!'..'/' (all '/'): a/b, a//c ...
+        j = _first_in_word(w, np.minimum(length, 8), _SLASHES)
+        head = np.where(j < 8, j, length)            # the vertex index ends at the first '/'
+    else:
+        head = length
+    if head.min() < 1 or head.max() > 8:             # > 8 digits: beyond MAX_TEXT_BYTES anyway
         return None
-    return counts, _runs(words, e + base, length, _windows(max_len)).view(np.int64)
+    return counts, _left_digits(w, head).view(np.int64)
+
+
+def _left_digits(w, c):
+    """(k,) uint64 values of the first ``c`` ((k,) 1..8) bytes of the words ``w``: digits."""
+    keep = _KEEP[c]
+    return _eight_digits((w << (_U(64) - _U(8) * c.astype(np.uint64))) | (_ZEROS & ~keep))
 
 
 # ----------------------------------------------------------------------------- decimals
@@ -266,9 +272,9 @@ def _decimals_block(t, words, base, line_first, per_line):
     # the decimal point: the first '.' among the mantissa's first 24 bytes (tokens longer are
     # left to float())
     mlen = mant_end - mant0
-    dot = mant_end.copy()
     at = mant0 + base
-    j = _first_byte(words, at, np.minimum(mlen, 8), _DOTS)
+    w0 = words[at]                                     # each mantissa's first 8 bytes
+    j = _first_in_word(w0, np.minimum(mlen, 8), _DOTS)
     found = j < 8
     dot = np.where(found, mant0 + j, mant_end)
     todo = np.flatnonzero(~found & (mlen > 8))
@@ -293,35 +299,11 @@ def _decimals_block(t, words, base, line_first, per_line):
     if todo.size:                                      # a mantissa of more than 24 bytes
         slow = np.zeros(k, bool)
         slow[todo] = True
-    max_int, max_frac = int(int_len.max()), int(frac_len.max())
-    if max_int > 19 or max_frac > 24:                  # leave such tokens to float()
-        long_ = (int_len > 19) | (frac_len > 24)
-        slow = long_ if slow is None else slow | long_
-        int_len = np.where(long_, 0, int_len)
-        frac_len = np.where(long_, 0, frac_len)
-        max_int, max_frac = min(max_int, 19), min(max_frac, 24)
-    if max_int <= 1:                                   # one digit (or none) before the point
-        ival = (words[dot + (base - 8)] >> _U(56)) - _U(48)
-        if not (int_len == 1).all():
-            ival = np.where(int_len == 1, ival, _U(0))
-    else:
-        ival = _runs(words, dot + base, int_len, _windows(max_int))
-    if max_frac == 0:
-        M = ival
-        e10 = np.zeros(k, np.int64)
-    else:
-        wide = max_int + max_frac > 19
-        got = _runs(words, mant_end + base, frac_len, _windows(max_frac), estimate=wide)
-        fval = got[0] if wide else got
-        if wide:       # M = ival * 10**frac_len + fval must fit in uint64: checked in float
-            est = ival.astype(np.float64) * _P_HI[frac_len] + got[1]
-            over = est >= 9.9e18
-            if over.any():
-                slow = over if slow is None else slow | over
-                ival = np.where(over, _U(0), ival)
-                fval = np.where(over, _U(0), fval)
-        M = ival * _POW10_U[np.minimum(frac_len, 19)] + fval
+    if mlen.max() <= 8:                                # every mantissa in its first word
+        M = _short_mantissas(w0, int_len, frac_len)
         e10 = -frac_len
+    else:
+        M, e10, slow = _long_mantissas(words, base, w0, dot, mant_end, int_len, frac_len, slow)
     if exp_val is not None:
         e10 = e10 + exp_val
     x, ok = _to_float(M, e10)
@@ -333,6 +315,62 @@ def _decimals_block(t, words, base, line_first, per_line):
         for i in np.flatnonzero(~ok).tolist():
             x[i] = float(text[s[i]:e[i]])
     return x
+
+
+def _short_mantissas(w0, int_len, frac_len):
+    """(k,) uint64 mantissas (digits without the point) of mantissas of at most 8 bytes, which
+    the words ``w0`` hold from their first byte: ``int_len`` digits, the point if ``frac_len``."""
+    ival = _left_digits(w0, np.maximum(int_len, 1))
+    if int_len.min() < 1:
+        ival = np.where(int_len > 0, ival, _U(0))
+    if frac_len.max() < 1:
+        return ival
+    # the fraction: bytes int_len + 1 .. int_len + frac_len, moved to the word's high bytes
+    has = frac_len > 0
+    sh1 = np.where(has, 8 * (int_len + 1), 0).astype(np.uint64)
+    sh2 = (64 - 8 * np.maximum(frac_len, 1)).astype(np.uint64)
+    keep = _KEEP[frac_len]
+    fw = (((w0 >> sh1) << sh2) & keep) | (_ZEROS & ~keep)
+    return ival * _POW10_U[frac_len] + _eight_digits(fw)
+
+
+def _long_mantissas(words, base, w0, dot, mant_end, int_len, frac_len, slow):
+    """``(M (k,) uint64, e10 (k,) int64, slow (k,) bool or None)`` of mantissas of any length:
+    the first word ``w0`` gives the integer digits and the first fraction digits when the point
+    is among its first 8 bytes (else digit windows read back from the point), windows read back
+    from the mantissa's end the rest; ``slow`` gains the tokens whose mantissa does not fit 19
+    digits (left to float())."""
+    k = dot.size
+    max_int, max_frac = int(int_len.max()), int(frac_len.max())
+    if max_int > 19 or max_frac > 24:                  # leave such tokens to float()
+        long_ = (int_len > 19) | (frac_len > 24)
+        slow = long_ if slow is None else slow | long_
+        int_len = np.where(long_, 0, int_len)
+        frac_len = np.where(long_, 0, frac_len)
+        max_int, max_frac = min(max_int, 19), min(max_frac, 24)
+    if max_int <= 7:       # w0: the integer digits, the point, the first fraction digits
+        first = np.minimum(frac_len, 7 - int_len)
+        head = _short_mantissas(w0, int_len, first)
+        rest = frac_len - first
+    else:
+        head = _runs(words, dot + base, int_len, _windows(max_int))
+        rest = frac_len
+    max_rest = int(rest.max())
+    wide = max_int + max_frac > 19
+    if max_rest == 0:
+        M = head
+    else:
+        got = _runs(words, mant_end + base, rest, _windows(max_rest), estimate=wide)
+        tail = got[0] if wide else got
+        if wide:           # M = head * 10**rest + tail must fit in uint64: checked in float
+            est = head.astype(np.float64) * _P_HI[rest] + got[1]
+            over = est >= 9.9e18
+            if over.any():
+                slow = over if slow is None else slow | over
+                head = np.where(over, _U(0), head)
+                tail = np.where(over, _U(0), tail)
+        M = head * _POW10_U[np.minimum(rest, 19)] + tail
+    return M, -frac_len, slow
 
 
 _EXP = _U(0x7FF0000000000000)

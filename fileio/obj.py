@@ -24,6 +24,7 @@ float64 ``(n, 3)`` and int64 indices.
 """
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass, field
 
@@ -33,7 +34,7 @@ from ._common import (FileFormatError, atomic_write, decode_text, fromstring_che
                       read_bytes)
 from ._numbers import parse_decimals, parse_face_corners
 
-__all__ = ["ObjMesh", "read_obj", "write_obj", "obj_faces_text", "triangulate_fan",
+__all__ = ["ObjMesh", "read_obj", "read_obj_pose", "write_obj", "obj_faces_text", "triangulate_fan",
            "normalize_polygons",
            "FileFormatError"]
 
@@ -52,6 +53,8 @@ class ObjMesh:
     triangles    (m, 3) int64  fan triangulation of the polygons
     tri_to_poly  (m,) int64  polygon each triangle comes from
     path         the file it was read from (or None)
+    face_digest  SHA-256 of the file's 'f' lines as read (None: not known), which lets
+                 ``read_obj_pose`` recognise a pose's unchanged faces without parsing them
     """
 
     vertices: np.ndarray
@@ -61,6 +64,7 @@ class ObjMesh:
     triangles: np.ndarray
     tri_to_poly: np.ndarray
     path: str | None = field(default=None)
+    face_digest: bytes | None = field(default=None, repr=False, compare=False)
 
     @property
     def polygons(self):
@@ -171,6 +175,18 @@ def triangulate_fan(loop_start, loop_total, corner_verts):
     ls = np.asarray(loop_start, dtype=np.int64)
     lt = np.asarray(loop_total, dtype=np.int64)
     cv = np.asarray(corner_verts, dtype=np.int64)
+    P = lt.shape[0]
+    if P and lt.min() == lt.max() and lt[0] in (3, 4) and cv.size == P * lt[0] and (
+            np.array_equal(ls, np.arange(0, cv.size, lt[0]))):
+        # only triangles, or only quads, stored in order: no fan bookkeeping
+        if lt[0] == 3:
+            return cv.reshape(P, 3).copy(), np.arange(P, dtype=np.int64)
+        q = cv.reshape(P, 4)
+        F = np.empty((P, 2, 3), np.int64)
+        F[:, :, 0] = q[:, :1]
+        F[:, 0, 1:] = q[:, 1:3]
+        F[:, 1, 1:] = q[:, 2:4]
+        return F.reshape(2 * P, 3), np.repeat(np.arange(P, dtype=np.int64), 2)
     ntri = np.maximum(lt - 2, 0)
     m = int(ntri.sum())
     tri_to_poly = np.repeat(np.arange(lt.shape[0], dtype=np.int64), ntri)
@@ -277,11 +293,14 @@ def _lines_bytes(data, buf, starts, ends, lines):
     return arr, first
 
 
-def _read_obj_fast(data: bytes):
+def _read_obj_fast(data: bytes, faces_of: "ObjMesh | None" = None):
     """Vectorised reader for the common layout (no line continuations, no leading blanks,
     face corners separated by single spaces and all of one form). Returns (V (n,3), counts
-    (P,), raw corner indices (L,) as written, v lines before each f line (P,)) or None: the
-    caller then uses the per-line reader, which also locates and words every error."""
+    (P,), raw corner indices (L,) as written, v lines before each f line (P,), digest of the
+    'f' lines (bytes, None without faces)) or None: the caller then uses the per-line reader,
+    which also locates and words every error.  ``faces_of``: an ObjMesh whose ``face_digest``
+    the 'f' lines match (and whose vertex count the file has) leaves the faces unparsed:
+    counts, raw and v-lines-before are None then (they are that mesh's faces)."""
     if data.startswith(b"\xef\xbb\xbf"):
         data = data[3:]
     if b"\r" in data:
@@ -328,14 +347,18 @@ def _read_obj_fast(data: bytes):
         return None
     if fl.size == 0:
         z = np.zeros(0, np.int64)
-        return V, z, z, z
+        return V, z, z, z, None
     fa, ffirst = _lines_bytes(data, buf, starts, ends, fl)
+    digest = hashlib.sha256(fa).digest()
+    if (faces_of is not None and faces_of.face_digest == digest
+            and faces_of.n_vertices == nv):
+        return V, None, None, None, digest
     nv_before = np.cumsum(isv)[fl]               # v lines before each f line
     del buf, starts, ends, isv, isf
     corners = _fast_face_corners(fa, ffirst)
     if corners is None:
         return None
-    return (V,) + corners + (nv_before,)
+    return (V,) + corners + (nv_before, digest)
 
 
 def _fast_face_corners(fa, ffirst):
@@ -400,6 +423,30 @@ def read_obj(path, what: str = "OBJ file") -> ObjMesh:
     return _read_obj_lines(data, path, f"{what} '{path}'")
 
 
+def read_obj_pose(path, reference: ObjMesh, what: str = "OBJ file"):
+    """The vertices of an OBJ pose of ``reference`` (an ObjMesh), and whether its faces are the
+    reference's: ``(V (n, 3) float64, same)``, ``same`` None when the file has no faces, else
+    ``reference.same_faces(read_obj(path))``.  Raises what ``read_obj`` raises, with the same
+    messages.  Faster than ``read_obj``: 'f' lines byte for byte those the reference was read
+    from (its ``face_digest``) are not parsed again (the usual pose: the same exporter, the same
+    mesh), nor is the pose triangulated.
+    """
+    path = os.fspath(path)
+    data = read_bytes(path, what)
+    fast = _read_obj_fast(data, faces_of=reference)
+    if fast is not None:
+        V, counts, raw, nv_before, _digest = fast
+        if counts is None:
+            return V, True
+        if counts.size == 0:
+            return V, None
+        idx = _valid_corners(V.shape[0], counts, raw, nv_before)
+        if idx is not None:
+            return V, bool(np.array_equal(counts, reference.loop_total)
+                           and np.array_equal(idx, reference.corner_verts))
+    mesh = _read_obj_lines(data, path, f"{what} '{path}'")
+    return mesh.vertices, (reference.same_faces(mesh) if mesh.n_polygons else None)
+
 def _mesh(V, counts, idx, path):
     """The ObjMesh of vertices V (n, 3), polygon sizes counts (P,) and 0-based corners idx (L,)."""
     loop_start = np.cumsum(counts) - counts
@@ -408,18 +455,34 @@ def _mesh(V, counts, idx, path):
                    loop_total=counts, corner_verts=idx, triangles=F, tri_to_poly=tri_to_poly, path=path)
 
 
-def _mesh_if_valid(V, counts, raw, nv_before, path):
+def _mesh_if_valid(V, counts, raw, nv_before, digest, path):
     """The fast reader's result as an ObjMesh, or None when a face is invalid (fewer than 3
     corners, an index 0 or out of range): the per-line reader then words the error."""
+    idx = _valid_corners(V.shape[0], counts, raw, nv_before)
+    if idx is None:
+        return None
+    mesh = _mesh(V, counts, idx, path)
+    if raw.size and raw.min() > 0:          # no index relative to the vertices before its line
+        mesh.face_digest = digest
+    return mesh
+
+
+def _valid_corners(nv, counts, raw, nv_before):
+    """0-based corners (L,) of raw OBJ indices, or None when a face has fewer than 3 corners or
+    an index is 0 or out of range (for ``nv`` vertices)."""
+    if counts.size and counts.min() < 3:
+        return None
+    if raw.size == 0:
+        return raw
+    if raw.min() > 0:
+        return None if raw.max() > nv else raw - 1
     idx = raw - 1
     neg = raw < 0
-    if neg.any():
-        face_of_corner = np.repeat(np.arange(counts.size, dtype=np.int64), counts)
-        idx = np.where(neg, nv_before[face_of_corner] + raw, idx)
-    nv = V.shape[0]
-    if (counts.size and counts.min() < 3) or ((raw == 0) | (idx < 0) | (idx >= nv)).any():
+    face_of_corner = np.repeat(np.arange(counts.size, dtype=np.int64), counts)
+    idx = np.where(neg, nv_before[face_of_corner] + raw, idx)
+    if ((raw == 0) | (idx < 0) | (idx >= nv)).any():
         return None
-    return _mesh(V, counts, idx, path)
+    return idx
 
 
 def _read_obj_lines(data, path, where):
@@ -454,10 +517,11 @@ def _vertices_of_lines(lines, where):
     nv = len(vb)
     if nv == 0:
         raise FileFormatError(f"{where} has no vertices ('v' lines)")
-    vals = fromstring_checked(" ".join(vb), np.float64)
-    if vals is not None and vals.size == 3 * nv:
+    buf = np.frombuffer(("".join(f" {b}\n" for b in vb)).encode("utf-8"), np.uint8)
+    vals = parse_decimals(buf, np.append(0, np.flatnonzero(buf == 10)[:-1] + 1), 3)
+    if vals is not None:            # three plain numbers a line
         V = vals.reshape(nv, 3)
-    else:
+    else:                           # 'v x y z w', colours, an error: line by line
         V = _parse_vertices_slow(vb, lines, where)
     finite = np.isfinite(V).all(axis=1)
     if not finite.all():

@@ -158,17 +158,19 @@ def read_mesh(path: str, what: str, need_faces: bool = True):
 
 
 def _read_pose(p, reference, what: str):
-    """One pose OBJ checked against ``reference`` -> (n, 3) float64."""
-    from ..fileio import FileFormatError
-    m = read_mesh(p, f"{what} file", need_faces=False)
-    if m.n_vertices != reference.n_vertices:
+    """One pose OBJ checked against ``reference`` -> (n, 3) float64 (``fileio.read_obj_pose``:
+    faces byte for byte the reference's are not parsed again)."""
+    from ..fileio import FileFormatError, read_obj_pose
+    V, same = read_obj_pose(p, reference, f"{what} file")
+    check_coordinates(V, f"{what} file '{p}'")
+    if V.shape[0] != reference.n_vertices:
         raise FileFormatError(
-            f"{what} file '{p}' has {m.n_vertices} vertices but its reference "
+            f"{what} file '{p}' has {V.shape[0]} vertices but its reference "
             f"'{reference.path}' has {reference.n_vertices}")
-    if m.n_polygons and not m.same_faces(reference):
+    if same is False:
         raise FileFormatError(f"{what} file '{p}' has different faces from its reference "
                               f"'{reference.path}' (vertex order or topology changed)")
-    return m.vertices
+    return V
 
 
 def read_poses(paths, reference, what: str = "pose", reporter: Reporter | None = None):
