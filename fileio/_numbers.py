@@ -23,6 +23,9 @@ Arrays: the text is a ``(n,) uint8`` array; results are ``(k,)`` float64 / int64
 """
 from __future__ import annotations
 
+import concurrent.futures
+import os
+
 import numpy as np
 
 __all__ = ["parse_decimals", "parse_face_corners"]
@@ -57,6 +60,26 @@ _TINY, _HUGE = 2.0 ** -960, 2.0 ** 1000
 
 
 _CHUNK = 1 << 20                # text bytes per block: the temporaries stay in the caches
+
+
+def _workers() -> int:
+    """Threads for the blocks (numpy releases the GIL in the array operations): the CPUs this
+    process may use, at most 4; 1 when there is a single CPU."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    return max(1, min(4, n))
+
+
+def _map(fn, jobs):
+    """``[fn(job) for job in jobs]``, on a few threads when there are several blocks."""
+    jobs = list(jobs)
+    workers = min(_workers(), len(jobs))
+    if workers <= 1:
+        return [fn(j) for j in jobs]
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(fn, jobs))
 
 
 def _padded(buf):
@@ -153,14 +176,17 @@ def parse_face_corners(fa, line_first):
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     _, words = _padded(fa)
     counts = np.empty(P, np.int64)
-    parts = []
-    for a, b, lo, hi in _blocks(line_first, fa.size):
+
+    def block(job):
+        a, b, lo, hi = job
         got = _corners_block(fa[lo:hi], words, lo + _PAD, b - a)
-        if got is None:
-            return None
-        counts[a:b] = got[0]
-        parts.append(got[1])
-    return counts, np.concatenate(parts)
+        if got is not None:
+            counts[a:b] = got[0]
+        return got
+    parts = _map(block, _blocks(line_first, fa.size))
+    if any(p is None for p in parts):
+        return None
+    return counts, np.concatenate([p[1] for p in parts])
 
 
 def _corners_block(t, words, base, n_lines):
@@ -211,12 +237,14 @@ def parse_decimals(buf, line_first, per_line: int = 3):
     if L == 0:
         return out
     _, words = _padded(buf)
-    for a, b, lo, hi in _blocks(line_first, buf.size):
+
+    def block(job):
+        a, b, lo, hi = job
         x = _decimals_block(buf[lo:hi], words, lo + _PAD, line_first[a:b] - lo, per_line)
-        if x is None:
-            return None
-        out[a * per_line:b * per_line] = x
-    return out
+        if x is not None:
+            out[a * per_line:b * per_line] = x
+        return x is not None
+    return out if all(_map(block, _blocks(line_first, buf.size))) else None
 
 
 def _decimals_block(t, words, base, line_first, per_line):
@@ -401,15 +429,20 @@ def _to_float(M, e10):
     hard = ~easy
     div = hard & (e10 < 0) & (e10 >= -_KMAX)
     mul = hard & (e10 >= 0) & (e10 <= 22)
+    if 2 * int(np.count_nonzero(div)) > k:
+        # most need the quotient (17-digit files): every token with e10 <= 0 takes it (it is
+        # right for the easy ones too), with no gathers of subsets
+        div = (e10 <= 0) & (e10 >= -_KMAX)
+        ok = easy & (e10 > 0)
     for sel, divide in ((div, True), (mul, False)):
         n_sel = int(np.count_nonzero(sel))
         if not n_sel:
             continue
-        idx = np.flatnonzero(sel) if n_sel < k else slice(None)
+        idx = np.flatnonzero(sel) if 2 * n_sel < k else slice(None)
         m = M[idx]
         mh = Mf[idx]
         ml = (m - mh.astype(np.uint64)).view(np.int64).astype(np.float64)   # m = mh + ml exactly
-        kk = ae[idx]
+        kk = np.minimum(ae[idx], _KMAX)
         ph_, phh, phl = _P_HI[kk], _P_HH[kk], _P_HL[kk]
         if divide:
             q1 = mh / ph_
@@ -442,8 +475,12 @@ def _to_float(M, e10):
         if low_half.any():
             good &= ~low_half | (alo < ulp * 0.25 - margin)
         good &= (hi >= _TINY) & (hi < _HUGE)
-        x[idx] = hi
-        ok[idx] = good
+        if isinstance(idx, slice):        # all computed: keep the selected ones
+            x = np.where(sel, hi, x)
+            ok |= good & sel
+        else:
+            x[idx] = hi
+            ok[idx] = good
     zero = M == 0
     if zero.any():
         x[zero] = 0.0

@@ -312,21 +312,16 @@ def _read_obj_fast(data: bytes, faces_of: "ObjMesh | None" = None):
     if n < 2:
         return None
     nl = np.flatnonzero(buf == 10)
-    if nl.size:        # no line continuation ('\\' before a newline), no indented line
-        if nl[0] == 0:
-            after = buf[nl[:-1] + 1] if nl[-1] == n - 1 else buf[nl + 1]
-            before = buf[nl[1:] - 1]
-        else:
-            after = buf[nl[:-1] + 1] if nl[-1] == n - 1 else buf[nl + 1]
-            before = buf[nl - 1]
-        if (before == 92).any() or (after == 32).any() or (after == 9).any():
-            return None
+    if b"\\\n" in data if b"\\" in data else False:    # a line continuation
+        return None
     starts = np.concatenate([[0], nl + 1])
     ends = np.concatenate([nl, [n]])
     long_ = (ends - starts) >= 2
     s2 = np.where(long_, starts, 0)
     c0 = buf[s2]
-    c1 = buf[np.minimum(s2 + 1, n - 1)]
+    if (long_ & ((c0 == 32) | (c0 == 9))).any():            # an indented line
+        return None
+    c1 = buf[s2 + 1]
     sep = long_ & ((c1 == 32) | (c1 == 9))
     isv = sep & (c0 == 118)                      # "v " / "v\t"
     isf = sep & (c0 == 102)                      # "f " / "f\t"
@@ -353,8 +348,9 @@ def _read_obj_fast(data: bytes, faces_of: "ObjMesh | None" = None):
     if (faces_of is not None and faces_of.face_digest == digest
             and faces_of.n_vertices == nv):
         return V, None, None, None, digest
-    nv_before = np.cumsum(isv)[fl]               # v lines before each f line
-    del buf, starts, ends, isv, isf
+    def nv_before():                             # v lines before each f line
+        return np.cumsum(isv)[fl]
+    del buf, starts, ends, isf
     corners = _fast_face_corners(fa, ffirst)
     if corners is None:
         return None
@@ -469,7 +465,8 @@ def _mesh_if_valid(V, counts, raw, nv_before, digest, path):
 
 def _valid_corners(nv, counts, raw, nv_before):
     """0-based corners (L,) of raw OBJ indices, or None when a face has fewer than 3 corners or
-    an index is 0 or out of range (for ``nv`` vertices)."""
+    an index is 0 or out of range (for ``nv`` vertices); ``nv_before()``: (P,) the v lines
+    before each face line (negative indices count back from there)."""
     if counts.size and counts.min() < 3:
         return None
     if raw.size == 0:
@@ -479,7 +476,7 @@ def _valid_corners(nv, counts, raw, nv_before):
     idx = raw - 1
     neg = raw < 0
     face_of_corner = np.repeat(np.arange(counts.size, dtype=np.int64), counts)
-    idx = np.where(neg, nv_before[face_of_corner] + raw, idx)
+    idx = np.where(neg, nv_before()[face_of_corner] + raw, idx)
     if ((raw == 0) | (idx < 0) | (idx >= nv)).any():
         return None
     return idx
