@@ -72,7 +72,11 @@ def read_bytes(path, what: str = "file", limit: int | None = None, text: bool = 
             if _stat.S_ISREG(st.st_mode):
                 if st.st_size > limit:
                     raise FileFormatError(too_big)
-                data = fh.read(limit + 1)
+                # read what fstat says (+1): fh.read(limit + 1) would reserve limit bytes first
+                want = st.st_size + 1
+                data = fh.read(want)
+                if len(data) == want:            # it grew since: the rest, still bounded
+                    data += fh.read(limit + 1 - want)
                 if len(data) > limit:
                     raise FileFormatError(too_big)
             else:

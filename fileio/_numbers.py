@@ -73,13 +73,17 @@ def _workers() -> int:
 
 
 def _map(fn, jobs):
-    """``[fn(job) for job in jobs]``, on a few threads when there are several blocks."""
+    """``[fn(job) for job in jobs]``, on a few threads when there are four blocks or more (each
+    job writes its own slice of the result, so a job may run twice)."""
     jobs = list(jobs)
-    workers = min(_workers(), len(jobs))
-    if workers <= 1:
-        return [fn(j) for j in jobs]
-    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
-        return list(pool.map(fn, jobs))
+    workers = min(_workers(), len(jobs) // 2)
+    if workers > 1:
+        try:
+            with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+                return list(pool.map(fn, jobs))
+        except RuntimeError:     # no thread to be had (memory, limits): the blocks in turn
+            pass
+    return [fn(j) for j in jobs]
 
 
 def _padded(buf):

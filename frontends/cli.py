@@ -25,6 +25,8 @@ loads its numerical modules on first use) before a subcommand is chosen; numpy/s
 of the core are imported by the chosen subcommand.
 Errors: every bad input is a ``DeformationTransferError`` (the project's one error root,
 ``UsageError`` included) or an ``OSError``; each becomes one ``error:`` line and exit status 2.
+A ``MemoryError`` anywhere also ends in one line (``out of memory while <phase> (<sizes>): <hint>;
+nothing was written``) and exit status 2: the outputs are staged, so none is left behind.
 """
 from __future__ import annotations
 
@@ -38,7 +40,8 @@ import sys
 from ..solver.errors import Cancelled, DeformationTransferError
 from .common import (EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_OK, PROG, Parser, PoseSequence,
                      Reporter, StagedOutputs, UsageError, check_json_out, check_output_path,
-                     error_line, output_names, read_mesh, read_poses, write_error)
+                     error_line, out_of_memory_line, output_names, read_mesh, read_poses,
+                     write_error)
 
 # Subcommand registry: name -> (module, one-line help).  ``module`` None = built in here;
 # otherwise a module path relative to this package (or absolute) exposing
@@ -131,6 +134,13 @@ def _coarse_option(value):
                           f"got '{value}'")
 
 
+def _sizes(src, tgt, poses: int | None = None) -> str:
+    """What a command works on, for its out-of-memory line."""
+    text = (f"source {src.n_vertices:,} vertices / {len(src.triangles):,} triangles, "
+            f"target {tgt.n_vertices:,} / {len(tgt.triangles):,}")
+    return text if poses is None else f"{text}, {poses} pose(s)"
+
+
 def _fit_settings(args):
     """The validated FitSettings of the correspond options (the core's one parser)."""
     from ..correspondence import parse_fit_settings
@@ -152,6 +162,7 @@ def _run_correspond(args) -> int:
         tgt = read_mesh(args.target, "target reference")
         markers = read_markers(args.markers, n_source=src.n_vertices,
                                n_target=tgt.n_vertices)
+        rep.size = _sizes(src, tgt)
     settings = _fit_settings(args)
     from ..correspondence import fit_correspondence
     from ..correspondence import MarkerError
@@ -250,6 +261,7 @@ def _run_transfer(args) -> int:
         rep.progress(f"reading '{args.source}', '{args.target}' and {k} pose file(s)")
         src = read_mesh(args.source, "source reference")
         tgt = read_mesh(args.target, "target reference")
+        rep.size = _sizes(src, tgt, k)
         batch = args.batch_frames or stream_batch_frames(src.n_vertices, len(src.triangles),
                                                          tgt.n_vertices)
         if k <= batch:      # one batch: read (and fully validate) everything now
@@ -509,6 +521,7 @@ def main(argv=None, prog: str = PROG, subcommands=None, stdout=None, stderr=None
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     err = stderr if stderr is not None else sys.stderr
+    name = reporter = None
     try:
         parser, name, run = build_parser(argv, prog, subcommands)
         try:
@@ -520,9 +533,9 @@ def main(argv=None, prog: str = PROG, subcommands=None, stdout=None, stderr=None
             return EXIT_BAD_INPUT
         json_mode = args.json
         check_json_out(args)
-        args.reporter = Reporter(name, json_mode, args.quiet,
-                                 stdout=stdout if stdout is not None else sys.stdout,
-                                 stderr=err, json_out=args.json_out)
+        args.reporter = reporter = Reporter(name, json_mode, args.quiet,
+                                            stdout=stdout if stdout is not None else sys.stdout,
+                                            stderr=err, json_out=args.json_out)
         args.prog = prog
         # under --json nothing but the one JSON object may reach stdout: stray prints of
         # the core or of a plug-in go to stderr
@@ -531,6 +544,9 @@ def main(argv=None, prog: str = PROG, subcommands=None, stdout=None, stderr=None
         return EXIT_OK if code is None else int(code)
     except (DeformationTransferError, OSError) as exc:
         print(f"{prog}: error: {error_line(exc)}", file=err, flush=True)
+        return EXIT_BAD_INPUT
+    except MemoryError:   # the outputs are staged: a failed run leaves none
+        print(f"{prog}: error: {out_of_memory_line(name, reporter)}", file=err, flush=True)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print(f"{prog}: error: interrupted; nothing was written", file=err, flush=True)

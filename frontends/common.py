@@ -47,6 +47,38 @@ def one_line(msg) -> str:
     return text or msg.__class__.__name__
 
 
+# ============================================================================ out of memory
+
+_PHASE_WORDS = {"read": "reading the inputs", "fit": "fitting the correspondence",
+                "setup": "building and factoring the transfer system",
+                "solve": "solving the poses", "write": "writing the outputs",
+                "correspondence": "loading the correspondence", "edit": "carrying the edit",
+                "join": "joining the point caches"}
+_MEMORY_HINTS = {
+    "correspond": "try a smaller coarse proxy (--coarse 20000) or close other programs",
+    "transfer": "try fewer frames per batch (--batch-frames 8) or close other programs",
+    "edit": "try fewer poses at a time or close other programs",
+}
+
+
+_LATEST = object()
+
+
+def out_of_memory_line(command: str | None, reporter=_LATEST,
+                       nothing: str = "nothing was written") -> str:
+    """The one line a front end prints for a MemoryError: what ran out (the phase running in
+    ``reporter``, default the Reporter made last, and the size of the meshes), a hint for
+    ``command``, and ``nothing`` (what was left unchanged)."""
+    rep = Reporter.latest if reporter is _LATEST else reporter
+    phase = None
+    if rep is not None:
+        phase = rep.failed_in or (rep.phases[-1] if rep.phases else None)
+    where = f" while {_PHASE_WORDS.get(phase, phase)}" if phase else ""
+    size = f" ({rep.size})" if rep is not None and rep.size else ""
+    hint = _MEMORY_HINTS.get(command or "", "close other programs or use smaller meshes")
+    return f"out of memory{where}{size}: {hint}; {nothing}"
+
+
 # ============================================================================ reporting
 
 class Reporter:
@@ -57,7 +89,12 @@ class Reporter:
     quiet); ``reporter.callback(label)`` gives a core-style ``progress(fraction, message)``
     function; ``reporter.finish(result, summary)`` prints the JSON object (with
     ``timings`` added) under ``--json``, else the summary, and returns 0.
+    ``phases``: the phases running now (innermost last), ``failed_in``: the innermost phase an
+    exception left, ``size``: what the command works on; they word an out-of-memory line
+    (``out_of_memory_line``).
     """
+
+    latest = None    # the Reporter made last (what out_of_memory_line words by default)
 
     def __init__(self, command: str, json_mode: bool = False, quiet: bool = False,
                  stdout=None, stderr=None, json_out: str | None = None):
@@ -69,6 +106,10 @@ class Reporter:
         self.stderr = stderr if stderr is not None else sys.stderr
         self.timings: dict[str, float] = {}
         self._t0 = time.perf_counter()
+        self.phases: list[str] = []      # the phases running now, innermost last
+        self.failed_in: str | None = None  # the innermost phase an exception left
+        self.size = ""                   # what the command works on, for messages: "N vertices"
+        Reporter.latest = self
 
     def progress(self, message: str) -> None:
         if not self.quiet:
@@ -87,9 +128,15 @@ class Reporter:
     @contextlib.contextmanager
     def phase(self, name: str):
         t0 = time.perf_counter()
+        self.phases.append(name)
         try:
             yield
+        except BaseException:
+            if self.failed_in is None:       # the innermost phase an error left
+                self.failed_in = name
+            raise
         finally:
+            self.phases.pop()
             self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
 
     def finish(self, result: dict, summary: str = "") -> int:

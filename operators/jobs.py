@@ -23,13 +23,13 @@ def tick_outcome(runner):
     """One step of ``runner``: ``None`` while it runs, else ``(status, level, message, value)``
     for the operator to report (``level`` None: report ``done_message(value)`` as INFO).
 
-    Input errors (DeformationTransferError) and IDs removed under the job (ReferenceError) become an ERROR
-    report; other exceptions propagate (bugs).
+    Input errors (DeformationTransferError), running out of memory (MemoryError) and IDs removed
+    under the job (ReferenceError) become an ERROR report; other exceptions propagate (bugs).
     """
     try:
         res = runner.tick()
     except reports.USER_ERRORS as exc:
-        return {'CANCELLED'}, 'ERROR', str(exc), None
+        return {'CANCELLED'}, 'ERROR', reports.message(exc), None
     except ReferenceError:
         return {'CANCELLED'}, 'ERROR', REMOVED_MESSAGE, None
     if res is None:

@@ -113,6 +113,7 @@ def _needs_blend_hint(argv):
 
 def _main_blend(argv, stdout, stderr) -> int:
     err = stderr if stderr is not None else sys.stderr
+    common.Reporter.latest = None
     try:
         # named shape keys and stored setups (issue 13): --shape-keys / --setup NAME / --all
         from . import shapekeys as shapekey_commands
@@ -142,6 +143,12 @@ def _main_blend(argv, stdout, stderr) -> int:
     except (DeformationTransferError, OSError, RuntimeError) as exc:
         # RuntimeError: bpy operators (open/save) report failures this way
         print(f"{PROG}: error: {common.one_line(exc)}", file=err, flush=True)
+        return common.EXIT_BAD_INPUT
+    except MemoryError:
+        chosen = next((a for a in argv if not a.startswith("-")), None)
+        print(f"{PROG}: error: "
+              f"{common.out_of_memory_line(chosen, nothing='the .blend was not saved')}",
+              file=err, flush=True)
         return common.EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print(f"{PROG}: error: interrupted; the .blend was not saved", file=err, flush=True)
