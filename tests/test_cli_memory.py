@@ -166,3 +166,59 @@ def test_real_out_of_memory_under_rlimit_as(tmp_path):
                                                    "while "), r.stderr[-3000:]
     assert lines[0].endswith("nothing was written")
     assert not out.exists()
+
+
+# ---------------------------------------------------------------- transfer --json timings
+
+@pytest.mark.parametrize("poses,batch", [(1, None), (3, None), (3, 1)])
+def test_json_solve_per_frame_excludes_the_one_off_work(inputs, tmp_path, monkeypatch, poses,
+                                                        batch):
+    """A fake clock (no wall-clock figure is asserted): the source operators' one-off precompute
+    ('prepare', inside the first transfer call) takes 100 clock seconds, everything else about
+    nothing; solve_per_frame must not hold any of them, precompute must, for one pose or several,
+    in one batch or streamed batch by batch."""
+    import itertools
+    import json
+    import time as time_module
+    from deformation_transfer.solver import transfer as transfer_module
+    from deformation_transfer.frontends import common
+    ticks = itertools.count()
+    offset = [0.0]
+
+    class Clock:
+        def __getattr__(self, name):
+            return getattr(time_module, name)
+
+        @staticmethod
+        def perf_counter():
+            return next(ticks) * 1e-6 + offset[0]
+    monkeypatch.setattr(transfer_module, "time", Clock())
+    monkeypatch.setattr(common, "time", Clock())
+    original = transfer_module.TransferSolver._prepare_source_rhs
+
+    def timed_prepare(self):         # 100 clock seconds inside the measured 'prepare' interval
+        if self._source_rhs_ready:
+            return original(self)
+        real_setup = self._setup_source_displacements
+
+        def setup_and_wait():
+            real_setup()
+            offset[0] += 100.0
+        self._setup_source_displacements = setup_and_wait
+        try:
+            return original(self)
+        finally:
+            del self._setup_source_displacements
+    monkeypatch.setattr(transfer_module.TransferSolver, "_prepare_source_rhs", timed_prepare)
+    argv = ["transfer", "--source", str(inputs / "src.obj"), "--target", str(inputs / "src.obj"),
+            "--correspondence", "identity", "--out", str(tmp_path / "o"), "--json", "-q",
+            *(str(inputs / f"p{k}.obj") for k in range(poses))]
+    if batch:
+        argv += ["--batch-frames", str(batch)]
+    code, out, err = _run(argv)
+    assert code == 0, err
+    t = json.loads(out)["timings"]
+    assert t["prepare"] >= 100.0 and t["precompute"] >= t["setup"] + 100.0 - 1e-9
+    assert t["solve"] >= 100.0
+    assert 0.0 <= t["solve_per_frame"] < 0.1            # clock seconds: the 100 s are not in it
+    assert t["solve_per_frame"] * poses + t["prepare"] == pytest.approx(t["solve"])
