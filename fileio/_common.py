@@ -96,7 +96,7 @@ def read_bytes(path, what: str = "file", limit: int | None = None, text: bool = 
                 del chunks
     except OSError as exc:
         raise FileFormatError(f"cannot read {what} '{path}': {exc.strerror or exc}") from None
-    if text and b"\0" in data[:_CHUNK]:
+    if text and data.find(b"\0", 0, _CHUNK) >= 0:
         raise FileFormatError(f"{what} '{path}' is not a text file (it contains NUL bytes)")
     return data
 

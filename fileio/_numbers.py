@@ -86,13 +86,16 @@ def _map(fn, jobs):
     return [fn(j) for j in jobs]
 
 
-def _padded(buf):
-    """``buf`` after _PAD bytes of '0' and before 8 more, and its (n,) unaligned uint64 view:
-    ``words[p]`` is the little-endian word of the 8 bytes from ``p`` (text offset ``p - _PAD``)."""
+def _padded(buf, blank=None):
+    """``buf`` after _PAD bytes of '0' and before 8 more (a copy, with the bytes at offsets
+    ``blank`` made spaces), and its (n,) unaligned uint64 view: ``words[p]`` is the
+    little-endian word of the 8 bytes from ``p`` (text offset ``p - _PAD``)."""
     out = np.empty(buf.size + _PAD + 8, np.uint8)
     out[:_PAD] = 48
     out[_PAD:_PAD + buf.size] = buf
     out[_PAD + buf.size:] = 32
+    if blank is not None:
+        out[blank + _PAD] = 32
     words = np.ndarray(shape=(out.size - 7,), dtype=np.uint64, buffer=out, strides=(1,))
     return out, words
 
@@ -166,24 +169,25 @@ def _first_in_word(w, length, pattern):
 
 # ----------------------------------------------------------------------------- face corners
 
-def parse_face_corners(fa, line_first):
+def parse_face_corners(fa, line_first, blank_first: bool = False):
     """The corners of OBJ face lines: ``fa`` (n,) uint8 holds the lines, each starting with two
     spaces (the 'f' made a space, then its own), corners separated by single spaces, ending in a
     newline;
     ``line_first`` (P,) each line's first offset.  A corner is ``a``, ``a/b``, ``a//c`` or
     ``a/b/c`` with the same number of slashes in every corner of a block; only ``a`` is read.
     Returns ``(counts (P,) int64, a (L,) int64 as written)``, or None for anything else
-    (negative indices, tabs, double or trailing spaces, other characters, > 16 digits): the caller
-    then uses its general reader."""
+    (negative indices, tabs, double or trailing spaces, other characters, > 8 digits): the caller
+    then uses its general reader.  ``blank_first``: the lines start with their 'f' (read as a
+    space).  ``fa`` is not written to."""
     P = line_first.size
     if P == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    _, words = _padded(fa)
+    text, words = _padded(fa, line_first if blank_first else None)
     counts = np.empty(P, np.int64)
 
     def block(job):
         a, b, lo, hi = job
-        got = _corners_block(fa[lo:hi], words, lo + _PAD, b - a)
+        got = _corners_block(text[lo + _PAD:hi + _PAD], words, lo + _PAD, b - a)
         if got is not None:
             counts[a:b] = got[0]
         return got
@@ -227,24 +231,26 @@ def _left_digits(w, c):
 
 # ----------------------------------------------------------------------------- decimals
 
-def parse_decimals(buf, line_first, per_line: int = 3):
+def parse_decimals(buf, line_first, per_line: int = 3, blank_first: bool = False):
     """Decimal numbers (``[+-]digits[.digits][(e|E)[+-]digits]``, one of the two digit runs may
     be empty) of the text ``buf`` ((n,) uint8, lines starting with whitespace, ending in a
     newline, numbers whitespace separated), as float64 identical to ``float()`` of each token.
 
     ``line_first``: (L,) offset of each line's first byte: every line must hold exactly
-    ``per_line`` numbers.  Returns the (per_line * L,) float64 array, or None when a token is not
+    ``per_line`` numbers; ``blank_first``: read each line's first byte as a space (the 'v').
+    ``buf`` is not written to.  Returns the (per_line * L,) float64 array, or None when a token is not
     such a number or a line has another count (the caller's slow path decides).
     """
     L = line_first.size
     out = np.empty(per_line * L, np.float64)
     if L == 0:
         return out
-    _, words = _padded(buf)
+    text, words = _padded(buf, line_first if blank_first else None)
 
     def block(job):
         a, b, lo, hi = job
-        x = _decimals_block(buf[lo:hi], words, lo + _PAD, line_first[a:b] - lo, per_line)
+        x = _decimals_block(text[lo + _PAD:hi + _PAD], words, lo + _PAD, line_first[a:b] - lo,
+                            per_line)
         if x is not None:
             out[a * per_line:b * per_line] = x
         return x is not None

@@ -266,8 +266,9 @@ def _looks_like_triangle_list(t) -> bool:
 # ----------------------------------------------------------------------------- reading
 
 def _lines_bytes(data, buf, starts, ends, lines):
-    """The given whole lines, each followed by one newline, in file order, with their first
-    byte (the keyword letter) replaced by a space, as a writable (k,) uint8 array.
+    """The given whole lines, each followed by one newline, in file order, as a (k,) uint8
+    array (a view of ``buf`` when they are one run of lines, else a copy; never written to),
+    and each line's first offset in it.
     data: the file's bytes; buf: the same as (n,) uint8; starts/ends: (L,) line start and
     end offsets (end exclusive, at the newline); lines: (k,) increasing line ids."""
     n = buf.size
@@ -275,6 +276,9 @@ def _lines_bytes(data, buf, starts, ends, lines):
     brk = np.flatnonzero(np.diff(lines) != 1) + 1
     r0 = np.concatenate([[0], brk])
     r1 = np.concatenate([brk, [lines.size]]) - 1
+    if r0.size == 1 and ends[lines[-1]] < n:                 # one run: no copy
+        a = int(starts[lines[0]])
+        return buf[a:int(ends[lines[-1]]) + 1], starts[lines] - a
     if r0.size <= 256:                                       # a few runs of lines: slices
         mv = memoryview(data)
         out = bytearray().join(mv[int(starts[lines[i]]):int(min(ends[lines[j]] + 1, n))]
@@ -332,8 +336,7 @@ def _read_obj_fast(data: bytes, faces_of: "ObjMesh | None" = None):
     if nv == 0:
         return None
     va, vfirst = _lines_bytes(data, buf, starts, ends, vl)
-    va[vfirst] = 32
-    vals = parse_decimals(va, vfirst, 3)
+    vals = parse_decimals(va, vfirst, 3, blank_first=True)
     del va
     if vals is None:
         return None
@@ -361,11 +364,10 @@ def _fast_face_corners(fa, ffirst):
     """(counts (P,), raw corner indices (L,)) of the 'f' lines' bytes ``fa`` (uint8, each line
     starting at ``ffirst`` with its 'f', ending in a newline), or None for a layout the fast
     reader leaves to the per-line one."""
-    fa[ffirst] = 32
-    fast = parse_face_corners(fa, ffirst)
+    fast = parse_face_corners(fa, ffirst, blank_first=True)
     if fast is not None:
         return fast
-    fa[ffirst] = 102
+    fa = fa.copy()
     # "f" + single-space separated corners: spaces per line = corners; anything else
     # (tabs, double or trailing spaces, an empty face) goes to the per-line reader
     sp_ = fa == 32
