@@ -193,3 +193,16 @@ def test_negative_indices_get_no_digest(tmp_path):
     # a pose whose v lines sit elsewhere resolves its relative indices itself
     q = _write(tmp_path / "q.obj", "v 0 0 0\nv 1 0 0\nf -2 -1 1\nv 0 1 0\n")
     assert read_obj_pose(q, m)[1] is False
+
+
+@pytest.mark.parametrize("text", [
+    "v 1 2 3\nv 4 5 6\nf 1 2 1\n", "\ufeffv 1 2 3\r\nv\t4 5 6\r\nvn 0 0 1\r\n",
+    "  v 1 2 3\n\tv 4 5 6\nv 7 8 9", "v 1 2 \\\n3\nv 4 5 6\n", "# c\nvt 0 0\nv 1 2 3\nv", "",
+    "v 1 2 3\n\n\nv 4 5 6\n\n"])
+def test_count_obj_vertices_is_the_readers_count(tmp_path, text):
+    from deformation_transfer.fileio.scan import count_obj_vertices
+    p = tmp_path / "c.obj"
+    p.write_bytes(text.encode())
+    expect = sum(1 for ln in text.replace("\\\n", " ").replace("\r\n", "\n").lstrip("\ufeff")
+                 .split("\n") if ln.lstrip()[:2] in ("v ", "v\t"))
+    assert count_obj_vertices(p) == expect
