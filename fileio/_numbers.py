@@ -213,7 +213,10 @@ def _corners_block(t, words, base, n_lines):
     s = pos[tok] + 1
     length = pos[tok + 1] - s
     w = words[s + base]                              # each corner's first 8 bytes
-    if np.count_nonzero(t < 48) > pos.size:          # bytes in '!'..'/' (all '/'): a/b, a//c ...
+    other = np.count_nonzero(t < 48) - pos.size      # bytes in '!'..'/': only '/' (a/b, a//c)
+    if other:
+        if np.count_nonzero(t == 47) != other:       # '-' (a relative index), '+', ',' ...
+            return None
         j = _first_in_word(w, np.minimum(length, 8), _SLASHES)
         head = np.where(j < 8, j, length)            # the vertex index ends at the first '/'
     else:

@@ -206,3 +206,24 @@ def test_count_obj_vertices_is_the_readers_count(tmp_path, text):
     expect = sum(1 for ln in text.replace("\\\n", " ").replace("\r\n", "\n").lstrip("\ufeff")
                  .split("\n") if ln.lstrip()[:2] in ("v ", "v\t"))
     assert count_obj_vertices(p) == expect
+
+
+@pytest.mark.parametrize("corner", ["-{r}", "{v}/-{r}", "+{v}", "{v},{v}", "{v}/{v}x"])
+def test_face_corners_beyond_the_fast_grammar(tmp_path, corner):
+    """Relative (negative) indices and stray characters go to the general readers: the same
+    faces as a per-line reading, or its error."""
+    V, quads = _grid(100)
+    n = len(V)
+    lines = ["v %r %r %r" % tuple(v.tolist()) for v in V]
+    lines += ["f " + " ".join(corner.format(v=c + 1, r=n - c) for c in q) for q in quads]
+    text = "\n".join(lines) + "\n"
+    p = _write(tmp_path / "c.obj", text)
+    if corner in ("-{r}",):
+        m = read_obj(p)
+        assert m.corner_verts.tolist() == quads.ravel().tolist()
+    elif corner in ("{v}/-{r}", "+{v}", "{v}/{v}x"):
+        m = read_obj(p)                     # the per-line reader reads the heads
+        assert m.corner_verts.tolist() == quads.ravel().tolist()
+    else:
+        with pytest.raises(FileFormatError):
+            read_obj(p)
