@@ -6,7 +6,7 @@ with all its digits):
 * ``ours``: what ``fileio.write_obj`` writes (``v %.17g %.17g %.17g``, ``f 1 2 3`` triangles);
 * ``blender``: what Blender's OBJ exporter writes (``v -0.123456 0.654321 1.000000``, ``vn``
   and ``vt`` lines, ``s``/``o``/``usemtl`` lines, ``f 1/1/1 2/2/2 3/3/3 4/4/4`` quads);
-* a PC2 cache of 48 frames.
+* a PC2 cache of ``--poses`` frames (48; an existing file in ``--dir`` is reused as it is).
 
 Printed per file: MB/s of ``read_obj`` (mesh), of the pose path (``fileio.read_obj_pose``: vertices
 plus the faces checked against the reference), of the front ends' ``read_poses`` over 48 poses
@@ -128,7 +128,8 @@ def main():
                      best_of(lambda: common.PoseSequence([path] * k, ref)[0:k], 1))
                 del seq, ref
             size = os.path.getsize(pc2)
-            line(f"pc2: read_pc2 ({args.poses} frames)", size,
+            frames = fileio.read_pc2_header(pc2).num_samples
+            line(f"pc2: read_pc2 ({frames} frames)", size,
                  best_of(lambda: fileio.read_pc2(pc2), args.repeat))
     finally:
         if tmp is not None:
