@@ -96,7 +96,8 @@ def _padded(buf, blank=None):
     out[_PAD + buf.size:] = 32
     if blank is not None:
         out[blank + _PAD] = 32
-    words = np.ndarray(shape=(out.size - 7,), dtype=np.uint64, buffer=out, strides=(1,))
+    # little-endian whatever the machine (the digit arithmetic reads the first byte lowest)
+    words = np.ndarray(shape=(out.size - 7,), dtype="<u8", buffer=out, strides=(1,))
     return out, words
 
 
