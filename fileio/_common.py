@@ -72,7 +72,11 @@ def read_bytes(path, what: str = "file", limit: int | None = None, text: bool = 
             if _stat.S_ISREG(st.st_mode):
                 if st.st_size > limit:
                     raise FileFormatError(too_big)
-                data = fh.read(limit + 1)
+                # read what fstat says (+1): fh.read(limit + 1) would reserve limit bytes first
+                want = st.st_size + 1
+                data = fh.read(want)
+                if len(data) == want:            # it grew since: the rest, still bounded
+                    data += fh.read(limit + 1 - want)
                 if len(data) > limit:
                     raise FileFormatError(too_big)
             else:
@@ -92,7 +96,7 @@ def read_bytes(path, what: str = "file", limit: int | None = None, text: bool = 
                 del chunks
     except OSError as exc:
         raise FileFormatError(f"cannot read {what} '{path}': {exc.strerror or exc}") from None
-    if text and b"\0" in data[:_CHUNK]:
+    if text and data.find(b"\0", 0, _CHUNK) >= 0:
         raise FileFormatError(f"{what} '{path}' is not a text file (it contains NUL bytes)")
     return data
 
