@@ -107,6 +107,8 @@ class SuperLUFactor:
             self._lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                                  options=dict(SymmetricMode=True))
         except RuntimeError as exc:  # "Factor is exactly singular"
+            if "MALLOC" in str(exc):  # SuperLU words running out of memory as a RuntimeError
+                raise MemoryError(f"SuperLU could not allocate its factor ({exc})") from exc
             raise MeshError(f"the system is singular ({exc}); check for unpaired loose geometry") from exc
         return self
 

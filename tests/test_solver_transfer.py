@@ -295,3 +295,16 @@ def test_fourth_vertex_offsets_in_cache_sized_chunks(monkeypatch):
         got = tr._fourth_vertex_offsets_columns(X, F, tr._Workspace())
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
         assert np.isfinite(got).all()
+
+
+def test_superlu_out_of_memory_is_a_memory_error_not_singular(monkeypatch):
+    # SuperLU words a failed allocation as a RuntimeError; the front ends turn MemoryError into
+    # their one out-of-memory line, so it must not read as "the system is singular".
+    import scipy.sparse as sp
+    from deformation_transfer.solver import sparse
+
+    def no_memory(*args, **kwargs):
+        raise RuntimeError("SUPERLU_MALLOC fails for buf in intCalloc()")
+    monkeypatch.setattr(sparse.spla, "splu", no_memory)
+    with pytest.raises(MemoryError, match="could not allocate"):
+        sparse.factorize(sp.identity(3, format="csc"), backend="superlu")
