@@ -23,6 +23,28 @@ def apply_matrix(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ matrix[:3, :3].T + matrix[:3, 3]
 
 
+#: rows per block of :func:`affine_into` (a float32 input block and its float64 result, ~300 KB,
+#: stay in the CPU cache: one pass over memory whatever the mesh size)
+AFFINE_ROWS = 8192
+
+
+def affine_into(matrix: np.ndarray, points: np.ndarray, out: np.ndarray, shift=None) -> np.ndarray:
+    """``out[:] = points @ M[:3,:3].T + M[:3,3] - shift`` for points ``(n, 3)`` (float32 as read from
+    Blender, or float64) into ``out`` ``(n, 3)`` (float64; or float32: each value rounded once from
+    the float64 product when the translation is zero), block by block of :data:`AFFINE_ROWS` rows
+    (vectorised within a block; a whole-array expression would stream three temporaries of the
+    mesh's size through memory). ``shift`` ``(3,)``: an origin subtracted on the way. Returns ``out``."""
+    R = np.ascontiguousarray(matrix[:3, :3].T, dtype=np.float64)
+    t = np.asarray(matrix[:3, 3], dtype=np.float64) - (0.0 if shift is None else np.asarray(shift, np.float64))
+    move = bool(np.any(t))
+    for a in range(0, len(points), AFFINE_ROWS):
+        block = out[a:a + AFFINE_ROWS]
+        np.matmul(points[a:a + AFFINE_ROWS], R, out=block)
+        if move:
+            block += t
+    return out
+
+
 def to_local(obj, world_points: np.ndarray) -> np.ndarray:
     """World-space points ``(..., 3)`` -> the local space of ``obj`` (its current matrix_world)."""
     inv = np.linalg.inv(matrix_to_numpy(obj.matrix_world))
@@ -45,6 +67,21 @@ def mesh_vertices(mesh) -> np.ndarray:
     co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
     mesh.vertices.foreach_get("co", co)
     return co.reshape(-1, 3).astype(np.float64)
+
+
+def positions_into(mesh, out: np.ndarray) -> np.ndarray:
+    """Vertex coordinates of a ``bpy.types.Mesh`` into ``out`` ``(n * 3,)`` float32; returns ``out``.
+
+    Read from the ``position`` attribute, whose ``foreach_get`` is one copy of Blender's array
+    (0.5 ns a vertex); ``vertices.foreach_get("co")`` goes vertex by vertex through RNA (30 ns a
+    vertex: at 700,000 vertices and 48 frames, a second per transfer).
+    """
+    attr = mesh.attributes.get("position")
+    if attr is not None and attr.domain == 'POINT' and attr.data_type == 'FLOAT_VECTOR':
+        attr.data.foreach_get("vector", out)
+    else:  # (every mesh of 4.2+ has the attribute; kept for a mesh without it)
+        mesh.vertices.foreach_get("co", out)
+    return out
 
 
 def mesh_triangles(mesh) -> tuple[np.ndarray, np.ndarray]:
@@ -78,8 +115,14 @@ def read_rest(obj) -> tuple[np.ndarray, np.ndarray]:
     return V, F
 
 
-def evaluated_vertices(obj, depsgraph, role: str = "source") -> np.ndarray:
+def evaluated_vertices(obj, depsgraph, role: str = "source", out=None, shift=None, scratch=None) -> np.ndarray:
     """World-space vertices of the evaluated ``obj`` in ``depsgraph``, original vertex order.
+
+    ``out`` ``(n, 3)`` float64: written in place (else a new array); ``shift`` ``(3,)``: subtracted
+    (the origin a job solves relative to); ``scratch`` ``(n * 3,)`` float32: the buffer Blender's
+    coordinates are copied into (reused across frames). The evaluated mesh is read where the
+    depsgraph keeps it (``ob_eval.data``: "a mesh with all modifiers applied"), not through a copy
+    made by ``to_mesh()``.
 
     Raises :class:`BlenderInputError` when the evaluated mesh does not have the original
     vertex count (for example under a Remesh or Decimate modifier).
@@ -89,25 +132,30 @@ def evaluated_vertices(obj, depsgraph, role: str = "source") -> np.ndarray:
         raise BlenderInputError(
             f"The {role} '{obj.name}' is not evaluated in this view layer (disabled in viewports, in an "
             "excluded collection or in another scene), so its animation cannot be read")
-    mesh = ob_eval.to_mesh()
-    try:
-        n = len(obj.data.vertices)
-        if len(mesh.vertices) != n:
-            raise BlenderInputError(
-                f"The evaluated {role} '{obj.name}' has {len(mesh.vertices)} vertices instead of {n}: "
-                "a modifier changes the vertex count (e.g. Remesh, Decimate, Subdivision); disable it")
-        V = mesh_vertices(mesh)
-        M = matrix_to_numpy(ob_eval.matrix_world)
-    finally:
-        ob_eval.to_mesh_clear()
-    return apply_matrix(M, V)
+    mesh = ob_eval.data
+    n = len(obj.data.vertices)
+    if mesh is None or len(mesh.vertices) != n:
+        got = 0 if mesh is None else len(mesh.vertices)
+        raise BlenderInputError(
+            f"The evaluated {role} '{obj.name}' has {got} vertices instead of {n}: "
+            "a modifier changes the vertex count (e.g. Remesh, Decimate, Subdivision); disable it")
+    buf = scratch if scratch is not None else np.empty(n * 3, dtype=np.float32)
+    positions_into(mesh, buf)
+    out = np.empty((n, 3)) if out is None else out
+    return affine_into(matrix_to_numpy(ob_eval.matrix_world), buf.reshape(n, 3), out, shift)
 
 
-def iter_frames(scene, view_layer, obj, frames, role: str = "source"):
+def iter_frames(scene, view_layer, obj, frames, role: str = "source", out=None, shift=None):
     """Generator: for every frame number in ``frames`` set the scene there and yield
     ``(index, world vertices (n,3))``.  The caller restores the scene frame afterwards
-    (see :func:`read_frames`)."""
+    (see :func:`read_frames`). ``out`` ``(len(frames), n, 3)`` float64: frame ``i`` is written into
+    ``out[i]`` (and ``out[i]`` yielded); ``shift`` ``(3,)`` is subtracted from every frame."""
     from . import reading
+    scratch = np.empty(len(obj.data.vertices) * 3, dtype=np.float32)
+
+    def read(i, depsgraph):
+        return evaluated_vertices(obj, depsgraph, role, out=None if out is None else out[i], shift=shift,
+                                  scratch=scratch)
     if reading.can_isolate(obj):  # only what the job reads is evaluated (blender/reading.py)
         import bpy
         depsgraph = view_layer.depsgraph if view_layer is not None else None
@@ -118,7 +166,7 @@ def iter_frames(scene, view_layer, obj, frames, role: str = "source"):
         with reading.reader_scene(scene, obj) as (tmp, tmp_layer):
             for i, f in enumerate(frames):
                 tmp.frame_set(int(f))
-                yield i, evaluated_vertices(obj, tmp_layer.depsgraph, role)
+                yield i, read(i, tmp_layer.depsgraph)
         return
     for i, f in enumerate(frames):
         scene.frame_set(int(f))
@@ -126,7 +174,7 @@ def iter_frames(scene, view_layer, obj, frames, role: str = "source"):
         if depsgraph is None:
             import bpy
             depsgraph = bpy.context.evaluated_depsgraph_get()
-        yield i, evaluated_vertices(obj, depsgraph, role)
+        yield i, read(i, depsgraph)
 
 
 def read_frames(scene, obj, frames, progress=None, view_layer=None, role: str = "source") -> np.ndarray:
@@ -143,8 +191,7 @@ def read_frames(scene, obj, frames, progress=None, view_layer=None, role: str = 
     out = np.empty((len(frames), n, 3), dtype=np.float64)
     old_frame, old_sub = scene.frame_current, scene.frame_subframe
     try:
-        for i, V in iter_frames(scene, view_layer, obj, frames, role):
-            out[i] = V
+        for i, _ in iter_frames(scene, view_layer, obj, frames, role, out=out):
             if progress is not None:
                 progress((i + 1) / max(len(frames), 1), f"Reading {role} frame {frames[i]}")
     finally:

@@ -34,21 +34,25 @@ class Work:
         self.fn, self.label = fn, label
 
 
-def read_frames_stepwise(scene, view_layer, obj, frames, role, share=1.0, start=0.0):
+def read_frames_stepwise(scene, view_layer, obj, frames, role, share=1.0, start=0.0, out=None, shift=None):
     """Generator for the jobs: read ``obj``'s world-space vertices at every frame, one
     :class:`Step` per frame (progress from ``start`` to ``start + share`` of the job), and return
     them ``(k, n, 3)`` (``X = yield from read_frames_stepwise(...)``). The reader is closed at
-    once, also on cancel (its temporary scene is removed), and the scene's frame is restored."""
+    once, also on cancel (its temporary scene is removed), and the scene's frame is restored.
+    ``out``: a float64 buffer of at least ``(k, n, 3)`` to read into (a job reuses one for all its
+    batches: no fresh memory per batch); ``shift`` ``(3,)``: subtracted from every vertex."""
     import numpy as np
 
     from . import geometry, live_guard
-    X = np.empty((len(frames), len(obj.data.vertices), 3))
+    shape = (len(frames), len(obj.data.vertices), 3)
+    X = np.empty(shape) if out is None else out[:len(frames)]
+    if X.shape != shape or X.dtype != np.float64:
+        raise ValueError(f"frame buffer has shape {X.shape} {X.dtype}, expected {shape} float64")
     old = (scene.frame_current, scene.frame_subframe)
     with live_guard.paused():  # no live-preview solve for the frames a job steps through
-        reader = geometry.iter_frames(scene, view_layer, obj, frames, role)
+        reader = geometry.iter_frames(scene, view_layer, obj, frames, role, out=X, shift=shift)
         try:
-            for i, V in reader:
-                X[i] = V
+            for i, _ in reader:
                 yield Step(start + share * (i + 1) / len(frames), f"Reading {role} frame {frames[i]}")
         finally:
             reader.close()

@@ -386,8 +386,20 @@ def cache_path_for(settings, blend_filepath, tgt):
     return pointcache.resolve_cache_path(settings.cache_path, blend_filepath, tgt.name)
 
 
-#: frames read, solved and written per batch by the transfer (point-cache output streams them)
+#: frames read, solved and written per batch by the transfer (point-cache output streams them) ...
 BATCH_FRAMES = 64
+#: ... at most, and fewer on big meshes: a batch's source frames and solved frames (float64) stay
+#: within this many bytes (at 700,000 + 700,000 vertices: 16 frames, 540 MB)
+BATCH_BYTES = 1 << 30
+
+
+def batch_frames(n_source: int, n_target: int, n_frames: int) -> int:
+    """Frames per batch of a transfer: :data:`BATCH_FRAMES`, fewer when the batch's float64 source
+    and solved frames (24 bytes a vertex each) would pass :data:`BATCH_BYTES`; a multiple of the
+    solver's own right-hand-side batch when it is larger (its back-substitutions stay full)."""
+    from ..solver.transfer import FRAME_BATCH
+    k = max(1, min(BATCH_FRAMES, int(n_frames), BATCH_BYTES // (24 * (int(n_source) + int(n_target)))))
+    return k - k % FRAME_BATCH if k >= FRAME_BATCH and k < n_frames else k
 
 
 class _LazyFrames:
@@ -436,21 +448,25 @@ class _TransferInputs:
 
 def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sink, times):
     """Generator step of :func:`transfer_job`: read, solve and hand to ``sink`` (target local space)
-    the frames batch by batch; the solver is factored after the first batch was read. ``times``
-    (dict) gets read_s, factor_s and solve_s added; returns the core's timings."""
+    the frames batch by batch (:func:`batch_frames`, read into one buffer reused by every batch);
+    the solver is factored after the first batch was read. ``times`` (dict) gets read_frames_s,
+    factor_s and solve_s added; returns the core's timings."""
     n, nt = len(src.data.vertices), len(inputs.Vt)
-    inv = np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world)[:3, :3])
+    to_local = np.eye(4)
+    to_local[:3, :3] = np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world)[:3, :3])
+    step = batch_frames(n, nt, len(frames))
+    buffer = np.empty((min(step, len(frames)), n, 3))
     solver, core_timings = None, {}
     with live_guard.paused():  # no live-preview solve for the source frames the job steps through
-        for b0 in range(0, len(frames), BATCH_FRAMES):
-            batch = frames[b0:b0 + BATCH_FRAMES]
+        for b0 in range(0, len(frames), step):
+            batch = frames[b0:b0 + step]
             share = (b0, len(batch), len(frames))
             tr = time.perf_counter()
             X = yield from read_frames_stepwise(scene, view_layer, src, batch, "source",
                                                 share=0.8 * len(batch) / len(frames),
-                                                start=0.1 + 0.8 * b0 / len(frames))
-            X -= inputs.origin
-            times["read_s"] += time.perf_counter() - tr
+                                                start=0.1 + 0.8 * b0 / len(frames), out=buffer,
+                                                shift=inputs.origin)
+            times["read_frames_s"] += time.perf_counter() - tr
             if solver is None:  # factor once, after the first batch was read
                 solver, times["factor_s"] = yield Work(inputs.factor, "Factoring")
                 recheck_counts(settings, src, tgt, n, nt)
@@ -463,18 +479,27 @@ def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sin
             times["solve_s"] += dt
             core_timings.update(solver.timings)
             recheck_counts(settings, src, tgt, n, nt)
-            world_rel = np.asarray(world_rel)
-            if not np.all(np.isfinite(world_rel)):
-                raise BlenderInputError("The transfer produced non-finite positions (degenerate meshes?)")
-            sink.write(world_rel @ inv.T)  # (world - origin) in the target's local axes
+            sink.write(world_rel, to_local)  # (world - origin) in the target's local axes, float32
             del world_rel, X
     return core_timings
+
+
+def world_frames(result) -> np.ndarray:
+    """The world-space frames ``(k, n, 3)`` float64 of a shape-key :func:`transfer_job` result (made
+    on request from its ``result_local`` float32 frames and ``matrix_world``: at 700,000 vertices
+    and 48 frames the float64 copy alone is 800 MB, so the job does not make it)."""
+    M = result["matrix_world"]
+    local = result["result_local"]
+    out = np.empty(local.shape)
+    for i in range(len(local)):
+        geometry.affine_into(M, local[i], out[i])
+    return out
 
 
 def transfer_job(scene, view_layer=None, blend_filepath=""):
     """Generator: transfer the source's animation over the frame range onto the target.
 
-    Frames are read, solved and (point cache) written in batches of :data:`BATCH_FRAMES`, so the
+    Frames are read, solved and (point cache) written in batches (:func:`batch_frames`), so the
     memory of a point-cache job does not grow with the number of frames; shape-key output (every
     frame becomes a key in Blender anyway) is refused up front above ``safety``'s size limit.
     Every check (linked target, transform, size, cache path) is made before reading frames.
@@ -493,8 +518,9 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
     t0 = time.perf_counter()
     inputs = _TransferInputs(scene, view_layer, settings, src, tgt, frames)
     M = geometry.matrix_to_numpy(tgt.matrix_world)
-    times = {"read_s": time.perf_counter() - t0, "factor_s": 0.0, "solve_s": 0.0}
-    with pointcache.FrameSink(path, len(frames), len(inputs.Vt), frames[0]) as sink:
+    times = {"inputs_s": time.perf_counter() - t0, "read_frames_s": 0.0, "factor_s": 0.0, "solve_s": 0.0}
+    with pointcache.FrameSink(path, len(frames), len(inputs.Vt), frames[0],
+                              nonfinite="The transfer produced non-finite positions (degenerate meshes?)") as sink:
         core_timings = yield from _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs,
                                                     sink, times)
     # ---- the scene changes only from here on
@@ -503,12 +529,13 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
     local = sink.frames()
     live_guard.stop(tgt)  # Bake: a live target is restored (Live off) before the result is written
     pointcache.write_result(tgt, local, frames, output, path, warnings=warnings, pc2_written=True)
-    timings = dict(times, write_s=sink.seconds + time.perf_counter() - t2, frames=len(frames))
+    timings = dict(times, read_s=times["inputs_s"] + times["read_frames_s"],
+                   write_s=sink.seconds + time.perf_counter() - t2, frames=len(frames))
     settings.transfer_timings = (f"{len(frames)} frames: read {timings['read_s']:.2f} s, factor "
                                  f"{timings['factor_s']:.2f} s, solve {timings['solve_s']:.2f} s, write "
                                  f"{timings['write_s']:.2f} s")
     result = {"timings": timings, "core_timings": core_timings, "frames": frames, "path": path,
               "warnings": warnings}
-    if local is not None:
-        result["result_world"] = local.astype(np.float64) @ M[:3, :3].T + M[:3, 3]
+    if local is not None:  # the frames written (target local, float32); world_frames(result) in world space
+        result["result_local"], result["matrix_world"] = local, M
     return result

@@ -152,16 +152,26 @@ class Pc2Stream:
 class FrameSink:
     """Where a batched job puts its frames (target local space, batches ``(b, n, 3)``): streamed into
     a PC2 file (``path`` given; :class:`Pc2Stream`, atomic) or kept in memory for the shape keys the
-    job writes at its end (``path`` None).
+    job writes at its end (``path`` None), in one float32 ``(k, n, 3)`` array allocated up front
+    (no list of batches joined at the end: that would hold the frames twice).
 
-    ``with FrameSink(path, k, n, start) as sink: sink.write(batch); ...``, then ``sink.frames()``:
-    the kept ``(k, n, 3)`` float32 frames, or None when streamed. Leaving the ``with`` by an
-    exception (a cancel included) removes the stream's temporary file. ``seconds``: time spent writing.
+    ``with FrameSink(path, k, n, start) as sink: sink.write(batch, matrix); ...``, then
+    ``sink.frames()``: the kept ``(k, n, 3)`` float32 frames, or None when streamed. ``matrix``
+    (4, 4), optional: applied to the batch on the way (world -> the object's local space), block by
+    block (``geometry.affine_into``), straight into the float32 output. A non-finite result raises
+    :class:`BlenderInputError` with ``nonfinite`` as its line. Leaving the ``with`` by an exception
+    (a cancel included) removes the stream's temporary file. ``seconds``: time spent writing
+    (converting the batches included).
     """
 
-    def __init__(self, path, n_frames, n_points, start_frame):
+    def __init__(self, path, n_frames, n_points, start_frame,
+                 nonfinite="The transferred positions contain NaN or infinite values"):
         self.stream = Pc2Stream(path, n_frames, n_points, start_frame) if path is not None else None
-        self._keep = [] if path is None else None
+        self.k, self.n = int(n_frames), int(n_points)
+        self._keep = np.empty((self.k, self.n, 3), dtype=np.float32) if path is None else None
+        self._scratch = None
+        self.written = 0
+        self.nonfinite = nonfinite
         self.seconds = 0.0
 
     def __enter__(self):
@@ -169,12 +179,29 @@ class FrameSink:
             self.stream.__enter__()
         return self
 
-    def write(self, local):
-        if self.stream is None:
-            self._keep.append(np.asarray(local, dtype=np.float32))
-            return
+    def write(self, batch, matrix=None):
+        from .geometry import affine_into
         t = time.perf_counter()
-        self.stream.write(local)
+        batch = np.asarray(batch)
+        b = len(batch)
+        if batch.ndim != 3 or batch.shape[1:] != (self.n, 3) or self.written + b > self.k:
+            raise BlenderInputError(f"Frame batch has shape {batch.shape}, expected (b, {self.n}, 3)")
+        if self._keep is not None:
+            dest = self._keep[self.written:self.written + b]
+        else:
+            if self._scratch is None or len(self._scratch) < b:
+                self._scratch = np.empty((b, self.n, 3), dtype=np.float32)
+            dest = self._scratch[:b]
+        for j in range(b):  # frame by frame: (n, 3) blocks, vectorised
+            if matrix is None:
+                dest[j] = batch[j]
+            else:
+                affine_into(matrix, batch[j], dest[j])
+            if not np.isfinite(dest[j]).all():
+                raise BlenderInputError(self.nonfinite)
+        if self.stream is not None:
+            self.stream.write(dest)
+        self.written += b
         self.seconds += time.perf_counter() - t
 
     def __exit__(self, *exc_info):
@@ -185,7 +212,7 @@ class FrameSink:
         return False
 
     def frames(self):
-        return np.concatenate(self._keep) if self._keep is not None else None
+        return self._keep[:self.written] if self._keep is not None else None
 
 
 def read_pc2(path: str) -> tuple[np.ndarray, float, float]:

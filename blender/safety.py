@@ -34,18 +34,42 @@ SHAPE_KEY_BYTES_PER_VERTEX_FRAME = 3 * 4 + 2 * 3 * 8
 
 
 # ------------------------------------------------------------------------------------ shape keys
-def key_checksum(kb) -> list:
-    """``[sum, index-weighted mean]`` of a shape key's float32 coordinates (float64 arithmetic)."""
-    co = np.empty(len(kb.data) * 3, dtype=np.float32)
-    getattr(kb, "points", kb.data).foreach_get("co", co)  # ``points``: the fast path (4.1+)
-    return float32_checksum(co)
+class ChecksumWork:
+    """Scratch arrays for the checksums of many keys of ``n`` coordinates each (one float32 read
+    buffer, one float64 buffer, the weights ``1..n``): a key's checksum then allocates nothing, and
+    on a big mesh (700,000 vertices: 17 MB per array) no fresh memory is touched per key."""
+
+    def __init__(self, n_coordinates: int):
+        n = int(n_coordinates)
+        self.read = np.empty(n, dtype=np.float32)
+        self.scratch = np.empty(n, dtype=np.float64)
+        self.weights = np.arange(1, n + 1, dtype=np.float64)
 
 
-def float32_checksum(co) -> list:
-    """:func:`key_checksum` of float32 coordinates already in hand (what was just written)."""
-    c = np.asarray(co, dtype=np.float32).ravel().astype(np.float64)
-    w = np.arange(1, len(c) + 1, dtype=np.float64)
-    return [float(c.sum()), float((c * w).sum() / max(len(c), 1))]
+def key_checksum(kb, work=None) -> list:
+    """``[sum, index-weighted mean]`` of a shape key's float32 coordinates (float64 arithmetic);
+    ``work``: a :class:`ChecksumWork` for this key's size (else one is made)."""
+    n = len(kb.data) * 3
+    if work is None or len(work.read) != n:
+        work = ChecksumWork(n)
+    getattr(kb, "points", kb.data).foreach_get("co", work.read)  # ``points``: the fast path (4.1+)
+    return float32_checksum(work.read, work)
+
+
+def float32_checksum(co, work=None) -> list:
+    """:func:`key_checksum` of float32 coordinates already in hand (what was just written).
+
+    The same float64 sums as ``c = co.astype(float64); [c.sum(), (c * arange(1, n + 1)).sum() / n]``
+    (bit for bit: the marks of files written before stay valid), without temporaries."""
+    c = np.asarray(co, dtype=np.float32).ravel()
+    n = len(c)
+    if work is None or len(work.scratch) != n:
+        work = ChecksumWork(n)
+    s = work.scratch
+    np.copyto(s, c)
+    total = float(s.sum())
+    np.multiply(s, work.weights, out=s)
+    return [total, float(s.sum()) / max(n, 1)]
 
 
 def _owned_table(key) -> dict:
@@ -96,11 +120,12 @@ def owned_keys(obj) -> list:
     if not table:
         return legacy_keys(key) if key is not None and KEYS_PROP not in key.keys() else []
     out = []
+    work = ChecksumWork(len(obj.data.vertices) * 3)
     for kb in key.key_blocks:
         want = table.get(kb.name)
         if want is None or kb == key.reference_key:
             continue
-        got = key_checksum(kb)
+        got = key_checksum(kb, work)
         if np.allclose(got, want, rtol=1e-12, atol=1e-12):
             out.append(kb)
     return out
@@ -110,8 +135,9 @@ def mark_keys(key, kbs, written=None):
     """Record ``kbs`` (just written by the add-on) as owned, forgetting names no longer present.
     ``written``: the float32 coordinates written into each (saves reading them back)."""
     table = {k: v for k, v in _owned_table(key).items() if k in key.key_blocks}
+    work = ChecksumWork(len(kbs[0].data) * 3) if len(kbs) else None
     for i, kb in enumerate(kbs):
-        table[kb.name] = float32_checksum(written[i]) if written is not None else key_checksum(kb)
+        table[kb.name] = float32_checksum(written[i], work) if written is not None else key_checksum(kb, work)
     key[KEYS_PROP] = table
 
 

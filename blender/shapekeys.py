@@ -64,14 +64,14 @@ def write_shape_keys(obj, frames_local: np.ndarray, frame_numbers, prefix: str =
     if frames_local.ndim != 3 or frames_local.shape[1:] != (n, 3) or len(frame_numbers) != len(frames_local):
         raise BlenderInputError(
             f"Shape-key data has shape {frames_local.shape}, expected ({len(frame_numbers)}, {n}, 3)")
-    if not np.all(np.isfinite(frames_local)):
+    flat = np.asarray(frames_local, dtype=np.float32).reshape(len(frames_local), -1)  # (no copy when float32)
+    if not all(np.isfinite(row).all() for row in flat):  # (key by key: no (k, n, 3) mask)
         raise BlenderInputError("The transferred positions contain NaN or infinite values")
     remove_transfer_keys(obj, prefix)
     if obj.data.shape_keys is None:
         obj.shape_key_add(name="Basis", from_mix=False)
     key = obj.data.shape_keys
     basis = key.reference_key
-    flat = frames_local.astype(np.float32).reshape(len(frames_local), -1)
     names, made, clashes = [], [], []
     for i, f in enumerate(frame_numbers):
         wanted = key_name(prefix, f)

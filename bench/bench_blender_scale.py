@@ -1,0 +1,180 @@
+"""Benchmark of the Blender layer at production sizes (issue 14, bpy module): reading the frames of an
+armature-deformed source and writing one shape key per frame on the target, per vertex and frame,
+at ~22,000, ~175,000 and ~700,000 vertices.
+
+What it builds, per size (one child process per size, so each peak memory is the size's own):
+- the source: a procedural horse (``tooling.procedural.make_creature``, ``2 x size`` triangles),
+  skinned with the creature's own weights (vertex groups + an Armature modifier; ``blender.build
+  .rig_creature``) and a 48-frame walk cycle keyframed on the armature;
+- the target: the procedural camel of the same size, which shares the horse's topology (same cage,
+  seed and refinement), placed elsewhere, turned and scaled by 2. Their correspondence is the
+  identity (``pipeline.identity_job``: cheap at any size; this bench measures reading and writing,
+  not fitting), so the transfer is a real horse -> camel deformation transfer of the walk.
+
+What it runs: ``pipeline.transfer_job`` with shape-key output over the 48 frames, through
+``jobs.run_sync`` -- the code path of the Transfer operator and of the headless ``transfer``
+command. Twice: the "first" run writes the keys on a target without any; the "re-run" finds the
+first run's keys by their mark and replaces them (what pressing Transfer again does).
+
+What it prints, per size and run: the job's phases in seconds and in ns per vertex per frame --
+read (the source frames: frame change, armature evaluation, ``foreach_get``; per source vertex),
+inputs (reference meshes, stored correspondence and its checks; once per job), solve (factor +
+48 back-substitutions; per target vertex), write (removing the previous keys, creating the keys,
+their data, the ownership mark, the F-curves; per target vertex) -- and the peak resident memory
+of the job (``VmHWM`` reset just before it) and of the whole process. Last, the ratios of the
+largest to the smallest size for read and write (best of the two runs each), with the target
+line of issue 14: "no more per vertex" is OK when the ratio is <= 1.1, else MISSED.
+
+    .venv/bin/python bench/bench_blender_scale.py [--sizes 22000,175000,700000] [--frames 48]
+        [--profile SIZE]   (cProfile of the first run at SIZE, top functions by cumulative time)
+
+Memory: at 700,000 vertices the 48 keys alone are 48 x 700,000 x 12 bytes = 400 MB in Blender;
+run the largest size under the machine's lock (``flock /tmp/bench.lock ...``).
+"""
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+
+def _vm(field):
+    """``VmHWM`` / ``VmRSS`` of this process in bytes (Linux; 0 elsewhere)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+def _reset_peak():
+    """Reset this process's peak RSS (``VmHWM``) to the current RSS (Linux 4.0+)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+    except OSError:
+        pass
+
+
+def _scene(size, frames):
+    import bpy
+
+    import deformation_transfer as ext
+    from deformation_transfer.blender import build, jobs, pipeline
+    from deformation_transfer.tooling import procedural as P
+
+    ext.register()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    cs = P.make_creature("horse", target_triangles=2 * size)
+    ct = P.make_creature("camel", target_triangles=2 * size)  # same topology as the horse
+    src = build.creature_object(cs, "Horse", polygons="triangles", location=(1, 2, 0), rotation=(0, 0, 0.5))
+    tgt = build.creature_object(ct, "Camel", polygons="triangles", location=(-3, 0, 1),
+                                rotation=(0.1, 0, -0.8), scale=(2, 2, 2))
+    bpy.context.view_layer.update()
+    build.rig_creature(src, cs, P.walk_cycle(cs, n_frames=frames), frame_start=1, weights="CREATURE")
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, frames
+    s = scene.deformation_transfer
+    s.source, s.target = src, tgt
+    s.output = 'SHAPE_KEYS'
+    jobs.run_sync(pipeline.identity_job(scene))
+    return scene, src, tgt
+
+
+def child(size, frames, profile):
+    from deformation_transfer.blender import jobs, pipeline
+    t0 = time.perf_counter()
+    scene, src, tgt = _scene(size, frames)
+    out = {"size": size, "n_src": len(src.data.vertices), "n_tgt": len(tgt.data.vertices),
+           "frames": frames, "build_s": time.perf_counter() - t0, "runs": []}
+    for run in ("first", "re-run"):
+        _reset_peak()
+        base = _vm("VmRSS")
+        prof = None
+        if profile and run == "first":
+            import cProfile
+            prof = cProfile.Profile()
+            prof.enable()
+        t1 = time.perf_counter()
+        res = jobs.run_sync(pipeline.transfer_job(scene))
+        wall = time.perf_counter() - t1
+        if prof is not None:
+            prof.disable()
+        t = res["timings"]
+        del res
+        keys = [kb for kb in tgt.data.shape_keys.key_blocks if kb.name.startswith("DT ")]
+        out["runs"].append({"run": run, "wall_s": wall, "timings": t, "keys": len(keys),
+                            "job_peak": _vm("VmHWM") - base, "base": base})
+        if prof is not None:
+            import io
+            import pstats
+            buf = io.StringIO()
+            pstats.Stats(prof, stream=buf).sort_stats("cumulative").print_stats(35)
+            print(buf.getvalue(), file=sys.stderr)
+    out["process_peak"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    print("RESULT " + json.dumps(out), flush=True)
+
+
+def _phases(t):
+    """(read frames, inputs, solve, write) seconds of a job's timings."""
+    if "read_frames_s" not in t:  # (jobs before the split: read_s held both)
+        return t["read_s"], 0.0, t["factor_s"] + t["solve_s"], t["write_s"]
+    return t["read_frames_s"], t["inputs_s"], t["factor_s"] + t["solve_s"], t["write_s"]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", default="22000,175000,700000", help="vertex counts (comma-separated)")
+    ap.add_argument("--frames", type=int, default=48)
+    ap.add_argument("--profile", type=int, default=None, help="profile the first run of this size")
+    ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child is not None:
+        return child(args.child, args.frames, args.profile == args.child)
+
+    import bpy
+    print(f"bpy {bpy.app.version_string}; {args.frames} frames; source armature-deformed horse, target "
+          "camel of the same topology (identity correspondence), shape-key output", flush=True)
+    results = []
+    for size in [int(s) for s in args.sizes.split(",")]:
+        argv = [sys.executable, os.path.abspath(__file__), "--child", str(size), "--frames", str(args.frames)]
+        if args.profile is not None:
+            argv += ["--profile", str(args.profile)]
+        r = subprocess.run(argv, capture_output=True, text=True)
+        if args.profile == size or r.returncode != 0:
+            sys.stderr.write(r.stderr[-20000:])
+        lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
+        if r.returncode != 0 or not lines:
+            print(f"{size}: FAILED (exit {r.returncode})", flush=True)
+            continue
+        res = json.loads(lines[-1][7:])
+        results.append(res)
+        ns, nt, k = res["n_src"], res["n_tgt"], res["frames"]
+        print(f"{ns:,} source / {nt:,} target vertices (scene built in {res['build_s']:.1f} s; "
+              f"process peak {res['process_peak'] / 2 ** 30:.2f} GiB)", flush=True)
+        for run in res["runs"]:
+            rd, inp, sv, wr = _phases(run["timings"])
+            per = lambda s, n: 1e9 * s / (n * k)  # noqa: E731
+            print(f"  {run['run']:7s}: read frames {rd:7.3f} s = {per(rd, ns):6.1f} ns/v/f | inputs {inp:6.3f} s"
+                  f" | solve {sv:7.3f} s = {per(sv, nt):6.1f} | write {wr:7.3f} s = {per(wr, nt):6.1f} ns/v/f"
+                  f" | total {run['wall_s']:7.3f} s | {run['keys']} keys | job peak "
+                  f"+{run['job_peak'] / 2 ** 20:,.0f} MiB", flush=True)
+    if len(results) >= 2:
+        lo, hi = results[0], results[-1]
+
+        def best(res, i, n):
+            return min(1e9 * _phases(r["timings"])[i] / (n * res["frames"]) for r in res["runs"])
+        for name, i, key in (("read frames", 0, "n_src"), ("write keys", 3, "n_tgt")):
+            a, b = best(lo, i, lo[key]), best(hi, i, hi[key])
+            ratio = b / a
+            print(f"{name}: {b:.1f} ns/vertex/frame at {hi[key]:,} vs {a:.1f} at {lo[key]:,}: ratio "
+                  f"{ratio:.2f}x (target <= 1.1x: {'OK' if ratio <= 1.1 else 'MISSED'})", flush=True)
+
+
+if __name__ == "__main__":
+    main()
