@@ -17,13 +17,15 @@ command. Twice: the "first" run writes the keys on a target without any; the "re
 first run's keys by their mark and replaces them (what pressing Transfer again does).
 
 What it prints, per size and run: the job's phases in seconds and in ns per vertex per frame --
-read (the source frames: frame change, armature evaluation, ``foreach_get``; per source vertex),
+read (the source frames: frame change, armature evaluation, ``foreach_get``; per source vertex;
+split into Blender's own evaluation -- ``frame_set`` over the same frames in the job's reader
+scene, timed apart after the runs -- and the add-on's part, the rest),
 inputs (reference meshes, stored correspondence and its checks; once per job), solve (factor +
 48 back-substitutions; per target vertex), write (removing the previous keys, creating the keys,
 their data, the ownership mark, the F-curves; per target vertex) -- and the peak resident memory
 of the job (``VmHWM`` reset just before it) and of the whole process. Last, the ratios of the
-largest to the smallest size for read and write (best of the two runs each), with the target
-line of issue 14: "no more per vertex" is OK when the ratio is <= 1.1, else MISSED.
+largest to the smallest size for read (whole, and the add-on's part) and write, per kind of run,
+with the target line of issue 14: "no more per vertex" is OK when the ratio is <= 1.1, else MISSED.
 
     .venv/bin/python bench/bench_blender_scale.py [--sizes 22000,175000,700000] [--frames 48]
         [--profile SIZE]   (cProfile of the first run at SIZE, top functions by cumulative time)
@@ -86,6 +88,22 @@ def _scene(size, frames):
     return scene, src, tgt
 
 
+def _blender_evaluation(scene, src, frames, repeats=2):
+    """Seconds Blender itself takes to evaluate the source over the frames (``frame_set`` in the
+    job's temporary reader scene, nothing read out): the part of "read frames" that is the
+    Armature modifier's own work, outside the add-on. Best of ``repeats``."""
+    from deformation_transfer.blender import reading
+    best = float("inf")
+    with reading.reader_scene(scene, src) as (tmp, _layer):
+        tmp.frame_set(frames)
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for f in range(1, frames + 1):
+                tmp.frame_set(f)
+            best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def child(size, frames, profile):
     from deformation_transfer.blender import jobs, pipeline
     t0 = time.perf_counter()
@@ -116,6 +134,7 @@ def child(size, frames, profile):
             buf = io.StringIO()
             pstats.Stats(prof, stream=buf).sort_stats("cumulative").print_stats(35)
             print(buf.getvalue(), file=sys.stderr)
+    out["eval_s"] = _blender_evaluation(scene, src, frames)
     out["process_peak"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     print("RESULT " + json.dumps(out), flush=True)
 
@@ -157,23 +176,36 @@ def main():
         ns, nt, k = res["n_src"], res["n_tgt"], res["frames"]
         print(f"{ns:,} source / {nt:,} target vertices (scene built in {res['build_s']:.1f} s; "
               f"process peak {res['process_peak'] / 2 ** 30:.2f} GiB)", flush=True)
+        ev = 1e9 * res["eval_s"] / (ns * k)
         for run in res["runs"]:
             rd, inp, sv, wr = _phases(run["timings"])
             per = lambda s, n: 1e9 * s / (n * k)  # noqa: E731
-            print(f"  {run['run']:7s}: read frames {rd:7.3f} s = {per(rd, ns):6.1f} ns/v/f | inputs {inp:6.3f} s"
-                  f" | solve {sv:7.3f} s = {per(sv, nt):6.1f} | write {wr:7.3f} s = {per(wr, nt):6.1f} ns/v/f"
-                  f" | total {run['wall_s']:7.3f} s | {run['keys']} keys | job peak "
-                  f"+{run['job_peak'] / 2 ** 20:,.0f} MiB", flush=True)
+            print(f"  {run['run']:7s}: read frames {rd:7.3f} s = {per(rd, ns):6.1f} ns/v/f (Blender's evaluation "
+                  f"{ev:5.1f} + add-on {per(rd, ns) - ev:5.1f}) | inputs {inp:6.3f} s | solve {sv:7.3f} s = "
+                  f"{per(sv, nt):6.1f} | write {wr:7.3f} s = {per(wr, nt):6.1f} ns/v/f | total {run['wall_s']:7.3f} s"
+                  f" | {run['keys']} keys | job peak +{run['job_peak'] / 2 ** 20:,.0f} MiB", flush=True)
     if len(results) >= 2:
         lo, hi = results[0], results[-1]
 
-        def best(res, i, n):
-            return min(1e9 * _phases(r["timings"])[i] / (n * res["frames"]) for r in res["runs"])
-        for name, i, key in (("read frames", 0, "n_src"), ("write keys", 3, "n_tgt")):
-            a, b = best(lo, i, lo[key]), best(hi, i, hi[key])
+        def per_vf(res, i, key, run):
+            r = next(r for r in res["runs"] if r["run"] == run)
+            return 1e9 * _phases(r["timings"])[i] / (res[key] * res["frames"])
+
+        def line(name, a, b, n_lo, n_hi):
             ratio = b / a
-            print(f"{name}: {b:.1f} ns/vertex/frame at {hi[key]:,} vs {a:.1f} at {lo[key]:,}: ratio "
-                  f"{ratio:.2f}x (target <= 1.1x: {'OK' if ratio <= 1.1 else 'MISSED'})", flush=True)
+            print(f"{name}: {b:.1f} ns/vertex/frame at {n_hi:,} vs {a:.1f} at {n_lo:,}: ratio {ratio:.2f}x "
+                  f"(target <= 1.1x: {'OK' if ratio <= 1.1 else 'MISSED'})", flush=True)
+        for run in ("first", "re-run"):
+            a, b = per_vf(lo, 0, "n_src", run), per_vf(hi, 0, "n_src", run)
+            line(f"read frames ({run})", a, b, lo["n_src"], hi["n_src"])
+            ea = 1e9 * lo["eval_s"] / (lo["n_src"] * lo["frames"])
+            eb = 1e9 * hi["eval_s"] / (hi["n_src"] * hi["frames"])
+            line(f"  of which the add-on's reading ({run})", a - ea, b - eb, lo["n_src"], hi["n_src"])
+        print(f"  (Blender's own evaluation of the Armature modifier: {eb:.1f} vs {ea:.1f} ns/vertex/frame, "
+              f"{eb / ea:.2f}x)", flush=True)
+        for run in ("first", "re-run"):
+            line(f"write keys ({run})", per_vf(lo, 3, "n_tgt", run), per_vf(hi, 3, "n_tgt", run),
+                 lo["n_tgt"], hi["n_tgt"])
 
 
 if __name__ == "__main__":

@@ -36,12 +36,22 @@ def affine_into(matrix: np.ndarray, points: np.ndarray, out: np.ndarray, shift=N
     mesh's size through memory). ``shift`` ``(3,)``: an origin subtracted on the way. Returns ``out``."""
     R = np.ascontiguousarray(matrix[:3, :3].T, dtype=np.float64)
     t = np.asarray(matrix[:3, 3], dtype=np.float64) - (0.0 if shift is None else np.asarray(shift, np.float64))
-    move = bool(np.any(t))
+    rows = min(AFFINE_ROWS, len(points))
+    # the translation tiled over a block: added to the flattened block, a contiguous 1-D add
+    # (broadcasting a (3,) row runs numpy's inner loop 3 elements at a time: twice the cost)
+    tiled = np.tile(t, rows) if np.any(t) else None
+    linear = not np.array_equal(R, np.eye(3))  # (an unrotated, unscaled object: a copy)
     for a in range(0, len(points), AFFINE_ROWS):
         block = out[a:a + AFFINE_ROWS]
-        np.matmul(points[a:a + AFFINE_ROWS], R, out=block)
-        if move:
-            block += t
+        flat = block.reshape(-1)
+        if linear:
+            np.matmul(points[a:a + AFFINE_ROWS], R, out=block)
+            if tiled is not None:
+                flat += tiled[:len(flat)]
+        elif tiled is not None:
+            np.add(points[a:a + AFFINE_ROWS].reshape(-1), tiled[:len(flat)], out=flat)
+        else:
+            block[...] = points[a:a + AFFINE_ROWS]
     return out
 
 

@@ -125,3 +125,104 @@ def test_pc2_round_trip_and_mesh_cache_playback(scene, tmp_path):
     for i in range(4):
         np.testing.assert_allclose(S.evaluated_local(obj, 7 + i), data[i], atol=1e-5)
     assert obj.data.shape_keys is None
+
+
+# ------------------------------------------------------------------ issue 14: reading and writing at scale
+def test_affine_into_equals_the_whole_array_transform_in_every_case():
+    """Block-wise transform (several blocks, a partial last one) = ``apply_matrix`` (float64 out, a
+    shift subtracted) and = ``apply_matrix(...).astype(float32)`` bit for bit (float32 out)."""
+    rng = np.random.default_rng(3)
+    n = 2 * geometry.AFFINE_ROWS + 5
+    P = rng.standard_normal((n, 3)).astype(np.float32)
+    for linear in (True, False):
+        for moved in (True, False):
+            M = np.eye(4)
+            if linear:
+                M[:3, :3] = rng.standard_normal((3, 3))
+            if moved:
+                M[:3, 3] = rng.standard_normal(3)
+            shift = rng.standard_normal(3)
+            out = geometry.affine_into(M, P, np.empty((n, 3)), shift)
+            ref = P.astype(np.float64) @ M[:3, :3].T + M[:3, 3] - shift
+            assert np.abs(out - ref).max() <= 1e-13 * np.abs(ref).max()
+            M[:3, 3] = 0.0
+            o32 = geometry.affine_into(M, P, np.empty((n, 3), np.float32))
+            assert np.array_equal(o32, geometry.apply_matrix(M, P).astype(np.float32))
+
+
+def test_checksums_are_bit_identical_to_the_marks_written_before():
+    """The workspace checksum gives exactly the float64 sums of the formula marks in saved files
+    were made with, whatever the size (one workspace reused for keys of that size)."""
+    from deformation_transfer.blender import safety
+    rng = np.random.default_rng(4)
+    for n in (0, 1, 7, 129, 8193, 66066):
+        c = (rng.standard_normal(n) * 10 + 3).astype(np.float32)
+        c64 = c.astype(np.float64)
+        want = [float(c64.sum()), float((c64 * np.arange(1, n + 1, dtype=np.float64)).sum() / max(n, 1))]
+        work = safety.ChecksumWork(n)
+        assert safety.float32_checksum(c, work) == want
+        assert safety.float32_checksum(c, work) == want  # reused
+        assert safety.float32_checksum(c) == want
+
+
+def test_batches_are_bounded_by_bytes_and_keep_the_solver_batches_full():
+    from deformation_transfer.blender import pipeline
+    from deformation_transfer.solver.transfer import FRAME_BATCH
+    assert pipeline.batch_frames(8_000, 22_000, 48) == 48
+    assert pipeline.batch_frames(8_000, 22_000, 500) == pipeline.BATCH_FRAMES
+    k = pipeline.batch_frames(700_000, 700_000, 48)
+    assert k % FRAME_BATCH == 0 and 0 < k * 24 * 1_400_000 <= pipeline.BATCH_BYTES
+    assert pipeline.batch_frames(20_000_000, 20_000_000, 48) == 1
+
+
+@pytest.mark.usefixtures("registered")  # the add-on (conftest)
+def test_evaluated_read_equals_to_mesh_and_the_job_reads_batches_into_one_buffer(scene, monkeypatch):
+    """The position attribute of the evaluated mesh is what ``to_mesh()`` gives (armature + shape
+    key); a transfer in 2-frame batches (one reused buffer, a reader per batch) writes the same keys
+    as one batch, and the frames a batch reads are the frames of its own range."""
+    from deformation_transfer.blender import jobs, pipeline
+    V, faces = S.tube()
+    src = S.mesh_object("Src", V, faces, location=(1, 2, 3), rotation=(0.3, 0.2, 0.1), scale=(1, 2, 1))
+    S.bend_rig(src, frames=(1, 7))
+    src.shape_key_add(name="Basis", from_mix=False)
+    kb = src.shape_key_add(name="Puff", from_mix=False)
+    kb.data.foreach_set("co", (V * [1.2, 1.2, 1]).astype(np.float32).ravel())
+    kb.value = 0.0
+    kb.keyframe_insert("value", frame=1)
+    kb.value = 1.0
+    kb.keyframe_insert("value", frame=7)
+    for f in (1, 4, 7):
+        np.testing.assert_allclose(geometry.read_frames(scene, src, [f])[0], S.evaluated_world(src, f),
+                                   atol=1e-5)
+    tgt = S.mesh_object("Tgt", V, faces, location=(-3, 0, 1), rotation=(0, 0, 0.7), scale=(2, 2, 2))
+    s = scene.deformation_transfer
+    s.source, s.target, s.output = src, tgt, 'SHAPE_KEYS'
+    s.use_scene_range, s.frame_start, s.frame_end = False, 1, 7
+    jobs.run_sync(pipeline.identity_job(scene))
+    whole = jobs.run_sync(pipeline.transfer_job(scene))
+    seen = []
+    real = jobs.read_frames_stepwise
+
+    def spy(*a, **k):
+        X = yield from real(*a, **k)
+        seen.append((list(a[3]), X.copy()))
+        return X
+    monkeypatch.setattr(pipeline, "read_frames_stepwise", spy)
+    monkeypatch.setattr(pipeline, "BATCH_BYTES", 2 * 24 * 2 * len(V) + 1)
+    parts = jobs.run_sync(pipeline.transfer_job(scene))
+    assert [f for f, _ in seen] == [[1, 2], [3, 4], [5, 6], [7]]
+    origin = np.array(tgt.matrix_world)[:3, 3]
+    for frames, X in seen:
+        for f, x in zip(frames, X):
+            np.testing.assert_allclose(x, S.evaluated_world(src, f) - origin, atol=1e-5)
+    diag = np.linalg.norm(np.ptp(V, axis=0))
+    assert parts["result_local"].shape == (7, len(V), 3)
+    assert np.abs(parts["result_local"] - whole["result_local"]).max() <= 1e-6 * diag
+    keys = [k for k in tgt.data.shape_keys.key_blocks if k.name.startswith("DT ")]
+    assert len(keys) == 7
+    got = np.empty(len(V) * 3, np.float32)
+    keys[3].data.foreach_get("co", got)
+    assert np.array_equal(got.reshape(-1, 3), parts["result_local"][3])
+    world = pipeline.world_frames(parts)
+    M = np.array(tgt.matrix_world)
+    np.testing.assert_allclose(world, parts["result_local"].astype(np.float64) @ M[:3, :3].T + M[:3, 3])
