@@ -25,7 +25,9 @@ inputs (reference meshes, stored correspondence and its checks; once per job), s
 their data, the ownership mark, the F-curves; per target vertex) -- and the peak resident memory
 of the job (``VmHWM`` reset just before it) and of the whole process. Last, the ratios of the
 largest to the smallest size for read (whole, and the add-on's part) and write, per kind of run,
-with the target line of issue 14: "no more per vertex" is OK when the ratio is <= 1.1, else MISSED.
+with the target line of issue 14: "no more per vertex" is OK when the ratio is <= 1.1, else MISSED;
+then the same ratios from the read and write phases repeated alone (the job's own functions and
+batches, no solve; min of 3 each), which are steadier than one job run on a shared machine.
 
     .venv/bin/python bench/bench_blender_scale.py [--sizes 22000,175000,700000] [--frames 48]
         [--profile SIZE]   (cProfile of the first run at SIZE, top functions by cumulative time)
@@ -104,6 +106,44 @@ def _blender_evaluation(scene, src, frames, repeats=2):
     return best
 
 
+def _phase_repeats(scene, src, tgt, frames, result, repeats=3):
+    """The read and write phases again, alone, with the job's own functions and batches (min of
+    ``repeats``; no solve): read = ``jobs.read_frames_stepwise`` over the job's batches into one
+    buffer; write = the batches' world -> local conversion into a ``FrameSink`` plus
+    ``pointcache.write_result`` (the written keys replaced: "re-run"; or removed first: "first")."""
+    import bpy
+    import numpy as np
+
+    from deformation_transfer.blender import geometry, jobs, pipeline, pointcache, shapekeys
+    ns, nt = len(src.data.vertices), len(tgt.data.vertices)
+    numbers = list(range(1, frames + 1))
+    step = pipeline.batch_frames(ns, nt, frames)
+    buffer = np.empty((min(step, frames), ns, 3))
+    M = geometry.matrix_to_numpy(tgt.matrix_world)
+    origin = M[:3, 3].copy()
+    to_local = np.eye(4)
+    to_local[:3, :3] = np.linalg.inv(M[:3, :3])
+    world_rel = pipeline.world_frames(result) - origin
+    best = {"read": float("inf"), "write_first": float("inf"), "write_rerun": float("inf")}
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for b0 in range(0, frames, step):
+            jobs.run_sync(jobs.read_frames_stepwise(scene, bpy.context.view_layer, src, numbers[b0:b0 + step],
+                                                    "source", out=buffer, shift=origin))
+        best["read"] = min(best["read"], time.perf_counter() - t0)
+        for kind in ("write_rerun", "write_first"):
+            if kind == "write_first":
+                shapekeys.remove_transfer_keys(tgt)
+            t0 = time.perf_counter()
+            with pointcache.FrameSink(None, frames, nt, 1) as sink:
+                for b0 in range(0, frames, step):
+                    sink.write(world_rel[b0:b0 + step], to_local)
+            pointcache.write_result(tgt, sink.frames(), numbers, 'SHAPE_KEYS', None, warnings=[])
+            best[kind] = min(best[kind], time.perf_counter() - t0)
+            del sink
+    return best
+
+
 def child(size, frames, profile):
     from deformation_transfer.blender import jobs, pipeline
     t0 = time.perf_counter()
@@ -124,6 +164,7 @@ def child(size, frames, profile):
         if prof is not None:
             prof.disable()
         t = res["timings"]
+        last = res
         del res
         keys = [kb for kb in tgt.data.shape_keys.key_blocks if kb.name.startswith("DT ")]
         out["runs"].append({"run": run, "wall_s": wall, "timings": t, "keys": len(keys),
@@ -135,6 +176,8 @@ def child(size, frames, profile):
             pstats.Stats(prof, stream=buf).sort_stats("cumulative").print_stats(35)
             print(buf.getvalue(), file=sys.stderr)
     out["eval_s"] = _blender_evaluation(scene, src, frames)
+    out["repeats"] = _phase_repeats(scene, src, tgt, frames, last)
+    del last
     out["process_peak"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     print("RESULT " + json.dumps(out), flush=True)
 
@@ -184,6 +227,10 @@ def main():
                   f"{ev:5.1f} + add-on {per(rd, ns) - ev:5.1f}) | inputs {inp:6.3f} s | solve {sv:7.3f} s = "
                   f"{per(sv, nt):6.1f} | write {wr:7.3f} s = {per(wr, nt):6.1f} ns/v/f | total {run['wall_s']:7.3f} s"
                   f" | {run['keys']} keys | job peak +{run['job_peak'] / 2 ** 20:,.0f} MiB", flush=True)
+        r = res["repeats"]
+        print(f"  alone (min of 3): read frames {1e9 * r['read'] / (ns * k):6.1f} | write keys first "
+              f"{1e9 * r['write_first'] / (nt * k):6.1f}, re-run {1e9 * r['write_rerun'] / (nt * k):6.1f} ns/v/f",
+              flush=True)
     if len(results) >= 2:
         lo, hi = results[0], results[-1]
 
@@ -206,6 +253,17 @@ def main():
         for run in ("first", "re-run"):
             line(f"write keys ({run})", per_vf(lo, 3, "n_tgt", run), per_vf(hi, 3, "n_tgt", run),
                  lo["n_tgt"], hi["n_tgt"])
+        print("phases repeated alone (the job's functions, min of 3):", flush=True)
+
+        def rep(res, name, key):
+            return 1e9 * res["repeats"][name] / (res[key] * res["frames"])
+        line("  read frames", rep(lo, "read", "n_src"), rep(hi, "read", "n_src"), lo["n_src"], hi["n_src"])
+        line("    of which the add-on's reading", rep(lo, "read", "n_src") - ea, rep(hi, "read", "n_src") - eb,
+             lo["n_src"], hi["n_src"])
+        line("  write keys (first)", rep(lo, "write_first", "n_tgt"), rep(hi, "write_first", "n_tgt"),
+             lo["n_tgt"], hi["n_tgt"])
+        line("  write keys (re-run)", rep(lo, "write_rerun", "n_tgt"), rep(hi, "write_rerun", "n_tgt"),
+             lo["n_tgt"], hi["n_tgt"])
 
 
 if __name__ == "__main__":
