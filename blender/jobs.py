@@ -44,10 +44,7 @@ def read_frames_stepwise(scene, view_layer, obj, frames, role, share=1.0, start=
     import numpy as np
 
     from . import geometry, live_guard
-    shape = (len(frames), len(obj.data.vertices), 3)
-    X = np.empty(shape) if out is None else out[:len(frames)]
-    if X.shape != shape or X.dtype != np.float64:
-        raise ValueError(f"frame buffer has shape {X.shape} {X.dtype}, expected {shape} float64")
+    X = np.empty((len(frames), len(obj.data.vertices), 3)) if out is None else out[:len(frames)]
     old = (scene.frame_current, scene.frame_subframe)
     with live_guard.paused():  # no live-preview solve for the frames a job steps through
         reader = geometry.iter_frames(scene, view_layer, obj, frames, role, out=X, shift=shift)
