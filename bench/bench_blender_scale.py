@@ -197,7 +197,10 @@ def main():
     ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child is not None:
-        return child(args.child, args.frames, args.profile == args.child)
+        child(args.child, args.frames, args.profile == args.child)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)  # (bpy 4.2 crashes in its own teardown at interpreter exit: the figures are out)
 
     import bpy
     print(f"bpy {bpy.app.version_string}; {args.frames} frames; source armature-deformed horse, target "
