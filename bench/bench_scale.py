@@ -10,9 +10,12 @@ case's own; a guard (``RLIMIT_AS``, default 7.5 GiB) turns a runaway into a repo
 Per case it prints: correspondence time and peak memory; transfer setup (build + factor +
 one-off source operators) and factor time; per-frame time over 48 frames streamed in
 batches (split into right-hand sides, back-substitution and placement) and peak memory; the
-memory-bandwidth floor of the back-substitution (factor nonzeros of a geometric nested
-dissection of the same matrix, bytes streamed per frame = 2 sweeps x 12 bytes per nonzero /
-frames per right-hand-side block, measured copy bandwidth) and the ratio to it.
+memory-bandwidth floor of the back-substitution and the ratio to it: the factor the solver
+actually uses (with cholespy, CHOLMOD's own symbolic analysis of the same matrix, run through
+ctypes on the CHOLMOD cholespy bundles: its ordering, the exact nonzeros of L and the entries its
+supernodes store), bytes streamed per frame = 2 sweeps x (8 bytes per stored entry + 4 per
+row index) / frames per right-hand-side block (``RHS_BLOCK`` / 3), at the measured copy
+bandwidth; with another backend no floor is printed.
 
     .venv/bin/python bench/bench_scale.py [--sizes 175000,700000] [--modes both,one]
         [--frames 48] [--guard-gib 7.5] [--no-floor]
@@ -22,6 +25,7 @@ Targets (2-core machine): both-dense correspondence <= 10 s at 175k, <= 30 s at 
 <= 0.25 s at 1.4M target vertices (2.8M triangles); transfer peak <= 3 GB.
 """
 import argparse
+import ctypes
 import json
 import os
 import resource
@@ -79,11 +83,88 @@ def _copy_bandwidth(nbytes=256 << 20):
     return 2 * nbytes / best
 
 
+class _CholmodSparse(ctypes.Structure):          # cholmod_sparse (CHOLMOD 3..5 layout)
+    _fields_ = [("nrow", ctypes.c_size_t), ("ncol", ctypes.c_size_t), ("nzmax", ctypes.c_size_t),
+                ("p", ctypes.c_void_p), ("i", ctypes.c_void_p), ("nz", ctypes.c_void_p),
+                ("x", ctypes.c_void_p), ("z", ctypes.c_void_p), ("stype", ctypes.c_int),
+                ("itype", ctypes.c_int), ("xtype", ctypes.c_int), ("dtype", ctypes.c_int),
+                ("sorted", ctypes.c_int), ("packed", ctypes.c_int)]
+
+
+class _CholmodFactor(ctypes.Structure):          # the leading fields of cholmod_factor
+    _fields_ = [("n", ctypes.c_size_t), ("minor", ctypes.c_size_t), ("Perm", ctypes.c_void_p),
+                ("ColCount", ctypes.c_void_p), ("IPerm", ctypes.c_void_p),
+                ("nzmax", ctypes.c_size_t)] + [(f, ctypes.c_void_p) for f in
+                                                ("p", "i", "x", "z", "nz", "next", "prev")] + \
+               [(f, ctypes.c_size_t) for f in ("nsuper", "ssize", "xsize", "maxcsize", "maxesize")] + \
+               [(f, ctypes.c_void_p) for f in ("super", "pi", "px", "s")] + \
+               [(f, ctypes.c_int) for f in ("ordering", "is_ll", "is_super")]
+
+
+def cholmod_factor_size(K):
+    """The size of the factor cholespy makes of K: CHOLMOD's symbolic analysis (``cholmod_analyze``,
+    cholespy's settings: automatic supernodal/simplicial choice, the default ordering methods) run
+    through ctypes on the CHOLMOD that cholespy bundles. Returns ``{"lnz": nonzeros of L (exact,
+    the column counts), "stored": values a supernodal solve streams (relaxed supernodes hold some
+    explicit zeros), "indices": row indices it streams, "supernodal", "ordering"}``, or None when
+    the library or its struct layout does not check out (then nothing is claimed)."""
+    try:
+        import cholespy
+        d = os.path.dirname(cholespy.__file__)
+        lib = ctypes.CDLL(os.path.join(d, next(f for f in os.listdir(d) if f.startswith("_cholespy_core"))))
+        lib.cholmod_analyze.restype = ctypes.POINTER(_CholmodFactor)
+    except Exception:
+        return None
+    common = ctypes.create_string_buffer(1 << 16)     # larger than any cholmod_common
+    if not lib.cholmod_start(common):
+        return None
+    n = K.shape[0]
+    K = K.tocsc()
+    K.sort_indices()
+    p, i = K.indptr.astype(np.int32), K.indices.astype(np.int32)
+    x = np.ascontiguousarray(K.data, dtype=np.float64)
+    A = _CholmodSparse(n, n, K.nnz, p.ctypes.data, i.ctypes.data, None, x.ctypes.data, None,
+                       -1, 0, 1, 0, 1, 1)                # lower part, int, real, double, sorted, packed
+    out = None
+    f = lib.cholmod_analyze(ctypes.byref(A), common)
+    if f:
+        F = f.contents
+        if F.n == n and F.Perm and F.ColCount:
+            perm = np.ctypeslib.as_array(ctypes.cast(F.Perm, ctypes.POINTER(ctypes.c_int32)), (n,))
+            cc = np.ctypeslib.as_array(ctypes.cast(F.ColCount, ctypes.POINTER(ctypes.c_int32)), (n,))
+            lnz = int(cc.astype(np.int64).sum())
+            if np.array_equal(np.sort(perm), np.arange(n)) and lnz >= n and F.is_super in (0, 1):
+                names = {0: "natural", 1: "given", 2: "AMD", 3: "METIS", 4: "NESDIS", 5: "COLAMD"}
+                sup = bool(F.is_super)
+                stored = int(F.xsize) if sup else lnz
+                if not sup or stored >= lnz:
+                    out = {"lnz": lnz, "stored": stored, "indices": int(F.ssize) if sup else lnz,
+                           "supernodal": sup, "ordering": names.get(F.ordering, str(F.ordering))}
+        lib.cholmod_free_factor(ctypes.byref(f), common)
+    lib.cholmod_finish(common)
+    return out
+
+
+def _floor(solver):
+    """The memory-bandwidth floor of the back-substitution for the factor the solver uses: its
+    stored values (8 bytes) and row indices (4 bytes) streamed twice (L, then L^T) per block of
+    RHS_BLOCK right-hand-side columns (RHS_BLOCK / 3 frames), at the measured copy bandwidth."""
+    from deformation_transfer.solver.sparse import RHS_BLOCK
+    size = cholmod_factor_size(solver._split.K_ff) if solver.backend == "cholespy" else None
+    if size is None:
+        return {}
+    per_block = RHS_BLOCK / 3                          # frames per right-hand-side block
+    bytes_frame = 2 * (8 * size["stored"] + 4 * size["indices"]) / per_block
+    bw = _copy_bandwidth()
+    return {"factor_nnz": size["lnz"], "factor_stored": size["stored"],
+            "ordering": size["ordering"], "bytes_frame": bytes_frame, "bandwidth": bw,
+            "floor": bytes_frame / bw}
+
+
 def child_transfer(size, mode, corr_path, frames, floor):
     from deformation_transfer.correspondence import Correspondence
     from deformation_transfer.tooling.procedural import linear_blend_skin, walk_cycle
     from deformation_transfer.solver import TransferSolver
-    from deformation_transfer.solver.sparse import RHS_BLOCK
     src, tgt, _ = _creatures(size, mode)
     corr = Correspondence.load(corr_path)
     anim = walk_cycle(src, frames)
@@ -105,23 +186,14 @@ def child_transfer(size, mode, corr_path, frames, floor):
         assert np.isfinite(Y).all()
         del X, Y
     res = {"setup_s": setup, "factor_s": solver.timings["factor"], "backend": solver.backend,
+           "build_s": solver.timings["build"], "prepare_s": solver.timings["prepare"],
            "per_frame": t_frames / frames,
            "rhs": solver.timings.get("rhs", 0.0) / frames,
            "solve": solver.timings.get("solve", 0.0) / frames,
            "place": solver.timings.get("place", 0.0) / frames,
            "transfer_peak": _peak_bytes(), "unknowns": int(solver.system_size)}
     if floor:
-        from deformation_transfer.solver.multifrontal import MultifrontalCholesky
-        L = solver._split.K_ff
-        mf = MultifrontalCholesky(L, tgt.vertices[solver._free])
-        nnz = sum((p1 - p0) * (p1 - p0 + 1) // 2 + (p1 - p0) * st.size
-                  for (p0, p1, *_), st in zip(mf.nodes, mf.structs))
-        del mf
-        bw = _copy_bandwidth()
-        per_block = RHS_BLOCK // 3                       # frames per right-hand-side block
-        bytes_frame = 2 * 12 * nnz / per_block
-        res.update({"factor_nnz": int(nnz), "bytes_frame": bytes_frame, "bandwidth": bw,
-                    "floor": bytes_frame / bw})
+        res.update(_floor(solver))
     return res
 
 
@@ -168,17 +240,21 @@ def run_case(size, mode, frames, guard, floor):
             return
         plim = TARGETS["per_frame"].get(size)
         line = (f"    transfer ({t['backend']}, {t['unknowns']:,} unknowns): setup "
-                f"{t['setup_s']:.2f} s (factor {t['factor_s']:.2f} s), per frame "
+                f"{t['setup_s']:.2f} s (build {t['build_s']:.2f}, factor {t['factor_s']:.2f}, source "
+                f"operators {t['prepare_s']:.2f} s), per frame "
                 f"{t['per_frame'] * 1e3:.1f} ms{_mark(t['per_frame'], plim)} over {frames} frames "
                 f"(rhs {t['rhs'] * 1e3:.1f}, back-substitution {t['solve'] * 1e3:.1f}, placement "
                 f"{t['place'] * 1e3:.1f} ms), peak {_gib(t['transfer_peak'])}"
                 f"{_mark(t['transfer_peak'], 3e9)}")
         if "floor" in t:
-            line += (f"; floor: factor {t['factor_nnz'] / 1e6:.1f} M nonzeros, "
+            line += (f"; floor: CHOLMOD factor ({t['ordering']}) {t['factor_nnz'] / 1e6:.1f} M nonzeros "
+                     f"({t['factor_stored'] / 1e6:.1f} M stored), "
                      f"{t['bytes_frame'] / 1e6:.1f} MB streamed per frame, copy "
                      f"{t['bandwidth'] / 1e9:.1f} GB/s -> {t['floor'] * 1e3:.2f} ms "
                      f"(back-substitution {t['solve'] / t['floor']:.1f}x, whole frame "
-                     f"{t['per_frame'] / t['floor']:.1f}x the floor)")
+                     f"{t['per_frame'] / t['floor']:.1f}x the floor); per target vertex "
+                     f"{t['per_frame'] / t['unknowns'] * 1e9:.0f} ns a frame, "
+                     f"{t['factor_stored'] / t['unknowns']:.1f} stored factor entries")
         print(line, flush=True)
 
 

@@ -12,7 +12,8 @@ This module owns:
 * a factorization on a worker thread (:class:`BackgroundFactor`, issue 13: the first transfer's
   factor overlaps its right-hand sides).
 
-Every factor has ``name``, ``solve(B)`` for B (N,) or (N, k) -> same shape, and
+Every factor has ``name``, ``solve(B)`` for B (N,) or (N, k) -> same shape (those with
+``solves_into = True`` also ``solve(B, out=array)``, writing into a given array), and
 ``refactor(data)`` for new values on the same sparsity pattern (``data`` aligned with the CSC
 ``A.data`` the factor was made from; the multifrontal backend keeps its symbolic analysis).
 """
@@ -110,12 +111,19 @@ class SuperLUFactor:
             raise MeshError(f"the system is singular ({exc}); check for unpaired loose geometry") from exc
         return self
 
-    def solve(self, B):
+    solves_into = True  # solve(B, out=...) writes the solutions into a given array
+
+    def solve(self, B, out=None):
         B = np.asarray(B, dtype=np.float64)
         with single_threaded_blas():
             if B.ndim == 1:
-                return self._lu.solve(B)
-            X = np.empty(B.shape)  # C order, like the other backends: callers copy rows of it
+                x = self._lu.solve(B)
+                if out is not None:
+                    out[...] = x
+                    return out
+                return x
+            # C order, like the other backends: callers copy rows of it
+            X = np.empty(B.shape) if out is None else out
             for start in range(0, B.shape[1], RHS_BLOCK):
                 X[:, start:start + RHS_BLOCK] = self._lu.solve(np.asfortranarray(B[:, start:start + RHS_BLOCK]))
             return X
@@ -125,6 +133,7 @@ class CholespyFactor:
     """CHOLMOD supernodal Cholesky via cholespy; right-hand sides solved in blocks."""
 
     name = "cholespy"
+    solves_into = True  # solve(B, out=...) writes the solutions into a given array
 
     def __init__(self, A):
         self._A = sp.csc_matrix(A)
@@ -146,16 +155,29 @@ class CholespyFactor:
             raise MeshError(f"the system could not be factored ({exc})") from exc
         return self
 
-    def solve(self, B):
+    def solve(self, B, out=None):
+        """Solutions of B (N,) or (N, c); ``out``: an optional (N, c) float64 array (any strides)
+        the solutions are written into (then returned). One pair of block buffers serves every
+        block of RHS_BLOCK columns (no per-block allocation), and a block that is already a
+        C-contiguous whole (c <= RHS_BLOCK) goes to CHOLMOD without a copy."""
         B = np.asarray(B, dtype=np.float64)
         vector = B.ndim == 1
         B2 = B.reshape(self.n, -1)
-        X = np.empty_like(B2)
-        for start in range(0, B2.shape[1], RHS_BLOCK):
-            b = np.ascontiguousarray(B2[:, start:start + RHS_BLOCK])
-            x = np.empty_like(b)
+        c = B2.shape[1]
+        X = np.empty_like(B2) if out is None else out.reshape(self.n, c)
+        if c <= RHS_BLOCK and X.flags.c_contiguous and B2.flags.c_contiguous:
+            self._solver.solve(B2, X)
+            return out if out is not None else (X[:, 0] if vector else X)
+        width = min(c, RHS_BLOCK)
+        bbuf, xbuf = np.empty((self.n, width)), np.empty((self.n, width))
+        for start in range(0, c, RHS_BLOCK):
+            w = min(RHS_BLOCK, c - start)
+            b, x = (bbuf, xbuf) if w == width else (np.empty((self.n, w)), np.empty((self.n, w)))
+            np.copyto(b, B2[:, start:start + w])
             self._solver.solve(b, x)
-            X[:, start:start + RHS_BLOCK] = x
+            X[:, start:start + w] = x
+        if out is not None:
+            return out
         return X[:, 0] if vector else X
 
 

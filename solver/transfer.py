@@ -113,6 +113,21 @@ def _fourth_vertex_offsets_columns(X, F, work=None):
     return out.reshape(m, 3 * k)
 
 
+_XYZ = np.dtype((np.void, 24))  # one (x, y, z) float64 triple as a single element
+
+
+def _frames_major(X, n, k, out):
+    """Write X (n, 3k) (columns ordered (frame, axis)) into ``out`` (k, n, 3) C-contiguous: a
+    transpose of whole xyz triples (void elements), about twice as fast as numpy's transposing
+    copy with its 3-element inner loop."""
+    Xc = np.ascontiguousarray(X).reshape(n, k, 3)
+    if out.flags.c_contiguous:
+        out.view(_XYZ)[..., 0] = Xc.view(_XYZ)[..., 0].T
+    else:
+        out[...] = Xc.transpose(1, 0, 2)
+    return out
+
+
 def _as_source_map(source_map):
     """None or a (3, 3) float64 linear map with positive determinant (a scaled rotation)."""
     if source_map is None:
@@ -380,6 +395,12 @@ class _TransferSystem:
         c0 = np.zeros((m, nj, 3))
         c0[self.unpaired] = np.transpose(P[self.unpaired], (0, 2, 1))
         self._b0 = self._At_f @ c0.reshape(m * nj, 3)
+        self._b0_rows = np.flatnonzero(np.any(self._b0 != 0, axis=1))
+        # the rows of K_fx that are not empty (the free neighbours of fixed unknowns): the
+        # fixed values change only those rows of a right-hand side
+        K_fx = self._split.K_fx
+        self._fx_rows = np.flatnonzero(np.diff(K_fx.indptr)) if len(self._fixed) else np.zeros(0, np.int64)
+        self._K_fx_rows = K_fx[self._fx_rows]
         self.system_size = Nf
 
     @property
@@ -485,20 +506,36 @@ class _TransferSystem:
             X[where] = uniq.transpose(1, 0, 2).reshape(len(self.user_pinned), 3 * k)
         return X
 
-    def _solve_free(self, b, k, pinned_positions=None):
-        """The back-substitution for right-hand sides b (Nf, 3k): ``(x_free (Nf, 3k), x_fixed
-        (n_fixed, 3k))``. Adds its time to ``timings["solve"]`` (thread-safe enough: two threads
-        only ever add to it, a rare lost update makes the figure slightly low)."""
+    def _solve_free(self, b, k, pinned_positions=None, into=None):
+        """The back-substitution for right-hand sides b (Nf, 3k), which it may overwrite:
+        ``(x_free (Nf, 3k), x_fixed (n_fixed, 3k))``. ``into``: an optional (N, 3k) array of
+        every unknown; when the free unknowns are its first rows the solutions are written
+        there (``x_free`` is then that view: no copy). Adds its time to ``timings["solve"]``
+        (thread-safe enough: two threads only ever add to it, a rare lost update makes the
+        figure slightly low)."""
         t0 = time.perf_counter()
         x_fixed = self._pinned_values(pinned_positions, k)
-        x_free = self._factor.solve(self._split.reduce(b, x_fixed))
+        if len(self._fx_rows):  # only the rows coupled to a fixed unknown change (in place)
+            b[self._fx_rows] -= self._K_fx_rows @ x_fixed
+        factor = self._factor.result() if isinstance(self._factor, BackgroundFactor) else self._factor
+        if into is not None and self._split.free_is_prefix and getattr(factor, "solves_into", False):
+            x_free = factor.solve(b, out=into[:len(self._free)])
+        else:
+            x_free = factor.solve(b)
         self.timings["solve"] = self.timings.get("solve", 0.0) + (time.perf_counter() - t0)
         return x_free, x_fixed
 
-    def _unplaced(self, x_free, x_fixed, k):
+    def _unplaced(self, x_free, x_fixed, k, X=None):
         """(n, 3k) vertices from a solution: the fixed unknowns (user and internal pins) at their
-        values, loose vertices at the reference, each component right up to a translation."""
-        X = self._split.scatter(x_free, x_fixed, np.empty((self._n_unknowns(), 3 * k)))[: self.n]
+        values, loose vertices at the reference, each component right up to a translation.
+        ``X``: an optional (N, 3k) array to fill (x_free may already be its first rows)."""
+        if X is None:
+            X = np.empty((self._n_unknowns(), 3 * k))
+        if self._split.free_is_prefix and np.may_share_memory(x_free, X):
+            X[self._fixed] = x_fixed
+        else:
+            self._split.scatter(x_free, x_fixed, X)
+        X = X[: self.n]
         if len(self._loose):
             X[self._loose] = np.tile(self.target_vertices[self._loose], (1, k))
         return X
@@ -508,15 +545,18 @@ class _TransferSystem:
         return self._unplaced(*self._solve_free(b, k, pinned_positions), k)
 
     def _solve_rhs(self, b, k, pinned_positions, displacements, loose_displacement, out=None):
-        """Solve for right-hand sides b (Nf, 3k); returns (k, n, 3), written into ``out`` if given."""
-        x_free, x_fixed = self._solve_free(b, k, pinned_positions)
-        return self._place(x_free, x_fixed, k, displacements, loose_displacement, out)
+        """Solve for right-hand sides b (Nf, 3k) (overwritten); returns (k, n, 3), written into
+        ``out`` if given. The solution goes straight into a reused (N, 3k) scratch array."""
+        X = self._work.get("unknowns", (self._n_unknowns(), 3 * k))
+        x_free, x_fixed = self._solve_free(b, k, pinned_positions, into=X)
+        return self._place(x_free, x_fixed, k, displacements, loose_displacement, out, X)
 
-    def _place(self, x_free, x_fixed, k, displacements, loose_displacement, out=None):
+    def _place(self, x_free, x_fixed, k, displacements, loose_displacement, out=None, X=None):
         """The placement of a solution: every unknown, each component translated to its centroid
-        target; returns (k, n, 3), written into ``out`` if given."""
+        target; returns (k, n, 3), written into ``out`` if given. ``X``: the (N, 3k) array the
+        unknowns are gathered in (see :meth:`_unplaced`)."""
         t1 = time.perf_counter()
-        X = self._unplaced(x_free, x_fixed, k)
+        X = self._unplaced(x_free, x_fixed, k, X)
         # Place each free-floating component: area-weighted centroid at reference + displacement.
         target = np.tile(self.reference_centroids, (1, k))
         if displacements is not None:
@@ -531,7 +571,7 @@ class _TransferSystem:
             X[self._loose] += np.asarray(loose_displacement, dtype=np.float64).reshape(1, 3 * k)
         if out is None:
             out = np.empty((k, self.n, 3))
-        out[...] = X.reshape(self.n, k, 3).transpose(1, 0, 2)
+        _frames_major(X, self.n, k, out)
         self.timings["place"] = self.timings.get("place", 0.0) + time.perf_counter() - t1
         return out
 
@@ -607,8 +647,8 @@ class _TransferSystem:
             return pinned_positions if pinned_positions is None or np.ndim(pinned_positions) == 2 \
                 else np.asarray(pinned_positions)[start:start + kb]
 
-        def place(start, kb, d, g, solved):
-            self._place(*solved, kb, d, g, out=X[start:start + kb])
+        def place(start, kb, d, g, solved, U=None):
+            self._place(*solved, kb, d, g, out=X[start:start + kb], X=U)
             done[0] += kb
             if progress is not None:
                 progress(min(1.0, done[0] / len(Xs)), f"solved frame {done[0]} of {len(Xs)}")
@@ -618,7 +658,8 @@ class _TransferSystem:
         if len(starts) < 2 or self._factor.name != "superlu":
             for start in starts:
                 b, d, g, kb = self._batch_rhs(Xs, start)
-                place(start, kb, d, g, self._solve_free(b, kb, pins(start, kb)))
+                U = self._work.get("unknowns", (self._n_unknowns(), 3 * kb))
+                place(start, kb, d, g, self._solve_free(b, kb, pins(start, kb), into=U), U)
         else:
             self._pipelined(Xs, starts, pins, place)
         return X[0] if single else X
@@ -648,7 +689,8 @@ class _TransferSystem:
         N = _fourth_vertex_offsets_columns(batch, self.source_triangles, self._work)  # (m_s, 3 kb)
         b = self._B1 @ cols_x
         b += self._B2 @ N
-        b.reshape(-1, kb, 3)[...] += self._b0[:, None, :]
+        if len(self._b0_rows):  # unpaired triangles' identity part: only the rows it touches
+            b.reshape(-1, kb, 3)[self._b0_rows] += self._b0[self._b0_rows, None, :]
         d = (self._D @ cols_x).reshape(self.n_components, kb, 3) - self._D_ref[:, None, :]
         g = (self._Dglobal @ cols_x).reshape(kb, 3) - self._Dglobal_ref
         self.timings["rhs"] = self.timings.get("rhs", 0.0) + time.perf_counter() - t0
