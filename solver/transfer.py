@@ -128,6 +128,13 @@ def _frames_major(X, n, k, out):
     return out
 
 
+def _sorted_unique(a):
+    """``np.unique`` of a 1-D integer array by a sort and a mask (numpy 2's hash-based unique
+    is ~50x slower on millions of int64 keys: 3.0 s against 0.05 s for 1.4M pairs)."""
+    a = np.sort(a)
+    return a[np.r_[True, a[1:] != a[:-1]]] if len(a) else a
+
+
 def _as_source_map(source_map):
     """None or a (3, 3) float64 linear map with positive determinant (a scaled rotation)."""
     if source_map is None:
@@ -238,7 +245,10 @@ class _TransferSystem:
             raise CorrespondenceError(f"a triangle pair names source triangle {int(bad_s[0])}, but {has}")
         # deduplicate through a 1-D key: much faster than np.unique(axis=0)
         width = self.m
-        key = np.unique(pairs[:, 0] * width + pairs[:, 1])
+        key = pairs[:, 0] * width + pairs[:, 1]
+        if len(key) < 2 or np.all(key[1:] > key[:-1]):  # already sorted and unique (a Correspondence's)
+            return pairs
+        key = _sorted_unique(key)
         return np.stack([key // width, key % width], axis=1)
 
     def _setup_pairs(self, pairs, ok_source):
@@ -262,7 +272,7 @@ class _TransferSystem:
         supported = np.zeros(self.n, dtype=bool)
         supported[F[ok].reshape(-1)] = True
         # Renumber so that only supported vertices belong to components 0..c-1; others get -1.
-        comp_ids = np.unique(labels[supported])
+        comp_ids = _sorted_unique(labels[supported])
         remap = -np.ones(n_comp, dtype=np.int64)
         remap[comp_ids] = np.arange(len(comp_ids))
         self.components = np.where(supported, remap[labels], -1)
@@ -279,10 +289,15 @@ class _TransferSystem:
         ok_idx = np.nonzero(ok)[0]
         comp_area = np.bincount(tri_comp[ok_idx], weights=area[ok_idx], minlength=self.n_components)
         comp_area = np.where(comp_area > 0, comp_area, 1.0)
-        rows = np.repeat(tri_comp[ok_idx], 3)
-        cols = F[ok_idx].reshape(-1)
-        vals = np.repeat(area[ok_idx] / 3.0 / comp_area[tri_comp[ok_idx]], 3)
-        self._centroid_op = sp.csr_matrix((vals, (rows, cols)), shape=(self.n_components, self.n))
+        # every vertex belongs to one component: one entry per vertex (its corners' area shares
+        # summed by a bincount), assembled as CSC without duplicates to sum
+        w = np.bincount(F[ok_idx].reshape(-1), minlength=self.n,
+                        weights=np.repeat(area[ok_idx] / 3.0 / comp_area[tri_comp[ok_idx]], 3))
+        cols = np.flatnonzero(self.supported & (w != 0))
+        indptr = np.zeros(self.n + 1, dtype=np.int64)
+        indptr[cols + 1] = 1
+        self._centroid_op = sp.csc_matrix((w[cols], self.components[cols], np.cumsum(indptr)),
+                                          shape=(self.n_components, self.n)).tocsr()
         self.reference_centroids = self._centroid_op @ V
 
     def _setup_pins(self, pinned):
@@ -459,7 +474,7 @@ class _TransferSystem:
         Vs, Fs = self.source_vertices, self.source_triangles
         a_s = triangle_areas(Vs, Fs)
         # Each source triangle paired with a component counts once, however many pairs it has.
-        key = np.unique(self.components[self.target_triangles[self.pairs[:, 1], 0]] * len(Fs) + self.pairs[:, 0])
+        key = _sorted_unique(self.components[self.target_triangles[self.pairs[:, 1], 0]] * len(Fs) + self.pairs[:, 0])
         comp, ps = key // len(Fs), key % len(Fs)
         rows = np.repeat(comp, 3)
         cols = Fs[ps].reshape(-1)
