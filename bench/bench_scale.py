@@ -6,6 +6,9 @@ dense": the fitted mesh is dense, coarse-to-fine applies) and with a 17,000-tria
 ("one dense"); all ~70 named landmarks as markers. Every case runs in child processes (one
 for the correspondence, one for the transfer), so each peak memory (``ru_maxrss``) is the
 case's own; a guard (``RLIMIT_AS``, default 7.5 GiB) turns a runaway into a reported failure.
+The transfer's peak counts from the moment its inputs exist (meshes, correspondence, the
+animation's matrices; on Linux the peak count is restarted there): making the procedural
+creatures costs more than holding them, and is printed apart as the child's own peak.
 
 Per case it prints: correspondence time and peak memory; transfer setup (build + factor +
 one-off source operators) and factor time; per-frame time over 48 frames streamed in
@@ -44,6 +47,30 @@ TARGETS = {"corr_both": {175_000: 10.0, 700_000: 30.0, 1_400_000: 60.0},
 def _peak_bytes():
     r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return r if sys.platform == "darwin" else r * 1024
+
+
+def _reset_peak():
+    """Restart the peak-memory count from the memory now resident (Linux: ``clear_refs`` 5 resets
+    VmHWM); True if it could. The transfer's peak then leaves out the transient memory of making
+    the benchmark's creatures and animation (the inputs themselves stay counted)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _peak_since_reset():
+    """VmHWM (bytes) of this process, or None where /proc is not there."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
 
 
 def _creatures(size, mode):
@@ -168,6 +195,8 @@ def child_transfer(size, mode, corr_path, frames, floor):
     src, tgt, _ = _creatures(size, mode)
     corr = Correspondence.load(corr_path)
     anim = walk_cycle(src, frames)
+    made_peak = _peak_bytes()          # the child's peak so far: making creatures and animation
+    reset = _reset_peak()
     t0 = time.perf_counter()
     solver = TransferSolver(tgt.vertices, tgt.triangles, corr.pairs,
                             source_vertices=src.vertices, source_triangles=src.triangles,
@@ -191,7 +220,8 @@ def child_transfer(size, mode, corr_path, frames, floor):
            "rhs": solver.timings.get("rhs", 0.0) / frames,
            "solve": solver.timings.get("solve", 0.0) / frames,
            "place": solver.timings.get("place", 0.0) / frames,
-           "transfer_peak": _peak_bytes(), "unknowns": int(solver.system_size)}
+           "transfer_peak": (_peak_since_reset() if reset else None) or _peak_bytes(),
+           "child_peak": max(made_peak, _peak_bytes()), "unknowns": int(solver.system_size)}
     if floor:
         res.update(_floor(solver))
     return res
@@ -245,7 +275,8 @@ def run_case(size, mode, frames, guard, floor):
                 f"{t['per_frame'] * 1e3:.1f} ms{_mark(t['per_frame'], plim)} over {frames} frames "
                 f"(rhs {t['rhs'] * 1e3:.1f}, back-substitution {t['solve'] * 1e3:.1f}, placement "
                 f"{t['place'] * 1e3:.1f} ms), peak {_gib(t['transfer_peak'])}"
-                f"{_mark(t['transfer_peak'], 3e9)}")
+                f"{_mark(t['transfer_peak'], 3e9)} (the child with the making of the creatures "
+                f"{_gib(t['child_peak'])})")
         if "floor" in t:
             line += (f"; floor: CHOLMOD factor ({t['ordering']}) {t['factor_nnz'] / 1e6:.1f} M nonzeros "
                      f"({t['factor_stored'] / 1e6:.1f} M stored), "

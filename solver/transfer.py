@@ -66,20 +66,21 @@ class _Workspace:
         return arr
 
 
-def _fourth_vertex_offsets_columns(X, F, work=None):
+def _fourth_vertex_offsets_columns(X, F, work=None, out=None):
     """Fourth-vertex offsets ``c/sqrt(|c|)`` of frames X (k, n, 3) as a (m, 3k) array whose columns
     are ordered (frame, axis), like the solver's right-hand sides.
 
     Works on coordinate planes (3, n, k) with ``np.take`` and in-place arithmetic: every gather and
     product is then over contiguous rows, several times faster than on interleaved xyz triples.
-    ``work``: an optional :class:`_Workspace` for the temporaries (the result lives in it too).
+    ``work``: an optional :class:`_Workspace` for the temporaries (the result lives in it too,
+    unless ``out``, an (m, 3k) C-contiguous array, is given).
     """
     work = work or _Workspace()
     k, n = X.shape[0], X.shape[1]
     m = len(F)
     P = work.get("planes", (3, n, k))
     P[...] = X.transpose(2, 1, 0)
-    out = work.get("offsets", (m, k, 3))
+    out = work.get("offsets", (m, k, 3)) if out is None else out.reshape(m, k, 3)
     # triangles in chunks whose temporaries stay in cache (the passes below are memory-bound
     # on whole-mesh arrays: ~3x slower on a 1.4M-triangle source)
     step = max(1, _OFFSET_CHUNK // max(k, 1))
@@ -462,12 +463,31 @@ class _TransferSystem:
         C1 = sp.csr_matrix((cvals, (r, ccols)), shape=(m * nj, len(Vs)))
         C2 = sp.csr_matrix((Q[:, 2, :].reshape(-1), (rows.reshape(-1), np.repeat(ps, nj))),
                            shape=(m * nj, len(Fs)))
-        self._B1 = (self._At_f @ C1).tocsr()
-        self._B2 = (self._At_f @ C2).tocsr()
+        # B1 (on the source vertices) and B2 (on the fourth-vertex offsets) side by side: one
+        # product per batch; _B1/_B2 are column blocks of it, made on request
+        self._B = (self._At_f @ sp.hstack([C1, C2], format="csr")).tocsr()
+        self._B.sort_indices()
+        self._B_split = None
         self._setup_source_displacements()
         self._source_rhs_ready = True
         # one-off (first transfer() call), reported apart from the per-frame cost
         self.timings["prepare"] = time.perf_counter() - t_prepare
+
+    def _source_blocks(self):
+        """(B1 (Nf, n_s), B2 (Nf, m_s)): the column blocks of the precomputed ``_B``."""
+        if self._B_split is None:
+            ns = len(self.source_vertices)
+            B = self._B.tocsc()
+            self._B_split = (B[:, :ns].tocsr(), B[:, ns:].tocsr())
+        return self._B_split
+
+    @property
+    def _B1(self):
+        return self._source_blocks()[0]
+
+    @property
+    def _B2(self):
+        return self._source_blocks()[1]
 
     def _setup_source_displacements(self):
         """Operator D (components, n_s): centroid of paired source triangles (reference areas)."""
@@ -700,10 +720,13 @@ class _TransferSystem:
         if self.source_map is not None:  # per batch: memory stays bounded
             batch = batch @ self.source_map.T
         kb, ns = len(batch), batch.shape[1]
-        cols_x = np.ascontiguousarray(batch.transpose(1, 0, 2)).reshape(ns, 3 * kb)
-        N = _fourth_vertex_offsets_columns(batch, self.source_triangles, self._work)  # (m_s, 3 kb)
-        b = self._B1 @ cols_x
-        b += self._B2 @ N
+        # one sparse product b = [B1 B2] @ [Xs; Ns]: the stacked columns are written in place
+        # (source vertices, then the fourth-vertex offsets), and b is made in one pass
+        S = self._work.get("stacked", (ns + self.m_source, 3 * kb))
+        cols_x = S[:ns]
+        cols_x.reshape(ns, kb, 3)[...] = batch.transpose(1, 0, 2)
+        _fourth_vertex_offsets_columns(batch, self.source_triangles, self._work, out=S[ns:])
+        b = self._B @ S
         if len(self._b0_rows):  # unpaired triangles' identity part: only the rows it touches
             b.reshape(-1, kb, 3)[self._b0_rows] += self._b0[self._b0_rows, None, :]
         d = (self._D @ cols_x).reshape(self.n_components, kb, 3) - self._D_ref[:, None, :]
