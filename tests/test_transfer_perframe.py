@@ -1,0 +1,105 @@
+"""The per-frame paths of the transfer (issue 14): solutions written into a given array, the
+fixed unknowns' rows changed in place, the fused right-hand-side product, the one-entry-per-vertex
+centroid operator and the sort-based deduplication give what the plain formulas give."""
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from deformation_transfer.solver import TransferSolver, bounding_box_diagonal, deformation_gradients
+from deformation_transfer.solver import sparse, transfer
+from deformation_transfer.solver.mesh import triangle_areas
+from solver_meshes import icosphere, midpoint_subdivide, rotation, wobble
+
+
+def _spd(n=60, seed=0):
+    rng = np.random.default_rng(seed)
+    R = sp.random(n, n, density=0.08, random_state=seed)
+    return (R @ R.T + sp.identity(n) * n).tocsc(), rng
+
+
+@pytest.mark.parametrize("backend", ["superlu", "cholespy"])
+@pytest.mark.parametrize("cols", [1, 5, sparse.RHS_BLOCK, 2 * sparse.RHS_BLOCK + 7])
+def test_solve_into_a_given_array_equals_the_plain_solve(backend, cols):
+    if backend == "cholespy" and not sparse.cholespy_available():
+        pytest.skip("cholespy is not installed")
+    A, rng = _spd()
+    B = rng.standard_normal((A.shape[0], cols))
+    f = sparse.factorize(A, backend)
+    assert f.solves_into
+    x = f.solve(B)
+    assert np.abs(A @ x - B).max() < 1e-10 * np.abs(B).max()     # the truth: A x = B
+    big = np.full((A.shape[0] + 3, cols + 4), np.nan)
+    out = big[2:2 + A.shape[0], 1:1 + cols]                    # not contiguous
+    assert f.solve(B, out=out) is out
+    assert np.array_equal(out, x)
+    assert np.isnan(big[:2]).all() and np.isnan(big[:, 0]).all()  # nothing written outside
+
+
+def _two_spheres():
+    V1, F1 = icosphere(2)
+    V2, F2 = icosphere(1)
+    Vs = np.vstack([V1, V2 * 0.5 + [3, 0, 0]])
+    Fs = np.vstack([F1, F2 + len(V1)])
+    Vt, Ft = midpoint_subdivide(Vs, Fs)
+    m = len(Fs)
+    pairs = np.stack([np.tile(np.arange(m), 4), np.arange(4 * m)], axis=1)
+    return Vs, Fs, Vt, Ft, pairs
+
+
+def test_pinned_transfer_is_exact_with_rows_changed_in_place():
+    """User pins on a refined copy of the source: the answer is the refined posed source, and the
+    fixed values enter only through the rows of K_fx that are not empty."""
+    Vs, Fs, Vt, Ft, pairs = _two_spheres()
+    frames = np.array([Vs @ rotation([1, 0.2, 0.3], 0.1 * f).T + [0.2 * f, 0, 0] for f in range(5)])
+    exact = np.array([midpoint_subdivide(fr, Fs)[0] for fr in frames])
+    pins = np.array([0, 7, len(Vs) - 1])
+    for backend in ("superlu", "auto"):
+        s = TransferSolver(Vt, Ft, pairs, source_vertices=Vs, source_triangles=Fs, pinned=pins,
+                           backend=backend)
+        K_fx = s._split.K_fx
+        assert 0 < len(s._fx_rows) < K_fx.shape[0]
+        assert abs(K_fx[s._fx_rows] - s._K_fx_rows).max() == 0
+        assert K_fx.nnz == s._K_fx_rows.nnz                      # every coupling kept
+        X = s.transfer(frames, pinned_positions=exact[:, pins])
+        assert np.abs(X - exact).max() < 1e-9 * bounding_box_diagonal(Vt)
+
+
+def test_fused_right_hand_side_equals_the_gradient_path():
+    """transfer() (the precomputed [B1 B2] product) against solve() with the frames' gradients
+    (the per-pair einsum path), and its column blocks against the separate products."""
+    Vs, Fs, Vt, Ft, pairs = _two_spheres()
+    frames = wobble(Vs, 6, amplitude=0.1)
+    s = TransferSolver(Vt, Ft, pairs, source_vertices=Vs, source_triangles=Fs)
+    X1 = s.transfer(frames)
+    X2 = s.solve(deformation_gradients(Vs, Fs, frames), displacements=s.source_displacements(frames))
+    assert np.abs(X1 - X2).max() < 1e-9 * bounding_box_diagonal(Vt)
+    ns = len(Vs)
+    assert s._B.shape == (s.system_size, ns + len(Fs))
+    assert abs(s._B1 - s._B[:, :ns]).max() == 0 and abs(s._B2 - s._B[:, ns:]).max() == 0
+
+
+def test_reference_centroids_are_the_area_weighted_triangle_centroids():
+    Vs, Fs, Vt, Ft, pairs = _two_spheres()
+    s = TransferSolver(Vt, Ft, pairs, source_vertices=Vs, source_triangles=Fs)
+    a = triangle_areas(Vt, Ft)
+    c = Vt[Ft].mean(axis=1)
+    comp = s.components[Ft[:, 0]]
+    for k in range(s.n_components):
+        sel = comp == k
+        truth = (a[sel, None] * c[sel]).sum(0) / a[sel].sum()
+        assert np.abs(s.reference_centroids[k] - truth).max() < 1e-12
+    assert s._centroid_op.nnz == s.n                        # one entry per vertex
+
+
+def test_unsorted_repeated_pairs_give_the_sorted_unique_ones():
+    Vs, Fs, Vt, Ft, pairs = _two_spheres()
+    rng = np.random.default_rng(3)
+    messy = np.vstack([pairs, pairs[rng.integers(0, len(pairs), 50)]])[rng.permutation(len(pairs) + 50)]
+    s1 = TransferSolver(Vt, Ft, pairs, source_vertices=Vs, source_triangles=Fs)
+    s2 = TransferSolver(Vt, Ft, messy, source_vertices=Vs, source_triangles=Fs)
+    assert np.array_equal(s1.pairs, s2.pairs)
+    key = pairs[:, 0] * len(Ft) + pairs[:, 1]
+    assert np.array_equal(s1.pairs[:, 0] * len(Ft) + s1.pairs[:, 1], np.unique(key))
+    a = rng.integers(-5, 40, 300)
+    assert np.array_equal(transfer._sorted_unique(a), np.unique(a))
+    assert transfer._sorted_unique(np.zeros(0, np.int64)).size == 0
