@@ -27,13 +27,19 @@ from .errors import CorrespondenceError, MeshError
 from .gradients import invert_frames, triangle_frames
 from .mesh import (as_triangles, as_vertices, bounding_box_diagonal, degenerate_edges, degenerate_triangles,
                    triangle_areas, triangle_centroids, vertex_components)
-from .sparse import BackgroundFactor, FixedFreeSplit, factorize, single_threaded_blas
+from .sparse import RHS_BLOCK, BackgroundFactor, FixedFreeSplit, factorize, single_threaded_blas
 
 # Frames per right-hand-side batch: bounds memory on long shots (k x K x 3 x 3 doubles per batch).
 FRAME_BATCH = 16
 _OFFSET_CHUNK = 1 << 14      # (triangle, frame) entries per chunk of fourth-vertex offsets
 _IN_FLIGHT = 4               # frame batches queued for the solving thread of transfer() ...
 _IN_FLIGHT_BYTES = 64 << 20  # ... within this many bytes of right-hand sides (at least one batch)
+# transfer() on large targets: fewer frames per batch so that one (unknowns, 3 x frames) array of
+# a batch stays within this many bytes (rounded down to whole back-substitution blocks of
+# RHS_BLOCK / 3 frames, at least one frame; at most FRAME_BATCH). A batch holds a few such arrays
+# (right-hand sides, the solution, CHOLMOD's copies): 1.4M target vertices -> 4 frames a batch,
+# one block, ~0.5 GB less at the peak than 8 frames; up to ~350k vertices all FRAME_BATCH.
+_BATCH_BYTES = 192 << 20
 
 
 def _in_plane_basis(E):
@@ -688,7 +694,8 @@ class _TransferSystem:
             if progress is not None:
                 progress(min(1.0, done[0] / len(Xs)), f"solved frame {done[0]} of {len(Xs)}")
 
-        starts = range(0, len(Xs), FRAME_BATCH)
+        self._batch = self._frames_per_batch()
+        starts = range(0, len(Xs), self._batch)
         # cholespy holds the GIL in its solves: a second thread would only add hand-overs
         if len(starts) < 2 or self._factor.name != "superlu":
             for start in starts:
@@ -698,6 +705,14 @@ class _TransferSystem:
         else:
             self._pipelined(Xs, starts, pins, place)
         return X[0] if single else X
+
+    def _frames_per_batch(self):
+        """Frames per batch of :meth:`transfer` (see ``_BATCH_BYTES``)."""
+        k = int(_BATCH_BYTES // (24.0 * max(self._n_unknowns(), 1)))
+        block = max(1, RHS_BLOCK // 3)
+        if k >= block:
+            k -= k % block
+        return max(1, min(FRAME_BATCH, k))
 
     def _checked_source_frames(self, source_frames):
         """(k, n_s, 3) float64 posed source vertices and whether one frame (n_s, 3) was given."""
@@ -712,11 +727,12 @@ class _TransferSystem:
         return Xs, single
 
     def _batch_rhs(self, Xs, start):
-        """Right-hand sides of the frames ``Xs[start:start + FRAME_BATCH]``: ``(b (Nf, 3kb),
+        """Right-hand sides of the frames ``Xs[start:start + batch]`` (``self._batch`` frames,
+        set by :meth:`transfer`): ``(b (Nf, 3kb),
         component displacements (kb, c, 3), global displacement (kb, 3), kb)``; adds to
         ``timings["rhs"]``."""
         t0 = time.perf_counter()
-        batch = Xs[start:start + FRAME_BATCH]
+        batch = Xs[start:start + self._batch]
         if self.source_map is not None:  # per batch: memory stays bounded
             batch = batch @ self.source_map.T
         kb, ns = len(batch), batch.shape[1]
@@ -741,7 +757,7 @@ class _TransferSystem:
         it also solves queued batches the worker has not started (SuperLU's solve is reentrant;
         cholespy's shares one workspace). Queued batches are bounded by _IN_FLIGHT_BYTES (at least
         one), so memory stays bounded on long shots."""
-        batch_bytes = 8.0 * self.system_size * 3 * min(FRAME_BATCH, len(Xs))
+        batch_bytes = 8.0 * self.system_size * 3 * min(self._batch, len(Xs))
         in_flight = int(max(1, min(_IN_FLIGHT, _IN_FLIGHT_BYTES // max(batch_bytes, 1.0))))
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="deformation-transfer-solve")
         queued = deque()

@@ -103,3 +103,24 @@ def test_unsorted_repeated_pairs_give_the_sorted_unique_ones():
     a = rng.integers(-5, 40, 300)
     assert np.array_equal(transfer._sorted_unique(a), np.unique(a))
     assert transfer._sorted_unique(np.zeros(0, np.int64)).size == 0
+
+
+def test_smaller_batches_on_large_targets_give_the_same_frames(monkeypatch):
+    """The batch size of transfer() shrinks with the target (bounded memory per batch); the
+    frames do not depend on it beyond round-off (every column is solved on its own; BLAS kernels
+    for other column counts may round differently)."""
+    Vs, Fs, Vt, Ft, pairs = _two_spheres()
+    frames = wobble(Vs, 11, amplitude=0.1)
+    s = TransferSolver(Vt, Ft, pairs, source_vertices=Vs, source_triangles=Fs)
+    assert s._frames_per_batch() == transfer.FRAME_BATCH          # a small target: whole batches
+    whole = s.transfer(frames)
+    per_frame_bytes = 24 * s.target_vertices.shape[0]
+    block = sparse.RHS_BLOCK // 3
+    for budget, expect in ((per_frame_bytes * (block + 1), block), (per_frame_bytes * 2, 2),
+                           (1, 1)):
+        monkeypatch.setattr(transfer, "_BATCH_BYTES", budget)
+        assert s._frames_per_batch() == expect
+        seen = []
+        X = s.transfer(frames, progress=lambda f, msg: seen.append(f))
+        assert len(seen) == -(-len(frames) // expect)
+        assert np.abs(X - whole).max() < 1e-12 * bounding_box_diagonal(Vt)
