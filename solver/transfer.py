@@ -460,18 +460,22 @@ class _TransferSystem:
         nj, m = self._nj, self.m
         inv_s, _ = invert_frames(triangle_frames(Vs, Fs))
         Q = np.einsum("kab,kbj->kaj", inv_s[ps], self._P[pt])  # (K, 3, nj): S P = Vtilde_s Q
-        rows = (pt[:, None] * nj + np.arange(nj)[None, :])  # (K, nj)
-        # Coefficients on source vertices a, b, c and on the source fourth-vertex offset.
-        r = np.concatenate([rows.reshape(-1)] * 3)
+        # C (m nj, n_s + m_s): coefficients on the source vertices a, b, c and on the source
+        # fourth-vertex offset (columns n_s + triangle), one COO assembly (int32 indices when
+        # they fit) instead of two matrices and their side-by-side copy
+        idx = np.int32 if max(m * nj, len(Vs) + len(Fs)) < 2 ** 31 - 1 else np.int64
+        rows = (pt[:, None] * nj + np.arange(nj)[None, :]).astype(idx).reshape(-1)  # (K nj,)
         cvals = np.concatenate([(-Q[:, 0, :] - Q[:, 1, :]).reshape(-1), Q[:, 0, :].reshape(-1),
-                                Q[:, 1, :].reshape(-1)])
-        ccols = np.concatenate([np.repeat(Fs[ps, i], nj) for i in range(3)])
-        C1 = sp.csr_matrix((cvals, (r, ccols)), shape=(m * nj, len(Vs)))
-        C2 = sp.csr_matrix((Q[:, 2, :].reshape(-1), (rows.reshape(-1), np.repeat(ps, nj))),
-                           shape=(m * nj, len(Fs)))
+                                Q[:, 1, :].reshape(-1), Q[:, 2, :].reshape(-1)])
+        ccols = np.concatenate([np.repeat(Fs[ps, i].astype(idx), nj) for i in range(3)]
+                               + [np.repeat((len(Vs) + ps).astype(idx), nj)])
+        del Q
+        C = sp.csr_matrix((cvals, (np.tile(rows, 4), ccols)), shape=(m * nj, len(Vs) + len(Fs)))
+        del cvals, ccols, rows
         # B1 (on the source vertices) and B2 (on the fourth-vertex offsets) side by side: one
         # product per batch; _B1/_B2 are column blocks of it, made on request
-        self._B = (self._At_f @ sp.hstack([C1, C2], format="csr")).tocsr()
+        self._B = (self._At_f @ C).tocsr()
+        del C
         self._B.sort_indices()
         self._B_split = None
         self._setup_source_displacements()
