@@ -146,7 +146,7 @@ class CholespyFactor:
         # COO triplets (as the first version did): handed a CSC matrix, cholespy 2.2 corrupted
         # the heap on small systems (a 3x3 block: "mremap_chunk(): invalid pointer" under
         # PYTHONMALLOC=debug, a segfault in Blender 4.3.2)
-        rows = A.indices.astype(np.int32)
+        rows = A.indices.astype(np.int32)  # a copy: cholespy gets raw pointers
         cols = np.repeat(np.arange(self.n, dtype=np.int32), np.diff(A.indptr))
         try:
             self._solver = CholeskySolverD(self.n, rows, cols,

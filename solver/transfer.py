@@ -156,6 +156,8 @@ def _as_source_map(source_map):
 class _TransferSystem:
     """Shared machinery; subclasses define the per-triangle operator (``_operators``) and unknowns."""
 
+    _FRAME_COLUMNS = 3  # columns of the reference frames the operators read (kept after set-up)
+
     def __init__(self, target_vertices, target_triangles, pairs=None, *, source_vertices=None,
                  source_triangles=None, target_frames=None, pinned=None, backend="auto",
                  motion_scale=1.0, source_map=None, factor_in_background=False):
@@ -170,7 +172,11 @@ class _TransferSystem:
         self.target_vertices, self.target_triangles = V, F
         self.n, self.m = len(V), len(F)
         ok_source = self._setup_source(source_vertices, source_triangles)
-        self._frames = self._setup_frames(target_frames)
+        frames = self._setup_frames(target_frames)
+        # only the columns the operators read are kept (the reduced system: the two edges)
+        c = self._FRAME_COLUMNS
+        self._frames = frames if frames.shape[2] <= c else np.ascontiguousarray(frames[:, :, :c])
+        del frames
         self._setup_pairs(pairs, ok_source)
         self._setup_components()
         self._setup_pins(pinned)
@@ -805,6 +811,8 @@ class TransferSolver(_TransferSystem):
     the rotation (``R S R^T``) and its centroid motion rotated and scaled (``s R d``); with it,
     pass ``motion_scale=1``. ``solve(gradients)`` takes gradients already in the target's frame.
     """
+
+    _FRAME_COLUMNS = 2
 
     def _n_unknowns(self):
         return self.n
