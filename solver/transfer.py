@@ -27,13 +27,19 @@ from .errors import CorrespondenceError, MeshError
 from .gradients import invert_frames, triangle_frames
 from .mesh import (as_triangles, as_vertices, bounding_box_diagonal, degenerate_edges, degenerate_triangles,
                    triangle_areas, triangle_centroids, vertex_components)
-from .sparse import BackgroundFactor, FixedFreeSplit, factorize, single_threaded_blas
+from .sparse import RHS_BLOCK, BackgroundFactor, FixedFreeSplit, factorize, single_threaded_blas
 
 # Frames per right-hand-side batch: bounds memory on long shots (k x K x 3 x 3 doubles per batch).
 FRAME_BATCH = 16
 _OFFSET_CHUNK = 1 << 14      # (triangle, frame) entries per chunk of fourth-vertex offsets
 _IN_FLIGHT = 4               # frame batches queued for the solving thread of transfer() ...
 _IN_FLIGHT_BYTES = 64 << 20  # ... within this many bytes of right-hand sides (at least one batch)
+# transfer() on large targets: fewer frames per batch so that one (unknowns, 3 x frames) array of
+# a batch stays within this many bytes (rounded down to whole back-substitution blocks of
+# RHS_BLOCK / 3 frames, at least one frame; at most FRAME_BATCH). A batch holds a few such arrays
+# (right-hand sides, the solution, CHOLMOD's copies): 1.4M target vertices -> 4 frames a batch,
+# one block, ~0.5 GB less at the peak than 8 frames; up to ~350k vertices all FRAME_BATCH.
+_BATCH_BYTES = 192 << 20
 
 
 def _in_plane_basis(E):
@@ -66,20 +72,21 @@ class _Workspace:
         return arr
 
 
-def _fourth_vertex_offsets_columns(X, F, work=None):
+def _fourth_vertex_offsets_columns(X, F, work=None, out=None):
     """Fourth-vertex offsets ``c/sqrt(|c|)`` of frames X (k, n, 3) as a (m, 3k) array whose columns
     are ordered (frame, axis), like the solver's right-hand sides.
 
     Works on coordinate planes (3, n, k) with ``np.take`` and in-place arithmetic: every gather and
     product is then over contiguous rows, several times faster than on interleaved xyz triples.
-    ``work``: an optional :class:`_Workspace` for the temporaries (the result lives in it too).
+    ``work``: an optional :class:`_Workspace` for the temporaries (the result lives in it too,
+    unless ``out``, an (m, 3k) C-contiguous array, is given).
     """
     work = work or _Workspace()
     k, n = X.shape[0], X.shape[1]
     m = len(F)
     P = work.get("planes", (3, n, k))
     P[...] = X.transpose(2, 1, 0)
-    out = work.get("offsets", (m, k, 3))
+    out = work.get("offsets", (m, k, 3)) if out is None else out.reshape(m, k, 3)
     # triangles in chunks whose temporaries stay in cache (the passes below are memory-bound
     # on whole-mesh arrays: ~3x slower on a 1.4M-triangle source)
     step = max(1, _OFFSET_CHUNK // max(k, 1))
@@ -113,6 +120,28 @@ def _fourth_vertex_offsets_columns(X, F, work=None):
     return out.reshape(m, 3 * k)
 
 
+_XYZ = np.dtype((np.void, 24))  # one (x, y, z) float64 triple as a single element
+
+
+def _frames_major(X, n, k, out):
+    """Write X (n, 3k) (columns ordered (frame, axis)) into ``out`` (k, n, 3) C-contiguous: a
+    transpose of whole xyz triples (void elements), about twice as fast as numpy's transposing
+    copy with its 3-element inner loop."""
+    Xc = np.ascontiguousarray(X).reshape(n, k, 3)
+    if out.flags.c_contiguous:
+        out.view(_XYZ)[..., 0] = Xc.view(_XYZ)[..., 0].T
+    else:
+        out[...] = Xc.transpose(1, 0, 2)
+    return out
+
+
+def _sorted_unique(a):
+    """``np.unique`` of a 1-D integer array by a sort and a mask (numpy 2's hash-based unique
+    is ~50x slower on millions of int64 keys: 3.0 s against 0.05 s for 1.4M pairs)."""
+    a = np.sort(a)
+    return a[np.r_[True, a[1:] != a[:-1]]] if len(a) else a
+
+
 def _as_source_map(source_map):
     """None or a (3, 3) float64 linear map with positive determinant (a scaled rotation)."""
     if source_map is None:
@@ -126,6 +155,8 @@ def _as_source_map(source_map):
 
 class _TransferSystem:
     """Shared machinery; subclasses define the per-triangle operator (``_operators``) and unknowns."""
+
+    _FRAME_COLUMNS = 3  # columns of the reference frames the operators read (kept after set-up)
 
     def __init__(self, target_vertices, target_triangles, pairs=None, *, source_vertices=None,
                  source_triangles=None, target_frames=None, pinned=None, backend="auto",
@@ -141,7 +172,11 @@ class _TransferSystem:
         self.target_vertices, self.target_triangles = V, F
         self.n, self.m = len(V), len(F)
         ok_source = self._setup_source(source_vertices, source_triangles)
-        self._frames = self._setup_frames(target_frames)
+        frames = self._setup_frames(target_frames)
+        # only the columns the operators read are kept (the reduced system: the two edges)
+        c = self._FRAME_COLUMNS
+        self._frames = frames if frames.shape[2] <= c else np.ascontiguousarray(frames[:, :, :c])
+        del frames
         self._setup_pairs(pairs, ok_source)
         self._setup_components()
         self._setup_pins(pinned)
@@ -223,7 +258,10 @@ class _TransferSystem:
             raise CorrespondenceError(f"a triangle pair names source triangle {int(bad_s[0])}, but {has}")
         # deduplicate through a 1-D key: much faster than np.unique(axis=0)
         width = self.m
-        key = np.unique(pairs[:, 0] * width + pairs[:, 1])
+        key = pairs[:, 0] * width + pairs[:, 1]
+        if len(key) < 2 or np.all(key[1:] > key[:-1]):  # already sorted and unique (a Correspondence's)
+            return pairs
+        key = _sorted_unique(key)
         return np.stack([key // width, key % width], axis=1)
 
     def _setup_pairs(self, pairs, ok_source):
@@ -247,7 +285,7 @@ class _TransferSystem:
         supported = np.zeros(self.n, dtype=bool)
         supported[F[ok].reshape(-1)] = True
         # Renumber so that only supported vertices belong to components 0..c-1; others get -1.
-        comp_ids = np.unique(labels[supported])
+        comp_ids = _sorted_unique(labels[supported])
         remap = -np.ones(n_comp, dtype=np.int64)
         remap[comp_ids] = np.arange(len(comp_ids))
         self.components = np.where(supported, remap[labels], -1)
@@ -264,10 +302,15 @@ class _TransferSystem:
         ok_idx = np.nonzero(ok)[0]
         comp_area = np.bincount(tri_comp[ok_idx], weights=area[ok_idx], minlength=self.n_components)
         comp_area = np.where(comp_area > 0, comp_area, 1.0)
-        rows = np.repeat(tri_comp[ok_idx], 3)
-        cols = F[ok_idx].reshape(-1)
-        vals = np.repeat(area[ok_idx] / 3.0 / comp_area[tri_comp[ok_idx]], 3)
-        self._centroid_op = sp.csr_matrix((vals, (rows, cols)), shape=(self.n_components, self.n))
+        # every vertex belongs to one component: one entry per vertex (its corners' area shares
+        # summed by a bincount), assembled as CSC without duplicates to sum
+        w = np.bincount(F[ok_idx].reshape(-1), minlength=self.n,
+                        weights=np.repeat(area[ok_idx] / 3.0 / comp_area[tri_comp[ok_idx]], 3))
+        cols = np.flatnonzero(self.supported & (w != 0))
+        indptr = np.zeros(self.n + 1, dtype=np.int64)
+        indptr[cols + 1] = 1
+        self._centroid_op = sp.csc_matrix((w[cols], self.components[cols], np.cumsum(indptr)),
+                                          shape=(self.n_components, self.n)).tocsr()
         self.reference_centroids = self._centroid_op @ V
 
     def _setup_pins(self, pinned):
@@ -380,6 +423,12 @@ class _TransferSystem:
         c0 = np.zeros((m, nj, 3))
         c0[self.unpaired] = np.transpose(P[self.unpaired], (0, 2, 1))
         self._b0 = self._At_f @ c0.reshape(m * nj, 3)
+        self._b0_rows = np.flatnonzero(np.any(self._b0 != 0, axis=1))
+        # the rows of K_fx that are not empty (the free neighbours of fixed unknowns): the
+        # fixed values change only those rows of a right-hand side
+        K_fx = self._split.K_fx
+        self._fx_rows = np.flatnonzero(np.diff(K_fx.indptr)) if len(self._fixed) else np.zeros(0, np.int64)
+        self._K_fx_rows = K_fx[self._fx_rows]
         self.system_size = Nf
 
     @property
@@ -417,28 +466,51 @@ class _TransferSystem:
         nj, m = self._nj, self.m
         inv_s, _ = invert_frames(triangle_frames(Vs, Fs))
         Q = np.einsum("kab,kbj->kaj", inv_s[ps], self._P[pt])  # (K, 3, nj): S P = Vtilde_s Q
-        rows = (pt[:, None] * nj + np.arange(nj)[None, :])  # (K, nj)
-        # Coefficients on source vertices a, b, c and on the source fourth-vertex offset.
-        r = np.concatenate([rows.reshape(-1)] * 3)
+        # C (m nj, n_s + m_s): coefficients on the source vertices a, b, c and on the source
+        # fourth-vertex offset (columns n_s + triangle), one COO assembly (int32 indices when
+        # they fit) instead of two matrices and their side-by-side copy
+        idx = np.int32 if max(m * nj, len(Vs) + len(Fs)) < 2 ** 31 - 1 else np.int64
+        rows = (pt[:, None] * nj + np.arange(nj)[None, :]).astype(idx).reshape(-1)  # (K nj,)
         cvals = np.concatenate([(-Q[:, 0, :] - Q[:, 1, :]).reshape(-1), Q[:, 0, :].reshape(-1),
-                                Q[:, 1, :].reshape(-1)])
-        ccols = np.concatenate([np.repeat(Fs[ps, i], nj) for i in range(3)])
-        C1 = sp.csr_matrix((cvals, (r, ccols)), shape=(m * nj, len(Vs)))
-        C2 = sp.csr_matrix((Q[:, 2, :].reshape(-1), (rows.reshape(-1), np.repeat(ps, nj))),
-                           shape=(m * nj, len(Fs)))
-        self._B1 = (self._At_f @ C1).tocsr()
-        self._B2 = (self._At_f @ C2).tocsr()
+                                Q[:, 1, :].reshape(-1), Q[:, 2, :].reshape(-1)])
+        ccols = np.concatenate([np.repeat(Fs[ps, i].astype(idx), nj) for i in range(3)]
+                               + [np.repeat((len(Vs) + ps).astype(idx), nj)])
+        del Q
+        C = sp.csr_matrix((cvals, (np.tile(rows, 4), ccols)), shape=(m * nj, len(Vs) + len(Fs)))
+        del cvals, ccols, rows
+        # B1 (on the source vertices) and B2 (on the fourth-vertex offsets) side by side: one
+        # product per batch; _B1/_B2 are column blocks of it, made on request
+        self._B = (self._At_f @ C).tocsr()
+        del C
+        self._B.sort_indices()
+        self._B_split = None
         self._setup_source_displacements()
         self._source_rhs_ready = True
         # one-off (first transfer() call), reported apart from the per-frame cost
         self.timings["prepare"] = time.perf_counter() - t_prepare
+
+    def _source_blocks(self):
+        """(B1 (Nf, n_s), B2 (Nf, m_s)): the column blocks of the precomputed ``_B``."""
+        if self._B_split is None:
+            ns = len(self.source_vertices)
+            B = self._B.tocsc()
+            self._B_split = (B[:, :ns].tocsr(), B[:, ns:].tocsr())
+        return self._B_split
+
+    @property
+    def _B1(self):
+        return self._source_blocks()[0]
+
+    @property
+    def _B2(self):
+        return self._source_blocks()[1]
 
     def _setup_source_displacements(self):
         """Operator D (components, n_s): centroid of paired source triangles (reference areas)."""
         Vs, Fs = self.source_vertices, self.source_triangles
         a_s = triangle_areas(Vs, Fs)
         # Each source triangle paired with a component counts once, however many pairs it has.
-        key = np.unique(self.components[self.target_triangles[self.pairs[:, 1], 0]] * len(Fs) + self.pairs[:, 0])
+        key = _sorted_unique(self.components[self.target_triangles[self.pairs[:, 1], 0]] * len(Fs) + self.pairs[:, 0])
         comp, ps = key // len(Fs), key % len(Fs)
         rows = np.repeat(comp, 3)
         cols = Fs[ps].reshape(-1)
@@ -485,20 +557,36 @@ class _TransferSystem:
             X[where] = uniq.transpose(1, 0, 2).reshape(len(self.user_pinned), 3 * k)
         return X
 
-    def _solve_free(self, b, k, pinned_positions=None):
-        """The back-substitution for right-hand sides b (Nf, 3k): ``(x_free (Nf, 3k), x_fixed
-        (n_fixed, 3k))``. Adds its time to ``timings["solve"]`` (thread-safe enough: two threads
-        only ever add to it, a rare lost update makes the figure slightly low)."""
+    def _solve_free(self, b, k, pinned_positions=None, into=None):
+        """The back-substitution for right-hand sides b (Nf, 3k), which it may overwrite:
+        ``(x_free (Nf, 3k), x_fixed (n_fixed, 3k))``. ``into``: an optional (N, 3k) array of
+        every unknown; when the free unknowns are its first rows the solutions are written
+        there (``x_free`` is then that view: no copy). Adds its time to ``timings["solve"]``
+        (thread-safe enough: two threads only ever add to it, a rare lost update makes the
+        figure slightly low)."""
         t0 = time.perf_counter()
         x_fixed = self._pinned_values(pinned_positions, k)
-        x_free = self._factor.solve(self._split.reduce(b, x_fixed))
+        if len(self._fx_rows):  # only the rows coupled to a fixed unknown change (in place)
+            b[self._fx_rows] -= self._K_fx_rows @ x_fixed
+        factor = self._factor.result() if isinstance(self._factor, BackgroundFactor) else self._factor
+        if into is not None and self._split.free_is_prefix and getattr(factor, "solves_into", False):
+            x_free = factor.solve(b, out=into[:len(self._free)])
+        else:
+            x_free = factor.solve(b)
         self.timings["solve"] = self.timings.get("solve", 0.0) + (time.perf_counter() - t0)
         return x_free, x_fixed
 
-    def _unplaced(self, x_free, x_fixed, k):
+    def _unplaced(self, x_free, x_fixed, k, X=None):
         """(n, 3k) vertices from a solution: the fixed unknowns (user and internal pins) at their
-        values, loose vertices at the reference, each component right up to a translation."""
-        X = self._split.scatter(x_free, x_fixed, np.empty((self._n_unknowns(), 3 * k)))[: self.n]
+        values, loose vertices at the reference, each component right up to a translation.
+        ``X``: an optional (N, 3k) array to fill (x_free may already be its first rows)."""
+        if X is None:
+            X = np.empty((self._n_unknowns(), 3 * k))
+        if self._split.free_is_prefix and np.may_share_memory(x_free, X):
+            X[self._fixed] = x_fixed
+        else:
+            self._split.scatter(x_free, x_fixed, X)
+        X = X[: self.n]
         if len(self._loose):
             X[self._loose] = np.tile(self.target_vertices[self._loose], (1, k))
         return X
@@ -508,15 +596,18 @@ class _TransferSystem:
         return self._unplaced(*self._solve_free(b, k, pinned_positions), k)
 
     def _solve_rhs(self, b, k, pinned_positions, displacements, loose_displacement, out=None):
-        """Solve for right-hand sides b (Nf, 3k); returns (k, n, 3), written into ``out`` if given."""
-        x_free, x_fixed = self._solve_free(b, k, pinned_positions)
-        return self._place(x_free, x_fixed, k, displacements, loose_displacement, out)
+        """Solve for right-hand sides b (Nf, 3k) (overwritten); returns (k, n, 3), written into
+        ``out`` if given. The solution goes straight into a reused (N, 3k) scratch array."""
+        X = self._work.get("unknowns", (self._n_unknowns(), 3 * k))
+        x_free, x_fixed = self._solve_free(b, k, pinned_positions, into=X)
+        return self._place(x_free, x_fixed, k, displacements, loose_displacement, out, X)
 
-    def _place(self, x_free, x_fixed, k, displacements, loose_displacement, out=None):
+    def _place(self, x_free, x_fixed, k, displacements, loose_displacement, out=None, X=None):
         """The placement of a solution: every unknown, each component translated to its centroid
-        target; returns (k, n, 3), written into ``out`` if given."""
+        target; returns (k, n, 3), written into ``out`` if given. ``X``: the (N, 3k) array the
+        unknowns are gathered in (see :meth:`_unplaced`)."""
         t1 = time.perf_counter()
-        X = self._unplaced(x_free, x_fixed, k)
+        X = self._unplaced(x_free, x_fixed, k, X)
         # Place each free-floating component: area-weighted centroid at reference + displacement.
         target = np.tile(self.reference_centroids, (1, k))
         if displacements is not None:
@@ -531,7 +622,7 @@ class _TransferSystem:
             X[self._loose] += np.asarray(loose_displacement, dtype=np.float64).reshape(1, 3 * k)
         if out is None:
             out = np.empty((k, self.n, 3))
-        out[...] = X.reshape(self.n, k, 3).transpose(1, 0, 2)
+        _frames_major(X, self.n, k, out)
         self.timings["place"] = self.timings.get("place", 0.0) + time.perf_counter() - t1
         return out
 
@@ -607,21 +698,31 @@ class _TransferSystem:
             return pinned_positions if pinned_positions is None or np.ndim(pinned_positions) == 2 \
                 else np.asarray(pinned_positions)[start:start + kb]
 
-        def place(start, kb, d, g, solved):
-            self._place(*solved, kb, d, g, out=X[start:start + kb])
+        def place(start, kb, d, g, solved, U=None):
+            self._place(*solved, kb, d, g, out=X[start:start + kb], X=U)
             done[0] += kb
             if progress is not None:
                 progress(min(1.0, done[0] / len(Xs)), f"solved frame {done[0]} of {len(Xs)}")
 
-        starts = range(0, len(Xs), FRAME_BATCH)
+        self._batch = self._frames_per_batch()
+        starts = range(0, len(Xs), self._batch)
         # cholespy holds the GIL in its solves: a second thread would only add hand-overs
         if len(starts) < 2 or self._factor.name != "superlu":
             for start in starts:
                 b, d, g, kb = self._batch_rhs(Xs, start)
-                place(start, kb, d, g, self._solve_free(b, kb, pins(start, kb)))
+                U = self._work.get("unknowns", (self._n_unknowns(), 3 * kb))
+                place(start, kb, d, g, self._solve_free(b, kb, pins(start, kb), into=U), U)
         else:
             self._pipelined(Xs, starts, pins, place)
         return X[0] if single else X
+
+    def _frames_per_batch(self):
+        """Frames per batch of :meth:`transfer` (see ``_BATCH_BYTES``)."""
+        k = int(_BATCH_BYTES // (24.0 * max(self._n_unknowns(), 1)))
+        block = max(1, RHS_BLOCK // 3)
+        if k >= block:
+            k -= k % block
+        return max(1, min(FRAME_BATCH, k))
 
     def _checked_source_frames(self, source_frames):
         """(k, n_s, 3) float64 posed source vertices and whether one frame (n_s, 3) was given."""
@@ -636,19 +737,24 @@ class _TransferSystem:
         return Xs, single
 
     def _batch_rhs(self, Xs, start):
-        """Right-hand sides of the frames ``Xs[start:start + FRAME_BATCH]``: ``(b (Nf, 3kb),
+        """Right-hand sides of the frames ``Xs[start:start + batch]`` (``self._batch`` frames,
+        set by :meth:`transfer`): ``(b (Nf, 3kb),
         component displacements (kb, c, 3), global displacement (kb, 3), kb)``; adds to
         ``timings["rhs"]``."""
         t0 = time.perf_counter()
-        batch = Xs[start:start + FRAME_BATCH]
+        batch = Xs[start:start + self._batch]
         if self.source_map is not None:  # per batch: memory stays bounded
             batch = batch @ self.source_map.T
         kb, ns = len(batch), batch.shape[1]
-        cols_x = np.ascontiguousarray(batch.transpose(1, 0, 2)).reshape(ns, 3 * kb)
-        N = _fourth_vertex_offsets_columns(batch, self.source_triangles, self._work)  # (m_s, 3 kb)
-        b = self._B1 @ cols_x
-        b += self._B2 @ N
-        b.reshape(-1, kb, 3)[...] += self._b0[:, None, :]
+        # one sparse product b = [B1 B2] @ [Xs; Ns]: the stacked columns are written in place
+        # (source vertices, then the fourth-vertex offsets), and b is made in one pass
+        S = self._work.get("stacked", (ns + self.m_source, 3 * kb))
+        cols_x = S[:ns]
+        cols_x.reshape(ns, kb, 3)[...] = batch.transpose(1, 0, 2)
+        _fourth_vertex_offsets_columns(batch, self.source_triangles, self._work, out=S[ns:])
+        b = self._B @ S
+        if len(self._b0_rows):  # unpaired triangles' identity part: only the rows it touches
+            b.reshape(-1, kb, 3)[self._b0_rows] += self._b0[self._b0_rows, None, :]
         d = (self._D @ cols_x).reshape(self.n_components, kb, 3) - self._D_ref[:, None, :]
         g = (self._Dglobal @ cols_x).reshape(kb, 3) - self._Dglobal_ref
         self.timings["rhs"] = self.timings.get("rhs", 0.0) + time.perf_counter() - t0
@@ -661,7 +767,7 @@ class _TransferSystem:
         it also solves queued batches the worker has not started (SuperLU's solve is reentrant;
         cholespy's shares one workspace). Queued batches are bounded by _IN_FLIGHT_BYTES (at least
         one), so memory stays bounded on long shots."""
-        batch_bytes = 8.0 * self.system_size * 3 * min(FRAME_BATCH, len(Xs))
+        batch_bytes = 8.0 * self.system_size * 3 * min(self._batch, len(Xs))
         in_flight = int(max(1, min(_IN_FLIGHT, _IN_FLIGHT_BYTES // max(batch_bytes, 1.0))))
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="deformation-transfer-solve")
         queued = deque()
@@ -705,6 +811,8 @@ class TransferSolver(_TransferSystem):
     the rotation (``R S R^T``) and its centroid motion rotated and scaled (``s R d``); with it,
     pass ``motion_scale=1``. ``solve(gradients)`` takes gradients already in the target's frame.
     """
+
+    _FRAME_COLUMNS = 2
 
     def _n_unknowns(self):
         return self.n
