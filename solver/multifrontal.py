@@ -4,9 +4,10 @@ Why: the fitting matrix (fitted vertices + fourth vertices, neighbours sharing a
 refactored five times per fit. SuperLU and the bundled cholespy (reference BLAS) spend most
 of their time in slow dense kernels; here every front is factored with numpy's optimised dense
 Cholesky / triangular solve / GEMM. The fill-reducing order (``ordering="auto"``, issue 12) is
-SuperLU's minimum degree on A + A^T: one SuperLU factorization of the analysed values gives the
-order, the elimination tree and column counts (from its L) and the solves for those values; the
-fronts are small whole subtrees and relaxed supernodes above them. ``"nested_dissection"``
+SuperLU's minimum degree on A + A^T (from an incomplete factorization that keeps no fill: the order
+only); the elimination tree (a union-find over a minimum spanning tree) and the factor's column
+counts (the skeleton method, vectorised) are computed here; the fronts are small whole subtrees
+and relaxed supernodes above them. ``"nested_dissection"``
 (also the fallback): a geometric nested dissection (the unknowns have positions) whose tree is
 the elimination tree. The symbolic analysis is done once per sparsity pattern;
 ``factor(values)`` is numeric only.
@@ -300,57 +301,148 @@ def _supernodes(parent, cc, leaf=128, size=None):
     return np.asarray(out, np.int64)
 
 
-def _minimum_degree_plan(A):
-    """(order, bounds, None, lu) from SuperLU's minimum degree ordering of A + A^T, or None
-    when SuperLU could not factor A on its diagonal (the caller falls back to the dissection).
-
-    The ordering costs one SuperLU factorization of A; that factor (``lu``, of the values A
-    holds now) solves with A until the first numeric ``factor`` of other values. The etree and
-    column counts for the supernodes are read off its L; the exact structures are computed by
-    the symbolic analysis."""
+def _minimum_degree_order(A):
+    """SuperLU's minimum degree order of A + A^T (N,) (new position -> original unknown), or None
+    when SuperLU cannot give one. Taken from an incomplete factorization that drops every
+    off-diagonal entry (``spilu``: the same ``perm_c`` as a full ``splu``, about a third of its
+    time; the factor itself is thrown away)."""
     import scipy.sparse.linalg as spla
     N = A.shape[0]
     if N < 2:
         return None
     try:
-        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", options=dict(SymmetricMode=True),
-                       diag_pivot_thresh=0.0)
+        ilu = spla.spilu(A, permc_spec="MMD_AT_PLUS_A", drop_tol=1e300, fill_factor=1.0,
+                         options=dict(SymmetricMode=True), diag_pivot_thresh=0.0)
     except RuntimeError:
         return None
-    if not np.array_equal(lu.perm_r, lu.perm_c):
+    perm_c = np.asarray(ilu.perm_c, np.int64)
+    if perm_c.shape != (N,) or not np.array_equal(np.sort(perm_c), np.arange(N)):
         return None
-    keep = bool(np.all(lu.U.diagonal() > 0))       # positive pivots: A is positive definite
-    L = lu.L.tocsc()
-    order = np.argsort(lu.perm_c)            # new position -> original unknown
-    cc = np.diff(L.indptr)
-    ptr = L.indptr[:-1]
-    # etree parent: the smallest row below the diagonal of each column of L. SuperLU stores the
-    # (unit) diagonal first in every column; the rows of one column are otherwise unsorted.
-    if np.all(cc > 0) and np.array_equal(L.indices[ptr], np.arange(N)):
-        below = L.indices.copy()             # (its own index dtype: small)
-        below[ptr] = N
-    else:
-        below = np.where(L.indices > np.repeat(np.arange(N), cc), L.indices, N)
-    parent = np.full(N, N, np.int64)
-    has = cc > 0
-    parent[has] = np.minimum.reduceat(below, ptr[has])
-    parent[parent == N] = -1
-    cc = np.maximum(cc, 1)
-    del L, below, ptr
+    return np.argsort(perm_c)
+
+
+def _lower_rows(prow, pcol, N):
+    """The strictly lower part of the pattern (prow, pcol) (:func:`_permuted_lower`'s positions:
+    each once, sorted by column then row) as a CSR matrix (N, N) of int8 ones: row i holds its
+    columns k < i, increasing (a CSC matrix turned into CSR: a stable counting sort)."""
+    off = prow != pcol
+    r, c = prow[off], pcol[off]
+    return sp.csc_matrix((np.ones(r.size, np.int8), r, np.searchsorted(c, np.arange(N + 1))),
+                         shape=(N, N)).tocsr()
+
+
+def _etree(low):
+    """The elimination tree (N,) (parent, -1 at roots) of the symmetric pattern whose strictly
+    lower part is ``low`` (CSR, :func:`_lower_rows`).
+
+    Liu's rule (column i adopts the root of every subtree that holds one of its lower neighbours)
+    depends only on which of the vertices 0..i-1 are connected through vertices < i, so it is run
+    on a minimum spanning tree of the graph with edge weights max(i, k) (the same connectivity
+    below every threshold, N - 1 edges instead of nnz): scipy's spanning tree (the weights are
+    the row numbers, already in order), then one union-find pass with path compression."""
+    from scipy.sparse.csgraph import minimum_spanning_tree
+    N = low.shape[0]
+    rows = np.repeat(np.arange(1, N + 1, dtype=np.float64), np.diff(low.indptr))   # > 0: an edge
+    T = minimum_spanning_tree(sp.csr_matrix((rows, low.indices, low.indptr), shape=(N, N))).tocoo()
+    hi = np.maximum(T.row, T.col).astype(np.int64)
+    lo = np.minimum(T.row, T.col).astype(np.int64)
+    o = np.argsort(hi, kind="stable")
+    parent = [-1] * N
+    anc = list(range(N))
+    for k, i in zip(lo[o].tolist(), hi[o].tolist()):
+        r = k
+        while anc[r] != r:
+            r = anc[r]
+        while anc[k] != r:                            # path compression
+            anc[k], k = r, anc[k]
+        if r != i:
+            parent[r] = i
+            anc[r] = i
+    return np.asarray(parent, np.int64)
+
+
+def _column_counts(low, parent, size):
+    """Column counts (N,) of the Cholesky factor (diagonal included) of the symmetric pattern whose
+    strictly lower part is ``low`` (CSR, :func:`_lower_rows`), for a post-ordered elimination
+    tree ``parent`` (N,) with subtree sizes ``size`` (N,).
+
+    The skeleton method of Gilbert, Ng and Peyton, vectorised: the row subtree of row i is the
+    union of the tree paths from its leaves up to i; a neighbour k of row i (k < i, in post-order)
+    is a leaf when its subtree starts after every earlier neighbour's (a running maximum per
+    row); each leaf adds one to its path, each further leaf of the same row removes one at the
+    lowest common ancestor with the previous leaf (found by binary lifting), every column counts
+    itself, and the counts are the subtree sums of these differences."""
+    N = parent.size
+    j = np.arange(N, dtype=np.int64)
+    first = j - size + 1                              # first column of each subtree
+    ri = np.repeat(j, np.diff(low.indptr))
+    kc = low.indices.astype(np.int64)
+    key = ri * (N + 1) + first[kc] + 1                # per row: increasing k, first[k] in [0, N)
+    run = np.maximum.accumulate(key) if key.size else key
+    before = np.empty_like(run)
+    before[1:] = run[:-1]
+    if run.size:
+        starts = np.r_[True, ri[1:] != ri[:-1]]
+        before[starts] = ri[starts] * (N + 1)         # no earlier neighbour in the row
+    leaf = key > before
+    lr, lk = ri[leaf], kc[leaf]
+    delta = np.bincount(lk, minlength=N).astype(np.int64)
+    later = np.flatnonzero(np.r_[False, lr[1:] == lr[:-1]])
+    a, b = lk[later - 1], lk[later]                   # previous leaf < this leaf, same row
+    if a.size:
+        # binary lifting: the lowest ancestor of a whose label is >= b is the common ancestor
+        up = np.append(np.where(parent >= 0, parent, N), N)
+        levels = [up]
+        while not np.all(levels[-1][:-1] == N) and len(levels) < 64:
+            levels.append(levels[-1][levels[-1]])
+        for U in reversed(levels):
+            cand = U[a]
+            a = np.where(cand < b, cand, a)
+        delta -= np.bincount(parent[a], minlength=N)
+    nonroot = parent >= 0
+    nchild = np.bincount(parent[nonroot], minlength=N)
+    delta += nchild == 0                              # a leaf of the tree: its own diagonal
+    delta -= np.bincount(parent[nonroot], minlength=N)
+    cs = np.cumsum(delta)
+    return cs - np.where(first > 0, cs[np.maximum(first - 1, 0)], 0)
+
+
+def _minimum_degree_plan(A):
+    """(order, bounds, None, (src, prow, pcol)) from SuperLU's minimum degree ordering of A + A^T
+    (post-ordered), with :func:`_permuted_lower` of that order, or None when SuperLU gives none
+    (the caller falls back to the dissection).
+
+    The order comes from ``spilu`` (:func:`_minimum_degree_order`); the elimination tree, its
+    post-order and the column counts that size the supernodes are computed here
+    (:func:`_etree`, :func:`_column_counts`); the exact structures of the fronts are computed
+    by the symbolic analysis."""
+    order = _minimum_degree_order(A)
+    if order is None:
+        return None
+    N = A.shape[0]
+    j = np.arange(N)
+    inv = np.empty(N, np.int64)
+    inv[order] = j
+    src, prow, pcol = _permuted_lower(A, inv)
+    parent = _etree(_lower_rows(prow, pcol, N))
     size = _subtree_sizes(parent)
     nonroot = parent >= 0
-    j = np.arange(N)
-    # post-order: each subtree the range of columns ending at its root (SuperLU's order
-    # normally is one; otherwise re-ordered, an equivalent order with the same fill)
+    # post-order: each subtree the range of columns ending at its root (an equivalent order, the
+    # same fill; SuperLU's minimum degree order usually needs it)
     if not np.all(j[nonroot] - size[nonroot] >= (j - size)[parent[nonroot]]):
         post = _postorder(parent)
-        inv = np.empty(N, np.int64)
-        inv[post] = j
+        rank = np.empty(N, np.int64)
+        rank[post] = j
         order = order[post]
-        parent = np.where(parent[post] >= 0, inv[np.maximum(parent[post], 0)], -1)
-        cc = cc[post]                                 # (lu still solves with A as given)
+        parent = np.where(parent[post] >= 0, rank[np.maximum(parent[post], 0)], -1)
         size = size[post]                             # subtree sizes do not depend on labels
-    return order, _supernodes(parent, cc, size=size), None, (lu if keep else None)
+        # the lower triangle relabelled (a factor entry's row is an ancestor of its column:
+        # still below the diagonal), sorted again by column, then row
+        prow, pcol = rank[prow], rank[pcol]
+        o = np.argsort(pcol * N + prow)
+        src, prow, pcol = src[o], prow[o], pcol[o]
+    cc = _column_counts(_lower_rows(prow, pcol, N), parent, size)
+    return order, _supernodes(parent, cc, size=size), None, (src, prow, pcol)
 
 
 class MultifrontalCholesky:
@@ -359,10 +451,8 @@ class MultifrontalCholesky:
     A: scipy CSC (N, N), symmetric pattern, sorted indices; its ``data`` array layout is
     what ``factor`` expects. pos: (N, 3) positions of the unknowns (for the dissection; may be
     None with the minimum degree order). ordering: "auto" / "minimum_degree" (SuperLU's minimum
-    degree; falls back to the dissection when SuperLU pivots off the diagonal) or
-    "nested_dissection". ``self.ordering`` says which was used; ``self.first_factor``: the
-    SuperLU factor of A's own values while they are the ones factored (None for an indefinite
-    or not symmetric A).
+    degree; falls back to the dissection when SuperLU gives no order) or "nested_dissection".
+    ``self.ordering`` says which was used.
     """
 
     def __init__(self, A, pos=None, leaf=64, ordering="auto"):
@@ -372,15 +462,13 @@ class MultifrontalCholesky:
         self.N = N
         self.nnz = A.nnz
         self._plan = None  # the concurrent subtrees of factor(threads > 1), made on first use
-        order, bounds, parent = self._ordering(A, pos, leaf, ordering)
+        order, bounds, parent, lower = self._ordering(A, pos, leaf, ordering)
         self.perm = order
-        inv = np.empty(N, np.int64)
-        inv[order] = np.arange(N)
-        self._src, prow, pcol = _permuted_lower(A, inv)
-        if self.first_factor is not None and not self._symmetric(A):
-            # SuperLU factored A as stored: its solves are this class's (which reads the lower
-            # triangle, mirrored) only for a symmetric matrix
-            self.first_factor = self._first_data = None
+        if lower is None:
+            inv = np.empty(N, np.int64)
+            inv[order] = np.arange(N)
+            lower = _permuted_lower(A, inv)
+        self._src, prow, pcol = lower
         self._lower_cache = {}   # update size u -> its lower triangle's indices (_lower_entries)
         self._setup_fronts(prow, pcol, bounds, parent)
         # the factorization needs only the flat indices
@@ -388,30 +476,18 @@ class MultifrontalCholesky:
         self._factors = None
 
     def _ordering(self, A, pos, leaf, ordering):
-        """(order, bounds, parent or None) of the chosen fill-reducing ordering; sets
-        ``ordering``, ``first_factor`` and the values it factored."""
-        self.first_factor = self._first_data = None
+        """(order, bounds, parent or None, the permuted lower triangle or None) of the chosen
+        fill-reducing ordering; sets ``ordering``."""
         if ordering in ("auto", "minimum_degree"):
             plan = _minimum_degree_plan(A)
             if plan is not None:
-                order, bounds, parent, self.first_factor = plan
-                self._first_data = A.data.copy() if self.first_factor is not None else None
                 self.ordering = "minimum_degree"
-                return order, bounds, parent
+                return plan
         if pos is None:
             raise MeshError("the nested dissection ordering needs the unknowns' positions")
         self.ordering = "nested_dissection"
         acol = np.repeat(np.arange(A.shape[0], dtype=np.int64), np.diff(A.indptr))
-        return _dissection_plan(pos, A.indices.astype(np.int64), acol, leaf)
-
-    @staticmethod
-    def _symmetric(A):
-        """Whether A equals its transpose to round-off (1e-12 of its largest entry). SuperLU's
-        factor solves A as stored, this class the lower triangle mirrored: the same system up
-        to round-off then, also where a sparse product left an exact 0.0 on one side only of
-        an entry that is ~1e-17 on the other (the fitting matrices have a few dozen)."""
-        D = A - A.T
-        return D.nnz == 0 or abs(D).max() <= 1e-12 * abs(A).max()
+        return _dissection_plan(pos, A.indices.astype(np.int64), acol, leaf) + (None,)
 
     def _setup_fronts(self, prow, pcol, bounds, parent):
         """Per tree node (post-order) its front: the node's columns p0:p1 plus the rows below
@@ -521,14 +597,7 @@ class MultifrontalCholesky:
     def factor(self, data, threads=1):
         """Numeric factorization for values ``data`` (aligned with A.data). Fronts are
         column-major; only their lower triangles are formed and used. With threads > 1
-        the root's two largest subtrees are factored concurrently (LAPACK releases the GIL).
-        With the minimum degree ordering, values equal to the analysed matrix's reuse the
-        SuperLU factor the ordering made (no numeric work); other values drop it."""
-        if self.first_factor is not None:
-            if np.array_equal(np.asarray(data, dtype=np.float64), self._first_data):
-                self._factors = "first"
-                return self
-            self.first_factor = self._first_data = None
+        the root's two largest subtrees are factored concurrently (LAPACK releases the GIL)."""
         vals = np.asarray(data, dtype=np.float64)[self._src]
         updates = {}
         factors = [None] * len(self.nodes)
@@ -551,8 +620,6 @@ class MultifrontalCholesky:
         if self._factors is None:
             raise RuntimeError("factor() first")
         b = np.asarray(b, dtype=np.float64)
-        if isinstance(self._factors, str):            # the ordering's SuperLU factor
-            return self.first_factor.solve(np.ascontiguousarray(b))
         one = b.ndim == 1
         y = (b[:, None] if one else b)[self.perm].copy()
         self._substitute(y)

@@ -127,17 +127,15 @@ def test_midpoint_subdivided_fitting_system_matches_splu():
     assert np.abs(x - ref).max() <= 1e-7 * np.abs(ref).max()
 
 
-def test_minimum_degree_ordering_matches_the_dissection_and_reuses_its_first_factor():
+def test_minimum_degree_ordering_matches_the_dissection():
     """Issue 12: the default ordering is SuperLU's minimum degree (far less fill than the
-    geometric dissection on the fitting's wide stencil); its SuperLU factor solves the analysed
-    values, a new numeric factor the others. Truth: scipy's spsolve."""
+    geometric dissection on the fitting's wide stencil). Truth: scipy's spsolve."""
     from deformation_transfer.solver import multifrontal
     A, pos = _mesh_spd(3, 1e-2, 8)
     b = np.random.default_rng(9).normal(size=(A.shape[0], 2))
     md = MultifrontalCholesky(A, pos)
     nd = MultifrontalCholesky(A, pos, ordering="nested_dissection")
     assert md.ordering == "minimum_degree" and nd.ordering == "nested_dissection"
-    assert md.first_factor is not None
     ref = spla.spsolve(A, b)
     for mf in (md, nd):
         x = mf.factor(A.data).solve(b)
@@ -145,7 +143,6 @@ def test_minimum_degree_ordering_matches_the_dissection_and_reuses_its_first_fac
     A2 = A.copy()
     A2.setdiag(A2.diagonal() + 0.5)
     x2 = md.factor(A2.data).solve(b)
-    assert md.first_factor is None                      # other values: numeric factor
     np.testing.assert_allclose(A2 @ x2, b, atol=1e-9 * np.abs(b).max())
     # fronts: a partition of the columns into consecutive ranges, children before parents
     bounds = [(p0, p1) for p0, p1, *_ in md.nodes]
@@ -167,17 +164,49 @@ def test_minimum_degree_ordering_matches_the_dissection_and_reuses_its_first_fac
             assert rank[j] - size[j] >= rank[parent[j]] - size[parent[j]]
 
 
-def test_indefinite_or_one_sided_matrices_do_not_use_the_superlu_factor():
+@pytest.mark.parametrize("keep_upper", [1.0, 0.5])
+def test_elimination_tree_and_column_counts_against_superlu(keep_upper):
+    """The minimum degree plan's own symbolic analysis (issue 12: the elimination tree from a
+    spanning tree and a union-find, the column counts by the vectorised skeleton method) against
+    the structure of SuperLU's factor L of the same permuted matrix in its natural order (parent:
+    the first row below the diagonal of each column; counts: the entries of each column), on a
+    matrix with isolated unknowns and, for keep_upper < 1, entries stored on one side only."""
+    from deformation_transfer.solver import multifrontal
+    A, pos = _mesh_spd(3, 1e-2, 10)
+    if keep_upper < 1:
+        A = _one_sided(A, keep_upper, 11)
+    N = A.shape[0]
+    order, bounds, _, (src, prow, pcol) = multifrontal._minimum_degree_plan(A)
+    inv = np.empty(N, np.int64)
+    inv[order] = np.arange(N)
+    got = multifrontal._permuted_lower(A, inv)        # the plan's lower triangle is this order's
+    assert all(np.array_equal(g, w) for g, w in zip(got, (src, prow, pcol)))
+    S = sp.csc_matrix(abs(A) + abs(A.T))              # the union pattern, symmetric
+    B = S[order][:, order].tocsc()
+    L = spla.splu(B, permc_spec="NATURAL", diag_pivot_thresh=0.0,
+                  options=dict(SymmetricMode=True)).L.tocsc()
+    cc_true = np.diff(L.indptr)
+    below = np.where(L.indices > np.repeat(np.arange(N), cc_true), L.indices, N)
+    parent_true = np.minimum.reduceat(below, L.indptr[:-1])
+    parent_true[parent_true == N] = -1
+    low = multifrontal._lower_rows(prow, pcol, N)
+    parent = multifrontal._etree(low)
+    np.testing.assert_array_equal(parent, parent_true)
+    size = multifrontal._subtree_sizes(parent)
+    j = np.arange(N)
+    nonroot = parent >= 0
+    assert np.all(j[nonroot] - size[nonroot] >= (j - size)[parent[nonroot]])   # post-ordered
+    np.testing.assert_array_equal(multifrontal._column_counts(low, parent, size), cc_true)
+    assert bounds[0] == 0 and bounds[-1] == N and np.all(np.diff(bounds) > 0)
+
+
+def test_indefinite_matrix_is_a_clear_error_with_either_ordering():
     A, pos = _mesh_spd(2, 1.0, 0)
     A = A.copy()
     A.setdiag(-A.diagonal())
-    mf = MultifrontalCholesky(A, pos)
-    assert mf.first_factor is None
-    with pytest.raises(MeshError, match="positive definite"):
-        mf.factor(A.data)
-    A, pos = _mesh_spd(3, 1e-2, 4)
-    B = _one_sided(A, 0.5, 5)
-    assert MultifrontalCholesky(B, pos).first_factor is None
+    for ordering in ("minimum_degree", "nested_dissection"):
+        with pytest.raises(MeshError, match="positive definite"):
+            MultifrontalCholesky(A, pos, ordering=ordering).factor(A.data)
 
 
 @pytest.mark.parametrize("one_sided", [0.0, 0.3])
