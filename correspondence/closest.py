@@ -19,7 +19,11 @@ radius: small triangles with a small one, the few big ones with a big one. The c
 after the ball and plane bounds are evaluated exactly (``closest_points_fast``, bit-identical to
 ``closest_points_on_triangles``) in bounded blocks. Warm start: each point's candidate
 set (with a margin) is kept; a later query whose point stays inside that ball reuses it, with no
-tree search (the fit's later passes and its final measurement move the points little).
+tree search (the fit's later passes and its final measurement move the points little). With each
+cached pair goes a lower bound of its distance (the exact distance where it was evaluated, else
+the ball or plane bound), lowered by how far the point has moved since: a pair whose bound is
+beyond the best distance so far is skipped unread, so the settled passes evaluate little more
+than the previous answer's neighbours.
 
 Shapes: V (n, 3), F (m, 3); queries P (p, 3), normals (p, 3); answers Q (p, 3), tri (p,)
 int64 (-1 = none), dist (p,) (inf = none). Zero-area triangles are never answers.
@@ -264,7 +268,7 @@ class SurfaceIndex:
         self.n_tree_queries = 0
         self.n_neighbours = 0
         self.n_samples = ids.size
-        self._cache = None       # (anchors (p, 3), rho (p,), ptr (p + 1,), balls): see query
+        self._cache = None       # (P, anchors (p, 3), rho (p,), ptr (p + 1,), balls, lb): see query
 
     # ---------------------------------------------------------------- evaluation
     def _eval(self, P, tris, Np, cos_min):
@@ -297,19 +301,24 @@ class SurfaceIndex:
 
     def _update_pairs(self, rws, t_, P, Np, cos_min, Q, tri, dist):
         """Evaluate candidate pairs (point rws, triangle t_) (each pair at most once); keep
-        improvements (smaller distance, or the same distance and a smaller triangle id)."""
+        improvements (smaller distance, or the same distance and a smaller triangle id).
+        Returns a lower bound (r,) of each pair's distance whatever the normals: the exact
+        distance where it was evaluated, else the distance to the triangle's plane."""
         bound = dist[rws] * _INFLATE + self.slack
         nrm = self.normals[t_]
         # a triangle whose plane is already farther than the best distance cannot be closer
-        near = np.abs(np.einsum("ij,ij->i", nrm, P[rws] - self.A[t_])) <= bound
+        lower = np.abs(np.einsum("ij,ij->i", nrm, P[rws] - self.A[t_]))
+        near = lower <= bound
         if Np is not None:
             near &= np.einsum("ij,ij->i", nrm, Np[rws]) > cos_min
-        rws, t_ = rws[near], t_[near]
+        sel = np.flatnonzero(near)
+        rws, t_ = rws[sel], t_[sel]
         if rws.size == 0:
-            return
+            return lower
         Pr = P[rws]
         Qc = closest_points_fast(Pr, self.A[t_], self.B[t_], self.C[t_])
         d = np.sqrt(((Pr - Qc) ** 2).sum(1))
+        lower[sel] = np.maximum(lower[sel], d)
         # per point: the smallest distance, then among those the smallest triangle id; it
         # replaces the current answer when closer, or as close with a smaller id
         best = dist.copy()
@@ -323,6 +332,7 @@ class SurfaceIndex:
         dist[w] = d[win]
         tri[w] = t_[win]
         Q[w] = Qc[win]
+        return lower
 
     # ---------------------------------------------------------------- queries
     def query(self, P, normals=None, max_angle_deg=90.0, k=8, hint=None, max_k=None):
@@ -360,13 +370,14 @@ class SurfaceIndex:
         new_rho = np.full(p, -np.inf)
         hits = np.zeros(0, np.int64)
         if cache is not None:
-            anchor, rho, ptr, balls = cache
+            P_last, anchor, rho, ptr, balls, lb = cache
             moved = np.sqrt(((P[found] - anchor[found]) ** 2).sum(1))
             hit = dist[found] * _INFLATE + self.slack + moved <= rho[found]
             hits = found[hit]
             found = found[~hit]
             if hits.size:
-                self._from_cache(hits, ptr, balls, P, Np, cos_min, Q, tri, dist)
+                step = np.sqrt(((P[hits] - P_last[hits]) ** 2).sum(1))
+                self._from_cache(hits, step, ptr, balls, lb, P, Np, cos_min, Q, tri, dist)
                 new_anchor[hits] = anchor[hits]
                 new_rho[hits] = rho[hits]
         found = found[np.argsort(dist[found], kind="stable")]
@@ -414,7 +425,7 @@ class SurfaceIndex:
         """The cache for the next query: the kept candidate sets of the warm-start hits, the
         fresh sets of the others (none when they would exceed _CACHE_PAIRS pairs)."""
         p = P.shape[0]
-        rows_f, anchor_f, rho_f, cnt_f, balls_f = fresh
+        rows_f, anchor_f, rho_f, cnt_f, balls_f, lb_f = fresh
         new_anchor[rows_f] = anchor_f
         new_rho[rows_f] = rho_f
         cnt = np.zeros(p, np.int64)
@@ -423,30 +434,33 @@ class SurfaceIndex:
         fresh_start = np.zeros(p, np.int64)
         fresh_start[rows_f] = np.cumsum(cnt_f) - cnt_f
         if cache is not None and hits.size:
-            ptr = cache[2]
+            ptr = cache[3]
             cnt[hits] = ptr[hits + 1] - ptr[hits]
             src[hits] = ptr[hits]
-        src[rows_f] = fresh_start[rows_f] + (0 if cache is None else cache[3].size)
-        pool = balls_f if cache is None else np.concatenate([cache[3], balls_f])
+        src[rows_f] = fresh_start[rows_f] + (0 if cache is None else cache[4].size)
+        pool = balls_f if cache is None else np.concatenate([cache[4], balls_f])
+        lb_pool = lb_f if cache is None else np.concatenate([cache[5], lb_f])
         total = int(cnt.sum())
         if total <= self._CACHE_PAIRS:
             nptr = np.r_[0, np.cumsum(cnt)]
             pos = np.arange(total) - np.repeat(nptr[:-1], cnt) + np.repeat(src, cnt)
-            self._cache = (P.copy(), new_anchor, new_rho, nptr, pool[pos])
+            self._cache = (P.copy(), new_anchor, new_rho, nptr, pool[pos], lb_pool[pos])
         else:
             self._cache = None
 
     def _cached_rows(self, P):
-        """The cache (anchors, rho, ptr, balls) as rows of P (p, 3), or None: row i of P is row
-        i of the previous query when both have as many points, else the previous query's row
-        at exactly the same position (a subset, e.g. the final measurement); rows without one
-        get rho = -inf (never a hit)."""
+        """The cache (previous points, anchors, rho, ptr, balls, lb) as rows of P (p, 3), or
+        None: row i of P is row i of the previous query when both have as many points, else the
+        previous query's row at exactly the same position (a subset, e.g. the final
+        measurement); rows without one get rho = -inf (never a hit). ``lb`` (aligned with
+        ``balls``): a lower bound of the distance from the row's previous point to the ball's
+        triangle."""
         if self._cache is None:
             return None
-        P_last, anchor, rho, ptr, balls = self._cache
+        P_last, anchor, rho, ptr, balls, lb = self._cache
         p = P.shape[0]
         if P_last.shape[0] == p:
-            return anchor, rho, ptr, balls
+            return P_last, anchor, rho, ptr, balls, lb
         if p == 0 or P_last.shape[0] == 0:
             return None
         key = np.dtype((np.void, 24))
@@ -460,42 +474,58 @@ class SurfaceIndex:
         nptr = np.r_[0, np.cumsum(cnt)]
         total = int(nptr[-1])
         pos = np.arange(total) - np.repeat(nptr[:-1], cnt) + np.repeat(ptr[src], cnt)
-        return (np.where(ok[:, None], anchor[src], np.nan), np.where(ok, rho[src], -np.inf),
-                nptr, balls[pos])
+        return (np.where(ok[:, None], P_last[src], np.nan), np.where(ok[:, None], anchor[src], np.nan),
+                np.where(ok, rho[src], -np.inf), nptr, balls[pos], lb[pos])
 
-    def _from_cache(self, hits, ptr, balls, P, Np, cos_min, Q, tri, dist):
+    def _from_cache(self, hits, step, ptr, balls, lb, P, Np, cos_min, Q, tri, dist):
         """Complete points ``hits`` from their cached candidate balls (the previous search's,
-        which cover every ball that can still be closer), in blocks of about _BLOCK pairs."""
+        which cover every ball that can still be closer), in blocks of about _BLOCK pairs.
+
+        step (h,): how far each point moved since the previous query. The cached lower bounds
+        ``lb`` of those points' pairs are updated in place to hold at the new positions: less the
+        step (a distance to a set moves no faster than the point), raised by the ball bound and
+        the plane distance or exact distance where those were computed. A pair whose bound
+        exceeds the best distance so far is skipped without touching its triangle."""
         cnt = ptr[hits + 1] - ptr[hits]
         csum = np.cumsum(cnt)
         s0 = 0
         while s0 < hits.size:
             base = csum[s0] - cnt[s0]
             e = max(s0 + 1, int(np.searchsorted(csum, base + self._BLOCK, side="right")))
-            h, c = hits[s0:e], cnt[s0:e]
+            h, c, st = hits[s0:e], cnt[s0:e], step[s0:e]
             s0 = e
             n = int(c.sum())
             if n == 0:
                 continue
             off = np.r_[0, np.cumsum(c)[:-1]]
             pos = np.arange(n) - np.repeat(off, c) + np.repeat(ptr[h], c)
-            b = balls[pos]
             rws = np.repeat(h, c)
-            diff = P[rws] - self.centre[b]
-            keep = (np.sqrt(np.einsum("ij,ij->i", diff, diff)) - self.radius[b]
-                    <= dist[rws] * _INFLATE + self.slack)
-            if keep.any():
-                self._update_pairs(rws[keep], self.ids[b[keep]], P, Np, cos_min, Q, tri, dist)
+            low = lb[pos] - np.repeat(st, c)
+            bound = dist[rws] * _INFLATE + self.slack
+            keep = np.flatnonzero(low <= bound)
+            pk, rk = pos[keep], rws[keep]
+            b = balls[pk]
+            diff = P[rk] - self.centre[b]
+            ball = np.sqrt(np.einsum("ij,ij->i", diff, diff)) - self.radius[b]
+            low[keep] = np.maximum(low[keep], ball)
+            now = keep[ball <= bound[keep]]
+            if now.size:
+                got = self._update_pairs(rws[now], self.ids[balls[pos[now]]], P, Np, cos_min,
+                                         Q, tri, dist)
+                low[now] = np.maximum(low[now], got)
+            lb[pos] = low
 
     def _block_candidates(self, rows, rho, P, Np, cos_min, Q, tri, dist):
         """One block of :meth:`_complete`: the size classes' balls near points ``rows`` (one
         tree-against-tree search per class), those passing the ball bound evaluated exactly;
-        returns (ki, kb, total): the (block row, ball) pairs within the margin rho (for the next
-        query's cache; None when there were none) and the number of neighbour pairs seen."""
+        returns (ki, kb, klb, total): the (block row, ball) pairs within the margin rho (for the
+        next query's cache; None when there were none) with a lower bound of their distance, and
+        the number of neighbour pairs seen."""
         rmax = float(rho[-1])
         pt = cKDTree(P[rows])
         total = 0
-        cand_r, cand_t, keep_i, keep_b = [], [], [], []
+        cand_r, cand_t, keep_i, keep_b, keep_lb, now_at = [], [], [], [], [], []
+        n_kept = 0
         for tree, members, Rc in self.classes:
             out = pt.sparse_distance_matrix(tree, (rmax + Rc) * _INFLATE + self.slack,
                                             output_type="ndarray")
@@ -507,19 +537,27 @@ class SurfaceIndex:
             b = members[out["j"]]
             lower = out["v"] - self.radius[b]
             del out
-            # cached for the next query: within the margin
-            near = lower <= rho[i]
-            keep_i.append(i[near])
-            keep_b.append(b[near])
             # evaluated now: the ball bound |p - c_t| - R_t <= the best distance
             rws = rows[i]
             now = lower <= dist[rws] * _INFLATE + self.slack
+            # cached for the next query: within the margin (and those evaluated now)
+            near = (lower <= rho[i]) | now
+            kept = np.flatnonzero(near)
+            keep_i.append(i[kept])
+            keep_b.append(b[kept])
+            keep_lb.append(lower[kept])
+            now_at.append(n_kept + np.flatnonzero(now[kept]))
+            n_kept += kept.size
             cand_r.append(rws[now])
             cand_t.append(self.ids[b[now]])
         if not cand_r:
-            return None, None, total
-        self._update_pairs(np.concatenate(cand_r), np.concatenate(cand_t), P, Np, cos_min, Q, tri, dist)
-        return np.concatenate(keep_i), np.concatenate(keep_b), total
+            return None, None, None, total
+        klb = np.concatenate(keep_lb)
+        at = np.concatenate(now_at)
+        got = self._update_pairs(np.concatenate(cand_r), np.concatenate(cand_t), P, Np, cos_min,
+                                 Q, tri, dist)
+        klb[at] = np.maximum(klb[at], got)
+        return np.concatenate(keep_i), np.concatenate(keep_b), klb, total
 
     def _complete(self, rows_all, P, Np, cos_min, Q, tri, dist):
         """Every triangle that could be closer than the current answers of points rows_all
@@ -528,12 +566,13 @@ class SurfaceIndex:
         them come back from one tree-against-tree search (with their distances); those passing
         the ball bound are evaluated exactly, and those within the margin are returned as the
         points' candidate sets for the next query: (rows, anchors (r, 3), radii rho (r,),
-        counts (r,), balls (sum of counts,)), grouped by row in the order of rows."""
+        counts (r,), balls (sum of counts,), lower bounds of the pairs' distances (sum of
+        counts,)), grouped by row in the order of rows."""
         d_all = dist[rows_all]
         r_min = self.classes[0][2]
         step = max(1, min(4096, self._BLOCK // 256))   # first block: ~256 candidates a point
         s0 = 0
-        out_rows, out_cnt, out_balls = [], [], []
+        out_rows, out_cnt, out_balls, out_lb = [], [], [], []
         rho_all = d_all * (1.0 + self._MARGIN) + r_min
         while s0 < rows_all.size:
             # the block: at most `step` points whose distances are within 30 % (+ r_min)
@@ -544,11 +583,12 @@ class SurfaceIndex:
             rows = rows_all[s0:e]
             rho = rho_all[s0:e]
             s0 = e
-            ki, kb, total = self._block_candidates(rows, rho, P, Np, cos_min, Q, tri, dist)
+            ki, kb, klb, total = self._block_candidates(rows, rho, P, Np, cos_min, Q, tri, dist)
             self.n_neighbours += total
             if ki is not None:
                 o = np.argsort(ki, kind="stable")
                 out_balls.append(kb[o])
+                out_lb.append(klb[o])
                 out_cnt.append(np.bincount(ki, minlength=rows.size))
             else:
                 out_cnt.append(np.zeros(rows.size, np.int64))
@@ -557,7 +597,8 @@ class SurfaceIndex:
             step = int(min(65536, max(1, rows.size * self._BLOCK / max(total, 1))))
         if not out_rows:
             z = np.zeros(0, np.int64)
-            return z, np.zeros((0, 3)), np.zeros(0), z, z
+            return z, np.zeros((0, 3)), np.zeros(0), z, z, np.zeros(0)
         rows = np.concatenate(out_rows)
         return (rows, P[rows].copy(), rho_all, np.concatenate(out_cnt).astype(np.int64),
-                np.concatenate(out_balls) if out_balls else np.zeros(0, np.int64))
+                np.concatenate(out_balls) if out_balls else np.zeros(0, np.int64),
+                np.concatenate(out_lb) if out_lb else np.zeros(0))

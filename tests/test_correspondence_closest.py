@@ -82,6 +82,57 @@ def test_warm_start_between_passes_changes_no_answer():
     np.testing.assert_array_equal(ds, df)
 
 
+def test_cached_lower_bounds_over_many_small_passes_change_no_answer():
+    """Issue 12: each cached (point, triangle) pair carries a lower bound of its distance (exact
+    where evaluated), lowered by each move; a pair beyond the best distance is skipped. Many small
+    moves (the bounds decay pass after pass), the normal test switched on and off between passes
+    (the bounds are geometric), points jumping onto the surface and a subset query followed by
+    the full set again: every pass equals a fresh index's answer and the brute force, and the
+    settled passes evaluate fewer pairs than the first warm one."""
+    from deformation_transfer.correspondence import closest
+    V, F = _scan_sphere(2)
+    rng = np.random.default_rng(5)
+    P = rng.normal(size=(160, 3))
+    P *= (rng.uniform(0.9, 1.1, 160) / np.linalg.norm(P, axis=1))[:, None]
+    N = P + rng.normal(size=P.shape) * 0.2
+    warm = SurfaceIndex(V, F)
+    evaluated = []                                    # pairs evaluated by each warm query
+    real = closest.closest_points_fast
+    counting_on = [False]
+
+    def counting(Pq, A, B, C):
+        if counting_on[0]:
+            evaluated[-1] += len(Pq)
+        return real(Pq, A, B, C)
+
+    closest.closest_points_fast = counting
+    try:
+        tri = None
+        for k in range(12):
+            step = 3e-3 if k < 10 else 0.0
+            P = P + rng.normal(size=P.shape) * step
+            if k == 6:
+                P[:10] = V[F[:10]].mean(axis=1)               # onto the surface: ties
+            normals = N if k % 3 != 2 else None
+            evaluated.append(0)
+            counting_on[0] = True
+            Qw, tw, dw = warm.query(P, normals, hint=tri)
+            counting_on[0] = False
+            Qf, tf, df = SurfaceIndex(V, F).query(P, normals)
+            np.testing.assert_array_equal(tw, tf)
+            np.testing.assert_array_equal(dw, df)
+            np.testing.assert_array_equal(Qw, Qf)
+            np.testing.assert_array_equal(tw, _brute(P, V, F, normals)[1])
+            tri = tw
+            if k == 8:                                        # a subset, then all points again
+                sub = np.arange(0, 160, 4)
+                ts = warm.query(P[sub], None, hint=tri[sub])[1]
+                np.testing.assert_array_equal(ts, _brute(P[sub], V, F)[1])
+    finally:
+        closest.closest_points_fast = real
+    assert evaluated[10] < evaluated[1]               # both with the normal test
+
+
 def test_fast_evaluation_is_bit_identical_to_the_reference():
     rng = np.random.default_rng(3)
     k = 3000
