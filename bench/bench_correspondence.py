@@ -12,8 +12,9 @@ triangulation of issue 3. The default fit settles (FitSettings.settle); --thesis
 after the fixed schedule.
 
 Prints the best of --repeat runs (default 3; the machine is shared). "factor" of
-iteration 0 is the multifrontal symbolic analysis (done once per fit): SuperLU's minimum degree
-ordering, whose factorization also solves that first step, and the fronts' structures.
+iteration 0 is the multifrontal symbolic analysis (done once per fit: SuperLU's minimum degree
+ordering, the elimination tree, column counts and the fronts' structures) plus that step's
+numeric factorization.
 
 Targets on the 2-core development machine: horse (8,400 v / 16,800 t) -> camel
 (22,000 / 44,000) <= 3 s; cat (7,200 / 14,400) -> lion (5,000 / 10,000) <= 1.5 s.
