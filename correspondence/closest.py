@@ -561,3 +561,110 @@ class SurfaceIndex:
         rows = np.concatenate(out_rows)
         return (rows, P[rows].copy(), rho_all, np.concatenate(out_cnt).astype(np.int64),
                 np.concatenate(out_balls) if out_balls else np.zeros(0, np.int64))
+
+
+# ---------------------------------------------------------------------------------------------
+# Near-surface closest points (issue 14): a local, approximate query for the coarse-to-fine
+# fit's full-resolution passes, where every query point is already close to a dense surface.
+# Kept apart from SurfaceIndex (exact, any distance) on purpose.
+
+class NearbySurface:
+    """Closest points among the triangles with the ``k`` nearest centroids (issue 14).
+
+    V: (n, 3), F: (m, 3); ``triangles``: optional (t,) ids of the triangles to index (default
+    every triangle); zero-area ones are always left out. ``workers``: threads of the cKDTree
+    queries.
+
+    For a point near a surface whose triangles are not much larger than their neighbours (the
+    coarse-to-fine fit's refinement: points within a small fraction of a triangle of a dense
+    surface) the closest triangle's centroid is almost always among the few nearest, and a
+    missed one is a neighbour at about the same distance; the answer is never closer than the
+    exact one (``SurfaceIndex``) and equals it when the closest triangle is among the
+    candidates. Work: one k-nearest-neighbour query and k exact point-triangle evaluations per
+    point (n log n), in blocks of at most ``BLOCK`` (point, candidate) pairs (bounded memory).
+    A point with no normal-compatible candidate tries k x 4, up to ``max_k`` (then none).
+
+    Shapes as ``SurfaceIndex.query``: answers Q (p, 3), tri (p,) int64 ids into F (-1 = none),
+    dist (p,) (inf = none). Reusable by callers (the pairing): ``ids`` (t',) the indexed
+    triangles (``triangles`` less the zero-area ones), ``Fi`` (t', 3) their corners,
+    ``centroids`` (t', 3) (``V[Fi].mean(axis=1)``, as ``pairing.pair_triangles``), ``tree``
+    (their cKDTree), ``unit_normals`` (t', 3).
+    """
+
+    BLOCK = 1 << 18
+    MAX_K = 256
+
+    def __init__(self, V, F, triangles=None, workers=2):
+        V = np.asarray(V, dtype=np.float64)
+        F = np.asarray(F, dtype=np.int64)
+        ids = np.arange(F.shape[0]) if triangles is None else np.asarray(triangles, dtype=np.int64)
+        Fi = F[ids]
+        a = V[Fi[:, 0]]
+        c = np.cross(V[Fi[:, 1]] - a, V[Fi[:, 2]] - a)
+        cn = np.sqrt(np.einsum("ij,ij->i", c, c))
+        ok = cn > 0
+        if not ok.any():
+            raise CorrespondenceError("surface has no triangle with non-zero area")
+        if not ok.all():
+            ids, Fi, c, cn = ids[ok], Fi[ok], c[ok], cn[ok]
+        self.V = V
+        self.ids = ids
+        self.Fi = Fi
+        self.unit_normals = c / cn[:, None]
+        del c
+        self.centroids = V[Fi].mean(axis=1)            # as pairing.pair_triangles
+        self.workers = int(workers)
+        self.tree = cKDTree(self.centroids)
+
+    def query(self, P, normals=None, max_angle_deg=90.0, k=8, max_k=None):
+        """Closest points of P (p, 3) among each point's candidates (class docstring), with the
+        normal test of ``SurfaceIndex.query`` when ``normals`` (p, 3) are given (a zero or
+        non-finite normal: no closest point). Returns (Q (p, 3), tri (p,), dist (p,))."""
+        P = np.asarray(P, dtype=np.float64)
+        p = P.shape[0]
+        Np = None if normals is None else np.asarray(normals, dtype=np.float64)
+        cos_min = 0.0 if max_angle_deg == 90.0 else float(np.cos(np.radians(max_angle_deg)))
+        Q = P.copy()
+        tri = np.full(p, -1, dtype=np.int64)
+        dist = np.full(p, np.inf)
+        nt = self.ids.size
+        cap = min(nt, int(self.MAX_K if max_k is None else max_k))
+        pending = np.arange(p)
+        if Np is not None:
+            pending = np.flatnonzero(np.all(np.isfinite(Np), axis=1) & np.any(Np != 0, axis=1))
+        kk = max(1, min(k, nt))
+        while pending.size:
+            step = max(1, self.BLOCK // kk)
+            for s0 in range(0, pending.size, step):
+                self._block(pending[s0:s0 + step], kk, P, Np, cos_min, Q, tri, dist)
+            if Np is None or kk >= cap:
+                break
+            pending = pending[tri[pending] < 0]
+            kk = min(cap, kk * 4)
+        return Q, tri, dist
+
+    def _block(self, rows, kk, P, Np, cos_min, Q, tri, dist):
+        """One block: the kk nearest centroids of points ``rows`` evaluated exactly."""
+        Pr = P[rows]
+        _, ci = self.tree.query(Pr, k=kk, workers=self.workers)
+        ci = ci.reshape(rows.size, kk)
+        t = ci.ravel()
+        Fi = self.Fi[t]
+        V = self.V
+        Pe = np.repeat(Pr, kk, axis=0)
+        q = closest_points_fast(Pe, V[Fi[:, 0]], V[Fi[:, 1]], V[Fi[:, 2]])
+        diff = Pe - q
+        d = np.sqrt(np.einsum("ij,ij->i", diff, diff)).reshape(rows.size, kk)
+        if Np is not None:
+            dots = np.einsum("ikc,ic->ik", self.unit_normals[ci], Np[rows])
+            d[dots <= cos_min] = np.inf
+        # the nearest candidate; equal distances go to the smallest triangle id
+        dmin = d.min(axis=1)
+        tie = np.where(d == dmin[:, None], ci, np.iinfo(np.int64).max)
+        j = np.argmax(tie == tie.min(axis=1)[:, None], axis=1)
+        r = np.arange(rows.size)
+        ok = np.isfinite(dmin)
+        sel = rows[ok]
+        dist[sel] = dmin[ok]
+        tri[sel] = self.ids[ci[r, j]][ok]
+        Q[sel] = q.reshape(rows.size, kk, 3)[r, j][ok]

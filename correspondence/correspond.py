@@ -21,7 +21,9 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None, co
     ``progress(fraction in [0, 1], message)``; exceptions it raises propagate.
     coarse: None = coarse-to-fine above ``multiresolution.COARSE_ABOVE`` fitted triangles
     (through a proxy, see multiresolution.py), False = always the direct fit, an int = the
-    proxy's triangle count (coarse-to-fine whenever the fitted mesh is larger).
+    proxy's triangle count (coarse-to-fine whenever the fitted mesh is larger). Unless False, a
+    fitted mesh onto an other mesh of more than ``multiresolution.OTHER_PROXY_ABOVE`` triangles
+    is fitted onto that mesh's proxy, then refined at full resolution (multiresolution.py).
 
     Returns a ``Correspondence`` (pairs, fitted vertices in the other mesh's frame and
     units, which mesh was fitted, coverage statistics, phase timings in seconds).
@@ -32,10 +34,12 @@ def fit_correspondence(Vs, Fs, Vt, Ft, markers, settings=None, progress=None, co
         progress(0.0, "checking meshes")
     fit = FitInputs(Vs, Fs, Vt, Ft, markers, settings)
     proxy = multiresolution.proxy_size(fit.Ff.shape[0], coarse)
-    if not proxy:
+    other = multiresolution.other_proxy_size(fit.Fo.shape[0], coarse)
+    if not proxy and not other:
         return fit_direct(fit, progress, t_start)
     corr = multiresolution.fit_coarse_to_fine(fit.Vs, fit.Fs, fit.Vt, fit.Ft, fit.M, fit.settings,
-                                              fit.fitted, proxy, progress, t_start)
+                                              fit.fitted, proxy, progress, t_start, other)
+    corr.timings["validate"] = fit.timings["validate"]
     # the orientation is the full meshes' (the proxy fit's own is of the proxies)
     orientation_stats, corr.orientation = orientation_record(fit.similarity, fit.Vs, fit.M,
                                                              fit.settings.orient)

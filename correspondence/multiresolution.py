@@ -43,17 +43,16 @@ from dataclasses import replace
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
 from .errors import CorrespondenceError
 from ..solver.gradients import invert_frames, triangle_frames
-from ..solver.mesh import (bounding_box_diagonal, degenerate_triangles, triangle_areas, triangle_quality,
-                           vertex_normals)
-from .geometry import SurfaceIndex
+from ..solver.mesh import (bounding_box_diagonal, degenerate_triangles, triangle_areas, triangle_normals,
+                           triangle_quality, vertex_normals)
+from .closest import NearbySurface
 from .fitting import FitInputs, fit_direct, fit_stats, fitted_markers, pair_fitted
 
-__all__ = ["COARSE_ABOVE", "PROXY_TRIANGLES", "proxy_size", "cluster_decimate",
+__all__ = ["COARSE_ABOVE", "PROXY_TRIANGLES", "proxy_size", "other_proxy_size", "cluster_decimate",
            "interpolation", "fit_coarse_to_fine"]
 
 # fitted triangles above which the fit goes through a proxy, and the proxy's size
@@ -119,17 +118,18 @@ def _clusters(V, nrm, comp, h):
 _NORMAL_SPREAD = 0.1      # largest normal variance in a cell before it is split
 
 
-def cluster_decimate(V, F, proxy_triangles, keep=None):
+def cluster_decimate(V, F, proxy_triangles, keep=None, normals=None):
     """Vertex-clustering proxy of (V (n,3), F (m,3)) with about ``proxy_triangles`` triangles.
 
     keep: (q,) vertex ids that must be proxy vertices (markers); each is the representative
-    of its own cluster. Returns (rep (c,) int64 vertex id representing each cluster, cluster
+    of its own cluster. normals: the mesh's vertex normals (n, 3) if the caller has them.
+    Returns (rep (c,) int64 vertex id representing each cluster, cluster
     (n,) int64 cluster of each vertex, Fc (mc,3) int64 proxy triangles in cluster ids).
     The proxy's reference vertices are V[rep] (a subset of the mesh's vertices).
     """
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64)
-    cid, count = _sized_clusters(V, F, proxy_triangles)
+    cid, count = _sized_clusters(V, F, proxy_triangles, normals)
     keep = np.unique(np.asarray([] if keep is None else keep, dtype=np.int64))
     if keep.size:
         cid, count = _split_marker_clusters(V, cid, count, keep)
@@ -137,14 +137,16 @@ def cluster_decimate(V, F, proxy_triangles, keep=None):
     return rep, cid, _proxy_faces(cid[F], count)
 
 
-def _sized_clusters(V, F, proxy_triangles):
+def _sized_clusters(V, F, proxy_triangles, nrm=None):
     """(cid (n,), count): normal-split grid clusters whose cell size h is tuned (a few rounds, the
-    count goes as 1/h^2) to give about proxy_triangles / 2 clusters (closed surface: T/2)."""
+    count goes as 1/h^2) to give about proxy_triangles / 2 clusters (closed surface: T/2).
+    nrm: the mesh's vertex normals (n, 3) when the caller has them."""
     n = V.shape[0]
-    nrm = vertex_normals(V, F)
+    nrm = vertex_normals(V, F) if nrm is None else nrm
     adj = sp.csr_matrix((np.ones(2 * F.shape[0]), (np.r_[F[:, 0], F[:, 1]], np.r_[F[:, 1], F[:, 2]])),
                         shape=(n, n))
     comp = connected_components(adj, directed=False)[1].astype(np.int64)
+    del adj
     used = np.zeros(n, bool)
     used[F.ravel()] = True
     area = float(triangle_areas(V, F).sum())
@@ -154,9 +156,9 @@ def _sized_clusters(V, F, proxy_triangles):
         h = bounding_box_diagonal(V) / max(want, 1) ** 0.5 or 1.0
     for _ in range(3):                                 # the count depends on h ~ 1/h^2
         cid, count = _clusters(V, nrm, comp, h)
-        got = max(int(np.unique(cid[used]).size), 1)
+        got = max(int(np.count_nonzero(np.bincount(cid[used], minlength=count))), 1)
         if abs(got - want) < 0.05 * want:
-            break
+            return cid, count
         h *= math.sqrt(got / want)
     return _clusters(V, nrm, comp, h)
 
@@ -212,30 +214,38 @@ def _proxy_faces(Fc, count):
 _MIN_QUALITY = 0.1
 
 
-def interpolation(V, F, Vc, Fc, fallback_linear):
+def interpolation(V, F, Vc, Fc, fallback_linear, normals=None):
     """Operator taking proxy positions to full-resolution positions.
 
     V (n,3), F (m,3): the full mesh (reference); Vc (c,3), Fc (mc,3): the proxy (reference).
-    fallback_linear (3,3): deformation used for a degenerate proxy triangle.
+    fallback_linear (3,3): deformation used for a degenerate proxy triangle. normals: the full
+    mesh's vertex normals (n, 3) if the caller has them.
     Returns a function ``apply(Xc (c,3)) -> (n,3)`` (barycentric combination of the proxy
     triangle's corners plus the offset from the proxy surface mapped by that triangle's
     deformation gradient) and the (n,) proxy triangle of each vertex.
+
+    Each vertex's proxy triangle is the normal-compatible one nearest to it among the proxy
+    triangles with the 8 nearest centroids (``closest.NearbySurface``: the vertices lie within
+    a fraction of a proxy triangle of the proxy surface); a vertex with none compatible takes
+    the nearest one whatever its normal.
     """
     usable = np.flatnonzero(~degenerate_triangles(Vc, Fc))   # barycentrics need an area
-    surf = SurfaceIndex(Vc, Fc[usable])
-    nrm = vertex_normals(V, F)
+    surf = NearbySurface(Vc, Fc, triangles=usable, workers=_WORKERS)
+    nrm = vertex_normals(V, F) if normals is None else normals
     Q, tri, _ = surf.query(V, nrm, 90.0)
     miss = tri < 0
     if miss.any():
         Q[miss], tri[miss], _ = surf.query(V[miss], None)
-    tri = usable[tri]
+    del surf
     A, B, C = Vc[Fc[tri, 0]], Vc[Fc[tri, 1]], Vc[Fc[tri, 2]]
     e1, e2, q = B - A, C - A, Q - A
-    d11 = (e1 * e1).sum(1)
-    d12 = (e1 * e2).sum(1)
-    d22 = (e2 * e2).sum(1)
-    q1 = (q * e1).sum(1)
-    q2 = (q * e2).sum(1)
+    del A, B, C
+    d11 = np.einsum("ij,ij->i", e1, e1)
+    d12 = np.einsum("ij,ij->i", e1, e2)
+    d22 = np.einsum("ij,ij->i", e2, e2)
+    q1 = np.einsum("ij,ij->i", q, e1)
+    q2 = np.einsum("ij,ij->i", q, e2)
+    del e1, e2, q
     den = d11 * d22 - d12 * d12
     good = den > 1e-300
     den = np.where(good, den, 1.0)
@@ -243,6 +253,7 @@ def interpolation(V, F, Vc, Fc, fallback_linear):
     l2 = np.where(good, (d11 * q2 - d12 * q1) / den, 0.0)
     W = np.stack([1.0 - l1 - l2, l1, l2], axis=1)            # (n, 3) barycentric
     offset = V - Q                                            # (n, 3)
+    del Q
     Rf = triangle_frames(Vc, Fc)
     poor = triangle_quality(Vc, Fc) < _MIN_QUALITY       # slivers: an ill-conditioned gradient
     Rf[poor] = np.eye(3)
@@ -266,56 +277,108 @@ def interpolation(V, F, Vc, Fc, fallback_linear):
     return apply, tri
 
 
-def _laplacian(F, n):
-    """Uniform graph Laplacian (n, n) CSR of the mesh edges."""
-    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-    e = np.sort(e, axis=1)
-    key = np.unique(e[:, 0] * np.int64(n) + e[:, 1])
-    i, j = key // n, key % n
+# cKDTree query threads of the full-resolution phases (-1: every core)
+_WORKERS = -1
+
+
+def _adjacency(F, n):
+    """The mesh's vertex adjacency (n, n) CSR (ones, each edge once per direction) and the degree
+    (n,) of each vertex: the graph Laplacian is ``diag(degree) - adjacency``."""
+    i = F.ravel()
+    j = F[:, [1, 2, 0]].ravel()
     A = sp.csr_matrix((np.ones(2 * i.size), (np.r_[i, j], np.r_[j, i])), shape=(n, n))
-    deg = np.asarray(A.sum(axis=1)).ravel()
-    return (sp.diags(deg) - A).tocsr()
+    A.sum_duplicates()
+    A.data[:] = 1.0
+    return A, np.diff(A.indptr).astype(np.float64)
+
+
+def _block_pcg(apply, B, dinv, iterations, rtol):
+    """Jacobi-preconditioned conjugate gradients on the columns of B (n, k) at once (one
+    sparse product per iteration for all columns): X (n, k) with ``apply(X) = B``; dinv (n,)
+    the inverse diagonal. Each column stops moving once its residual is below rtol of its
+    right-hand side (as ``scipy.sparse.linalg.cg``), after at most ``iterations``."""
+    X = np.zeros_like(B)
+    R = B.copy()
+    Z = dinv[:, None] * R
+    Pd = Z.copy()
+    rz = np.einsum("ij,ij->j", R, Z)
+    tol = rtol * np.sqrt(np.einsum("ij,ij->j", B, B))
+    active = np.sqrt(np.einsum("ij,ij->j", R, R)) > tol
+    for _ in range(iterations):
+        if not active.any():
+            break
+        AP = apply(Pd)
+        pap = np.einsum("ij,ij->j", Pd, AP)
+        alpha = np.where(active & (pap > 0), rz / np.where(pap > 0, pap, 1.0), 0.0)
+        X += alpha * Pd
+        R -= alpha * AP
+        active &= np.sqrt(np.einsum("ij,ij->j", R, R)) > tol
+        Z = dinv[:, None] * R
+        rz_new = np.einsum("ij,ij->j", R, Z)
+        beta = np.where(rz > 0, rz_new / np.where(rz > 0, rz, 1.0), 0.0)
+        Pd = Z + beta * Pd
+        rz = rz_new
+    return X
 
 
 def _refine(x, Ff, fixed, fixed_pos, surface, max_angle, passes, report):
     """Full-resolution closest-point passes with the cheap vertex solve (normalised units).
 
     x: (n,3) start positions (changed in place and returned); fixed: (q,) marker vertex ids
-    held at fixed_pos (q,3). Returns (x, tri of the last closest points, seconds per pass).
+    held at fixed_pos (q,3); surface: the other surface's ``NearbySurface``. Each pass solves
+    ``(H + lambda L + eps I) u = H (c - x)`` on the free vertices (u = 0 on the fixed ones).
+    Returns (x, tri of the last closest points, seconds per pass).
     """
     n = x.shape[0]
     x[fixed] = fixed_pos
     free = np.ones(n, bool)
     free[fixed] = False
-    fidx = np.flatnonzero(free)
-    Lap = _laplacian(Ff, n)[fidx][:, fidx].tocsr()
+    t0 = time.perf_counter()
+    adj, degree = _adjacency(Ff, n)
+    t_adj = time.perf_counter() - t0
     tri = None
     times = []
     for p in range(passes):
         report(p, passes)
         t0 = time.perf_counter()
         nrm = vertex_normals(x, Ff)
-        c, tri, _ = surface.query(x, nrm, max_angle, hint=tri)
-        has = (tri >= 0)[fidx].astype(np.float64)
-        A = (sp.diags(has + 1e-6) + REFINE_SMOOTH * Lap).tocsr()
-        Minv = 1.0 / A.diagonal()
-        pre = spla.LinearOperator(A.shape, matvec=lambda r: Minv * r.ravel(), dtype=np.float64)
-        rhs = has[:, None] * np.where(np.isfinite(c[fidx]), c[fidx] - x[fidx], 0.0)
-        for d in range(3):
-            try:
-                u, _ = spla.cg(A, rhs[:, d], M=pre, maxiter=_CG_ITERATIONS, rtol=1e-6)
-            except TypeError:  # scipy < 1.12 spells it tol
-                u, _ = spla.cg(A, rhs[:, d], M=pre, maxiter=_CG_ITERATIONS, tol=1e-6)
-            x[fidx, d] += u
-        times.append(time.perf_counter() - t0)
+        c, tri, _ = surface.query(x, nrm, max_angle)
+        del nrm
+        has = ((tri >= 0) & free).astype(np.float64)
+        rhs = np.where(np.isfinite(c), c - x, 0.0)
+        rhs *= has[:, None]
+        del c
+        shift = has + 1e-6
+        diag = shift + REFINE_SMOOTH * degree
+        dinv = np.where(free, 1.0 / diag, 0.0)
+        mask = free[:, None]
+
+        def apply(U):
+            U = np.where(mask, U, 0.0)        # u = 0 on the fixed vertices
+            out = shift[:, None] * U + REFINE_SMOOTH * (degree[:, None] * U - adj @ U)
+            out[~free] = 0.0
+            return out
+
+        x += _block_pcg(apply, rhs, dinv, _CG_ITERATIONS, 1e-6)
+        times.append(time.perf_counter() - t0 + (t_adj if p == 0 else 0.0))
     return x, tri, times
 
 
+def other_proxy_size(other_triangles, coarse=None):
+    """Triangles of the other mesh's proxy for the proxy fit (``OTHER_PROXY_TRIANGLES`` when it
+    has more than ``OTHER_PROXY_ABOVE``), or 0; coarse False: 0 (the direct fit)."""
+    if coarse is False:
+        return 0
+    return OTHER_PROXY_TRIANGLES if other_triangles > OTHER_PROXY_ABOVE else 0
+
+
 def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, progress=None,
-                       t_start=None):
+                       t_start=None, other_triangles=None):
     """The coarse-to-fine fit (module docstring). Arguments as ``fit_correspondence`` after
     its validation: meshes checked (float64 / int64), M (q,2) deduplicated markers, settings
-    validated, fitted "source" | "target", proxy_triangles > 0. Returns a Correspondence.
+    validated, fitted "source" | "target"; proxy_triangles: the fitted mesh's proxy size, 0 =
+    the fitted mesh itself is fitted (a small mesh onto a dense one); other_triangles: the other
+    mesh's proxy size, None = ``other_proxy_size``, 0 = none. Returns a Correspondence.
     """
 
     t_start = time.perf_counter() if t_start is None else t_start
@@ -329,18 +392,26 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
         Vf, Ff, Vo, Fo = Vs, Fs, Vt, Ft
     else:
         Vf, Ff, Vo, Fo = Vt, Ft, Vs, Fs
+    if other_triangles is None:
+        other_triangles = other_proxy_size(Fo.shape[0])
     fv, ov = fitted_markers(M, fitted, Vo)
     meshes = (Vs, Fs, Vt, Ft)
-    X, cc, (Vc, Fc) = _proxy_fit(meshes, M, settings, fitted, proxy_triangles, fv, ov, report, timings)
+    t0 = time.perf_counter()
+    deg_f = degenerate_triangles(Vf, Ff)
+    deg_o = degenerate_triangles(Vo, Fo)
+    timings["degenerate"] = time.perf_counter() - t0
+    X, cc, proxy_f, other_size = _proxy_fit(meshes, M, settings, fitted, proxy_triangles,
+                                            other_triangles, fv, ov, report, timings)
 
     # refinement and pairing in the normalised frame (as in the direct fit)
     t0 = time.perf_counter()
     center = 0.5 * (Vo.max(0) + Vo.min(0))
     L = bounding_box_diagonal(Vo)
     Vo_n = (Vo - center) / L
-    surface = SurfaceIndex(Vo_n, Fo)
+    surface = NearbySurface(Vo_n, Fo, triangles=np.flatnonzero(~deg_o), workers=_WORKERS)
     timings["surface_index"] = time.perf_counter() - t0
     x = (X - center) / L
+    del X
     x, tri, ptimes = _refine(
         x, Ff, fv, Vo_n[ov], surface, settings.max_normal_angle_deg, REFINE_PASSES,
         lambda p, P: report(0.65 + 0.2 * p / P, f"coarse-to-fine: full-resolution pass {p + 1}/{P}"))
@@ -351,41 +422,77 @@ def fit_coarse_to_fine(Vs, Fs, Vt, Ft, M, settings, fitted, proxy_triangles, pro
 
     report(0.87, "pairing triangles")
     t0 = time.perf_counter()
-    pairs = pair_fitted(x, Vo_n, fitted, Vs, Fs, Vt, Ft, settings)
+    pairs = _pair_full(x, Ff, deg_f, surface, Fo, fitted, Ft.shape[0], settings)
     timings["pairing"] = time.perf_counter() - t0
 
     report(0.95, "measuring the fit")
     corr = _coarse_correspondence(meshes, M, settings, fitted, x, tri, surface, (center, L), pairs,
-                                  fv, cc, (Vc, Fc), timings, t_start)
+                                  fv, cc, (proxy_f, other_size), deg_f, timings, t_start)
     report(1.0, "done")
     return corr
 
 
-def _proxy_fit(meshes, M, settings, fitted, proxy_triangles, fv, ov, report, timings):
-    """The direct fit of the fitted mesh's proxy (and of the other mesh's, when that is dense),
-    interpolated to the full fitted mesh. Returns (X (n_f, 3) in the other mesh's frame and units,
-    the proxy fit's Correspondence, (Vc, Fc) the fitted proxy)."""
+def _pair_full(x, Ff, deg_f, other, Fo, fitted, mt, settings):
+    """Triangle pairs (K, 2) at full resolution: the fitted mesh's positions x (n_f, 3) against
+    the other mesh (triangles Fo), whose centroids, unit normals and centroid tree come from its
+    ``NearbySurface`` ``other`` (built on the triangles not degenerate in the other's reference):
+    the pairs of ``fitting.pair_fitted`` (thesis 3.2) without recomputing the other side.
+    deg_f (m_f,): the fitted mesh's degenerate triangles (reference); mt: the target's
+    triangle count."""
+    from .pairing import pair_centroids
+    tid_f = np.flatnonzero(~deg_f)
+    Fv = Ff[tid_f]
+    cf = x[Fv].mean(axis=1)
+    nf = triangle_normals(x, Fv)
+    del Fv
+    co, no, tid_o, tree_o = other.centroids, other.unit_normals, other.ids, other.tree
+    cos_min = 0.0 if settings.max_normal_angle_deg == 90.0 else \
+        float(np.cos(np.radians(settings.max_normal_angle_deg)))
+    # the radius: a fraction of the source's box (as placed; the vertices of its triangles)
+    Vsrc, Fsrc = (x, Ff) if fitted == "source" else (other.V, Fo)
+    used = np.zeros(Vsrc.shape[0], bool)
+    used[Fsrc.ravel()] = True
+    radius = settings.pair_threshold * bounding_box_diagonal(Vsrc[used])
+    if fitted == "source":
+        return pair_centroids(cf, nf, tid_f, co, no, tid_o, radius, cos_min, mt, tree_t=tree_o,
+                              workers=_WORKERS)
+    return pair_centroids(co, no, tid_o, cf, nf, tid_f, radius, cos_min, mt, tree_s=tree_o,
+                          workers=_WORKERS)
+
+
+def _proxy_fit(meshes, M, settings, fitted, proxy_triangles, other_triangles, fv, ov, report,
+               timings):
+    """The direct fit of the fitted mesh's proxy (the mesh itself when proxy_triangles is 0)
+    onto the other mesh's proxy (the mesh itself when other_triangles is 0), interpolated to
+    the full fitted mesh. Returns (X (n_f, 3) in the other mesh's frame and units, the proxy
+    fit's Correspondence, (Vc, Fc) the fitted proxy or None, the other's proxy size or 0)."""
     from .orientation import similarity_from_markers
     Vs, Fs, Vt, Ft = meshes
     col = 0 if fitted == "source" else 1
     Vf, Ff, Vo, Fo = (Vs, Fs, Vt, Ft) if fitted == "source" else (Vt, Ft, Vs, Fs)
-    report(0.0, "coarse-to-fine: building the proxy")
-    t0 = time.perf_counter()
-    rep, cid, Fc = cluster_decimate(Vf, Ff, proxy_triangles, keep=fv)
-    Vc = Vf[rep]
     Mc = M.copy()
-    Mc[:, col] = cid[M[:, col]]
-    timings["proxy"] = time.perf_counter() - t0
+    nrm = None
+    if proxy_triangles:
+        report(0.0, "coarse-to-fine: building the proxy")
+        t0 = time.perf_counter()
+        nrm = vertex_normals(Vf, Ff)
+        rep, cid, Fc = cluster_decimate(Vf, Ff, proxy_triangles, keep=fv, normals=nrm)
+        Vc = Vf[rep]
+        Mc[:, col] = cid[M[:, col]]
+        timings["proxy"] = time.perf_counter() - t0
+    else:
+        Vc, Fc = Vf, Ff
 
     def coarse_progress(frac, msg):
         report(0.05 + 0.55 * frac, f"coarse-to-fine: proxy fit: {msg}")
 
     # a dense other mesh gets a proxy too: the proxy fit's closest points then cost what a
-    # proxy-size fit costs (far from the surface a query's work grows with the surface's
+    # proxy-size fit costs (far from a surface a query's work grows with the surface's
     # density); the full-resolution passes use the full other surface
     ocol = 1 - col
-    if Fo.shape[0] > OTHER_PROXY_ABOVE:
-        orep, ocid, Foc = cluster_decimate(Vo, Fo, OTHER_PROXY_TRIANGLES, keep=ov)
+    if other_triangles:
+        t0 = time.perf_counter()
+        orep, ocid, Foc = cluster_decimate(Vo, Fo, other_triangles, keep=ov)
         Voc = Vo[orep]
         Mc[:, ocol] = ocid[M[:, ocol]]
         timings["proxy_other"] = time.perf_counter() - t0
@@ -400,40 +507,43 @@ def _proxy_fit(meshes, M, settings, fitted, proxy_triangles, fv, ov, report, tim
     timings["coarse_fit"] = time.perf_counter() - t0
     for k, v in cc.timings.items():
         timings[f"coarse_{k}"] = v
+    if not proxy_triangles:
+        return cc.fitted_vertices, cc, None, Foc.shape[0] if other_triangles else 0
 
     report(0.62, "coarse-to-fine: interpolating to full resolution")
     t0 = time.perf_counter()
     s_, R_, _ = similarity_from_markers(Vf[fv], Vo[ov])
-    apply, _ = interpolation(Vf, Ff, Vc, Fc, s_ * R_)
+    apply, _ = interpolation(Vf, Ff, Vc, Fc, s_ * R_, normals=nrm)
     X = apply(cc.fitted_vertices)                      # other mesh's frame and units
     timings["interpolate"] = time.perf_counter() - t0
-    return X, cc, (Vc, Fc)
+    return X, cc, (Vc, Fc), Foc.shape[0] if other_triangles else 0
 
 
 def _coarse_correspondence(meshes, M, settings, fitted, x, tri, surface, frame, pairs, fv, cc, proxy,
-                           timings, t_start):
+                           deg_f, timings, t_start):
     """The Correspondence of a coarse-to-fine fit: x (n_f, 3) the refined fit in the normalised
     frame ``frame`` = (center (3,), L), tri (n_f,) its last closest triangles, statistics as the
-    direct fit's plus the proxy's."""
+    direct fit's plus the proxy's; deg_f (m_f,) the fitted mesh's degenerate triangles."""
     from .store import Correspondence, mesh_fingerprint
     Vs, Fs, Vt, Ft = meshes
     Vf, Ff = (Vs, Fs) if fitted == "source" else (Vt, Ft)
     center, L = frame
-    Vc, Fc = proxy
+    proxy_f, other_size = proxy
     t0 = time.perf_counter()
     n_without = int((tri < 0).sum()) if tri is not None else 0
-    deg_f = degenerate_triangles(Vf, Ff)
     on_surface = np.zeros(Vf.shape[0], dtype=bool)
     on_surface[Ff[~deg_f].ravel()] = True
-    dist = surface.query(x[on_surface], None, hint=tri[on_surface])[2]
+    dist = surface.query(x[on_surface], None)[2]
     stats = fit_stats(pairs, Vs, Fs, Vt, Ft, M, dist, L, n_markers=fv.size,
                       n_degenerate_fitted=deg_f.sum(), n_without_closest_point=n_without,
                       n_unknowns=cc.stats.get("n_unknowns", 0), n_measured_vertices=on_surface.sum())
-    stats.update({
-        "coarse_proxy_vertices": int(Vc.shape[0]),
-        "coarse_proxy_triangles": int(Fc.shape[0]),
-        "coarse_proxy_mean_distance_relative": float(cc.stats.get("mean_distance_relative", 0.0)),
-    })
+    if proxy_f is not None:
+        Vc, Fc = proxy_f
+        stats.update({"coarse_proxy_vertices": int(Vc.shape[0]),
+                      "coarse_proxy_triangles": int(Fc.shape[0])})
+    if other_size:
+        stats["coarse_other_proxy_triangles"] = int(other_size)
+    stats["coarse_proxy_mean_distance_relative"] = float(cc.stats.get("mean_distance_relative", 0.0))
     timings["stats"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     return Correspondence(

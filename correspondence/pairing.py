@@ -16,16 +16,17 @@ from .errors import CorrespondenceError
 from ..solver.mesh import bounding_box_diagonal, triangle_normals
 from .geometry import as_mesh
 
-__all__ = ["pair_triangles", "nearest_compatible"]
+__all__ = ["pair_triangles", "pair_centroids", "nearest_compatible"]
 
 _BLOCK = 1 << 21      # (point, neighbour) entries per query block
 
 
-def nearest_compatible(P, NP, Q, NQ, radius, cos_min, tree=None, k=4):
+def nearest_compatible(P, NP, Q, NQ, radius, cos_min, tree=None, k=4, workers=1):
     """For each point P[i] (normal NP[i]) the index of the nearest Q[j] with
     ``|P[i]-Q[j]| < radius`` and ``dot(NP[i], NQ[j]) > cos_min`` (or a zero normal).
 
     P: (p, 3), NP: (p, 3), Q: (q, 3), NQ: (q, 3). Returns (p,) int64, -1 for none.
+    tree: optional cKDTree of Q; workers: threads of its queries (-1: all cores).
     """
     p = P.shape[0]
     q = Q.shape[0]
@@ -45,7 +46,7 @@ def nearest_compatible(P, NP, Q, NQ, radius, cos_min, tree=None, k=4):
         step = max(1, _BLOCK // kk)
         for s0 in range(0, pending.size, step):
             rows = pending[s0:s0 + step]
-            d, j = tree.query(P[rows], k=kk, distance_upper_bound=radius)
+            d, j = tree.query(P[rows], k=kk, distance_upper_bound=radius, workers=workers)
             if kk == 1:
                 d, j = d[:, None], j[:, None]
             found = j < q
@@ -90,17 +91,33 @@ def pair_triangles(Vs, Fs, Vt, Ft, threshold=0.05, max_normal_angle_deg=90.0,
     ct = Vt[Ft[tid]].mean(axis=1)
     ns = triangle_normals(Vs, Fs[sid])
     nt = triangle_normals(Vt, Ft[tid])
-    tree_s = cKDTree(cs)
-    tree_t = cKDTree(ct)
+    return pair_centroids(cs, ns, sid, ct, nt, tid, radius, cos_min, Ft.shape[0])
+
+
+def pair_centroids(cs, ns, sid, ct, nt, tid, radius, cos_min, n_target, tree_s=None,
+                   tree_t=None, workers=1):
+    """The pairing of :func:`pair_triangles` from prepared triangle data (issue 14: a caller that
+    already has the centroids, normals or trees of a dense mesh passes them in).
+
+    cs (a, 3), ns (a, 3) unit normals (zero rows: no normal test), sid (a,) triangle ids of the
+    source triangles allowed to pair; ct, nt, tid the same for the target (b,); radius in the
+    meshes' units; cos_min the cosine of the largest normal angle; n_target the target's
+    triangle count. tree_s / tree_t: optional cKDTrees of cs / ct; workers: query threads.
+    Returns (K, 2) int64 unique rows (source_tri, target_tri), sorted.
+    """
+    if sid.size == 0 or tid.size == 0 or not radius > 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    tree_s = cKDTree(cs) if tree_s is None else tree_s
+    tree_t = cKDTree(ct) if tree_t is None else tree_t
     # each target triangle -> nearest compatible source triangle
-    j = nearest_compatible(ct, nt, cs, ns, radius, cos_min, tree=tree_s)
+    j = nearest_compatible(ct, nt, cs, ns, radius, cos_min, tree=tree_s, workers=workers)
     a = np.stack([sid[j[j >= 0]], tid[j >= 0]], axis=1)
     # each source triangle -> nearest compatible target triangle
-    i = nearest_compatible(cs, ns, ct, nt, radius, cos_min, tree=tree_t)
+    i = nearest_compatible(cs, ns, ct, nt, radius, cos_min, tree=tree_t, workers=workers)
     b = np.stack([sid[i >= 0], tid[i[i >= 0]]], axis=1)
     pairs = np.concatenate([a, b]).astype(np.int64)
     if pairs.size == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    mt = np.int64(Ft.shape[0])
+    mt = np.int64(n_target)
     key = np.unique(pairs[:, 0] * mt + pairs[:, 1])        # sorted by (source, target)
     return np.stack([key // mt, key % mt], axis=1)
