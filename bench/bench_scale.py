@@ -15,7 +15,16 @@ dissection of the same matrix, bytes streamed per frame = 2 sweeps x 12 bytes pe
 frames per right-hand-side block, measured copy bandwidth) and the ratio to it.
 
     .venv/bin/python bench/bench_scale.py [--sizes 175000,700000] [--modes both,one]
-        [--frames 48] [--guard-gib 7.5] [--no-floor]
+        [--frames 48] [--guard-gib 7.5] [--no-floor] [--phases] [--no-transfer]
+        [--quality 175000:both,700000:one]
+
+--phases adds the correspondence's phase times (proxy build, proxy fit, interpolation,
+full-resolution passes, pairing, statistics, ...); --no-transfer skips the transfer half.
+--quality SIZE:MODE,... (its own cases, nothing else runs) fits each case twice, directly at
+full resolution (``coarse=False``) and through the automatic coarse-to-fine path, transfers
+the benchmark's walk (``--frames`` poses) through both and prints the RMS difference of the
+transferred targets as a fraction of the target's diagonal (mean and max over the poses; the
+issue's criterion: mean <= 0.1 % at 175,000 triangles).
 
 Targets (2-core machine): both-dense correspondence <= 10 s at 175k, <= 30 s at 700k,
 <= 60 s at 1.4M triangles, peak <= 4 GB; one-dense correspondence <= 30 s at 2.8M; per frame
@@ -51,6 +60,12 @@ def _creatures(size, mode):
     return src, tgt, marker_pairs(src, tgt)
 
 
+# the phases --phases prints (timings keys of the correspondence; absent ones skipped)
+PHASES = ("validate", "degenerate", "proxy", "proxy_other", "coarse_fit", "interpolate",
+          "surface_index", "build", "closest_points", "refine_0", "refine_1", "refine_2",
+          "pairing", "stats")
+
+
 def child_correspond(size, mode, out):
     from deformation_transfer.correspondence import fit_correspondence
     src, tgt, M = _creatures(size, mode)
@@ -59,12 +74,60 @@ def child_correspond(size, mode, out):
     wall = time.perf_counter() - t0
     corr.save(out)
     return {"corr_s": wall, "corr_peak": _peak_bytes(), "fitted": corr.fitted,
+            "phases": {k: corr.timings[k] for k in PHASES if k in corr.timings},
+            "other_proxy": int(corr.stats.get("coarse_other_proxy_triangles", 0)),
             "coarse": int(corr.stats.get("coarse_proxy_triangles", 0)),
             "n_markers": int(len(M)), "src_t": int(len(src.triangles)),
             "tgt_t": int(len(tgt.triangles)), "tgt_v": int(len(tgt.vertices)),
             "coverage_t": corr.stats["target_paired_fraction"],
             "coverage_s": corr.stats["source_paired_fraction"],
             "mean_dist": corr.stats["mean_distance_relative"]}
+
+
+def child_quality(size, mode, frames):
+    """The transfers of the benchmark walk through the direct and the coarse-to-fine fits."""
+    from deformation_transfer.correspondence import fit_correspondence
+    from deformation_transfer.tooling.procedural import linear_blend_skin, walk_cycle
+    from deformation_transfer.solver import TransferSolver
+    src, tgt, M = _creatures(size, mode)
+    res = {"src_t": int(len(src.triangles)), "tgt_t": int(len(tgt.triangles))}
+    corrs = {}
+    for name, coarse in (("direct", False), ("c2f", None)):
+        t0 = time.perf_counter()
+        corrs[name] = fit_correspondence(src.vertices, src.triangles, tgt.vertices, tgt.triangles,
+                                         M, coarse=coarse)
+        res[f"{name}_s"] = time.perf_counter() - t0
+    res["c2f_how"] = ("proxy" if "coarse_proxy_triangles" in corrs["c2f"].stats else
+                      "other proxy" if "coarse_other_proxy_triangles" in corrs["c2f"].stats else
+                      "direct")
+    anim = walk_cycle(src, frames)
+    solvers = [TransferSolver(tgt.vertices, tgt.triangles, c.pairs, source_vertices=src.vertices,
+                              source_triangles=src.triangles, motion_scale=c.motion_scale)
+               for c in (corrs["direct"], corrs["c2f"])]
+    diag = float(np.linalg.norm(tgt.vertices.max(0) - tgt.vertices.min(0)))
+    rms, moved = [], []
+    for s0 in range(0, frames, 8):
+        X = linear_blend_skin(src.vertices, src.weights, anim.deform_matrices[s0:s0 + 8])
+        Y0, Y1 = (sv.transfer(X) for sv in solvers)
+        rms.extend(np.sqrt(((Y0 - Y1) ** 2).sum(-1).mean(-1)) / diag)
+        moved.extend(np.sqrt(((Y0 - tgt.vertices) ** 2).sum(-1).mean(-1)) / diag)
+        del X, Y0, Y1
+    res.update({"rms_mean": float(np.mean(rms)), "rms_max": float(np.max(rms)),
+                "moved_mean": float(np.mean(moved)), "peak": _peak_bytes()})
+    return res
+
+
+def run_quality(size, mode, frames, guard):
+    q = _run_child({"what": "quality", "size": size, "mode": mode, "frames": frames}, guard)
+    if "error" in q:
+        print(f"{size:>9,} t target, {mode}-dense: quality FAILED: {q['error']}", flush=True)
+        return
+    ok = "" if size != 175_000 or mode != "both" else _mark(q["rms_mean"], 1e-3)
+    print(f"quality {q['tgt_t']:,} t target, source {q['src_t']:,} t ({mode} dense): direct fit "
+          f"{q['direct_s']:.1f} s, automatic ({q['c2f_how']}) {q['c2f_s']:.1f} s; transfers differ by "
+          f"{q['rms_mean']:.2e} of the diagonal (mean RMS over {frames} poses{ok}; max "
+          f"{q['rms_max']:.2e}; the walk moves the target by {q['moved_mean']:.2e}), peak "
+          f"{_gib(q['peak'])}", flush=True)
 
 
 def _copy_bandwidth(nbytes=256 << 20):
@@ -144,7 +207,7 @@ def _mark(value, limit):
     return "" if limit is None else (" OK" if value <= limit else " MISSED")
 
 
-def run_case(size, mode, frames, guard, floor):
+def run_case(size, mode, frames, guard, floor, phases=False, transfer=True):
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "corr.npz")
         c = _run_child({"what": "corr", "size": size, "mode": mode, "out": path}, guard)
@@ -153,7 +216,9 @@ def run_case(size, mode, frames, guard, floor):
                   flush=True)
             return
         lim = TARGETS["corr_both" if mode == "both" else "corr_one"].get(size)
-        how = f"coarse-to-fine, proxy {c['coarse']:,} t" if c["coarse"] else "direct"
+        how = (f"coarse-to-fine, proxy {c['coarse']:,} t" if c["coarse"] else
+               f"onto the other's proxy {c['other_proxy']:,} t, refined" if c["other_proxy"] else
+               "direct")
         print(f"{c['tgt_v']:>9,} v / {c['tgt_t']:>9,} t target, source {c['src_t']:,} t "
               f"({mode} dense), {c['n_markers']} markers, fitted {c['fitted']} ({how}): "
               f"correspondence {c['corr_s']:.1f} s"
@@ -161,6 +226,11 @@ def run_case(size, mode, frames, guard, floor):
               f"peak {_gib(c['corr_peak'])}{_mark(c['corr_peak'], 4e9)}; coverage "
               f"{c['coverage_t']:.1%} / {c['coverage_s']:.1%}, mean distance "
               f"{c['mean_dist']:.2e} of the diagonal", flush=True)
+        if phases:
+            print("    phases: " + ", ".join(f"{k} {v:.2f}" for k, v in c["phases"].items()) + " s",
+                  flush=True)
+        if not transfer:
+            return
         t = _run_child({"what": "transfer", "size": size, "mode": mode, "corr": path,
                         "frames": frames, "floor": floor}, guard)
         if "error" in t:
@@ -189,6 +259,9 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=48)
     ap.add_argument("--guard-gib", type=float, default=7.5)
     ap.add_argument("--no-floor", action="store_true")
+    ap.add_argument("--phases", action="store_true")
+    ap.add_argument("--no-transfer", action="store_true")
+    ap.add_argument("--quality", default=None)
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child:
@@ -197,14 +270,22 @@ def main(argv=None):
         job = json.loads(a.child)
         if job["what"] == "corr":
             res = child_correspond(job["size"], job["mode"], job["out"])
+        elif job["what"] == "quality":
+            res = child_quality(job["size"], job["mode"], job["frames"])
         else:
             res = child_transfer(job["size"], job["mode"], job["corr"], job["frames"],
                                  job["floor"])
         print(json.dumps(res))
         return 0
+    if a.quality:
+        for case in a.quality.split(","):
+            size, _, mode = case.partition(":")
+            run_quality(int(size), mode or "both", a.frames, a.guard_gib)
+        return 0
     for size in [int(s) for s in a.sizes.split(",")]:
         for mode in a.modes.split(","):
-            run_case(size, mode, a.frames, a.guard_gib, not a.no_floor)
+            run_case(size, mode, a.frames, a.guard_gib, not a.no_floor, a.phases,
+                     not a.no_transfer)
     return 0
 
 

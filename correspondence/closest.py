@@ -572,8 +572,8 @@ class NearbySurface:
     """Closest points among the triangles with the ``k`` nearest centroids (issue 14).
 
     V: (n, 3), F: (m, 3); ``triangles``: optional (t,) ids of the triangles to index (default
-    every triangle); zero-area ones are always left out. ``workers``: threads of the cKDTree
-    queries.
+    every triangle); zero-area ones are always left out. ``workers``: threads (the blocks of a
+    query run on up to that many; -1 = every core).
 
     For a point near a surface whose triangles are not much larger than their neighbours (the
     coarse-to-fine fit's refinement: points within a small fraction of a triangle of a dense
@@ -584,6 +584,11 @@ class NearbySurface:
     point (n log n), in blocks of at most ``BLOCK`` (point, candidate) pairs (bounded memory).
     A point with no normal-compatible candidate tries k x 4, up to ``max_k`` (then none).
 
+    Warm start (``warm=True``): the candidate sets of the previous query (same number of
+    points) are kept with the gap between their nearest and farthest centroid; a point that
+    moved by less than half that gap keeps its set without a tree search (its new nearest
+    centroid is still in it), the others search again.
+
     Shapes as ``SurfaceIndex.query``: answers Q (p, 3), tri (p,) int64 ids into F (-1 = none),
     dist (p,) (inf = none). Reusable by callers (the pairing): ``ids`` (t',) the indexed
     triangles (``triangles`` less the zero-area ones), ``Fi`` (t', 3) their corners,
@@ -591,16 +596,17 @@ class NearbySurface:
     (their cKDTree), ``unit_normals`` (t', 3).
     """
 
-    BLOCK = 1 << 18
+    BLOCK = 1 << 17
     MAX_K = 256
 
-    def __init__(self, V, F, triangles=None, workers=2):
+    def __init__(self, V, F, triangles=None, workers=-1):
         V = np.asarray(V, dtype=np.float64)
         F = np.asarray(F, dtype=np.int64)
         ids = np.arange(F.shape[0]) if triangles is None else np.asarray(triangles, dtype=np.int64)
         Fi = F[ids]
         a = V[Fi[:, 0]]
         c = np.cross(V[Fi[:, 1]] - a, V[Fi[:, 2]] - a)
+        del a
         cn = np.sqrt(np.einsum("ij,ij->i", c, c))
         ok = cn > 0
         if not ok.any():
@@ -608,18 +614,26 @@ class NearbySurface:
         if not ok.all():
             ids, Fi, c, cn = ids[ok], Fi[ok], c[ok], cn[ok]
         self.V = V
+        self.V32 = V.astype(np.float32)
         self.ids = ids
         self.Fi = Fi
-        self.unit_normals = c / cn[:, None]
-        del c
+        c /= cn[:, None]
+        self.unit_normals = c
         self.centroids = V[Fi].mean(axis=1)            # as pairing.pair_triangles
         self.workers = int(workers)
-        self.tree = cKDTree(self.centroids)
+        # sliding-midpoint tree: faster to build and here to query than the median split
+        self.tree = cKDTree(self.centroids, balanced_tree=False)
+        self._cache = None          # (P (p, 3), candidates (p, k) int32, slack (p,))
 
-    def query(self, P, normals=None, max_angle_deg=90.0, k=8, max_k=None):
+    def _threads(self):
+        import os
+        return max(1, os.cpu_count() or 1) if self.workers < 0 else max(1, self.workers)
+
+    def query(self, P, normals=None, max_angle_deg=90.0, k=8, max_k=None, warm=False):
         """Closest points of P (p, 3) among each point's candidates (class docstring), with the
         normal test of ``SurfaceIndex.query`` when ``normals`` (p, 3) are given (a zero or
-        non-finite normal: no closest point). Returns (Q (p, 3), tri (p,), dist (p,))."""
+        non-finite normal: no closest point). warm: reuse the previous query's candidate sets
+        where they still hold (class docstring). Returns (Q (p, 3), tri (p,), dist (p,))."""
         P = np.asarray(P, dtype=np.float64)
         p = P.shape[0]
         Np = None if normals is None else np.asarray(normals, dtype=np.float64)
@@ -629,32 +643,74 @@ class NearbySurface:
         dist = np.full(p, np.inf)
         nt = self.ids.size
         cap = min(nt, int(self.MAX_K if max_k is None else max_k))
+        kk = max(1, min(k, nt))
         pending = np.arange(p)
         if Np is not None:
             pending = np.flatnonzero(np.all(np.isfinite(Np), axis=1) & np.any(Np != 0, axis=1))
-        kk = max(1, min(k, nt))
+        cand = np.zeros((p, kk), np.int32)
+        slack = np.full(p, -np.inf)
+        cache = self._cache if warm else None
+        reuse = np.zeros(p, bool)
+        if cache is not None and cache[0].shape[0] == p and cache[1].shape[1] == kk:
+            moved = np.sqrt(((P - cache[0]) ** 2).sum(1))
+            reuse = 2.0 * moved < cache[2]
+            cand[reuse] = cache[1][reuse]
+            slack[reuse] = cache[2][reuse] - 2.0 * moved[reuse]
+        first = True
         while pending.size:
             step = max(1, self.BLOCK // kk)
-            for s0 in range(0, pending.size, step):
-                self._block(pending[s0:s0 + step], kk, P, Np, cos_min, Q, tri, dist)
+            blocks = [pending[s0:s0 + step] for s0 in range(0, pending.size, step)]
+            store = first
+            work = (lambda rows: self._block(rows, kk, P, Np, cos_min, Q, tri, dist,
+                                             cand if store else None, slack if store else None,
+                                             reuse if store else None))
+            threads = min(self._threads(), len(blocks))
+            if threads > 1:
+                from concurrent.futures import ThreadPoolExecutor
+                with ThreadPoolExecutor(max_workers=threads) as ex:
+                    list(ex.map(work, blocks))
+            else:
+                for rows in blocks:
+                    work(rows)
+            first = False
             if Np is None or kk >= cap:
                 break
             pending = pending[tri[pending] < 0]
             kk = min(cap, kk * 4)
+        self._cache = (P.copy(), cand, slack)
         return Q, tri, dist
 
-    def _block(self, rows, kk, P, Np, cos_min, Q, tri, dist):
-        """One block: the kk nearest centroids of points ``rows`` evaluated exactly."""
+    def _block(self, rows, kk, P, Np, cos_min, Q, tri, dist, cand=None, slack=None, reuse=None):
+        """One block: the kk nearest centroids of points ``rows`` (or their kept candidate sets,
+        where ``reuse``) evaluated exactly; new sets are written into cand / slack."""
         Pr = P[rows]
-        _, ci = self.tree.query(Pr, k=kk, workers=self.workers)
-        ci = ci.reshape(rows.size, kk)
+        old = np.zeros(rows.size, bool) if reuse is None else reuse[rows]
+        if old.all():
+            ci = cand[rows].astype(np.int64)
+        else:
+            new = ~old
+            dd, cn = self.tree.query(Pr[new], k=kk, workers=1)
+            cn = cn.reshape(-1, kk)
+            ci = np.empty((rows.size, kk), np.int64)
+            ci[new] = cn
+            if old.any():
+                ci[old] = cand[rows[old]]
+            if cand is not None:
+                dd = dd.reshape(-1, kk)
+                cand[rows[new]] = cn
+                slack[rows[new]] = dd[:, -1] - dd[:, 0]
+        # candidates ranked in single precision (half the memory traffic), the chosen one
+        # evaluated again in double precision (the answer's point and distance)
         t = ci.ravel()
         Fi = self.Fi[t]
-        V = self.V
-        Pe = np.repeat(Pr, kk, axis=0)
+        V = self.V32
+        Pe = np.repeat(Pr.astype(np.float32), kk, axis=0)
         q = closest_points_fast(Pe, V[Fi[:, 0]], V[Fi[:, 1]], V[Fi[:, 2]])
+        del Fi
         diff = Pe - q
-        d = np.sqrt(np.einsum("ij,ij->i", diff, diff)).reshape(rows.size, kk)
+        del Pe, q
+        d = np.einsum("ij,ij->i", diff, diff).reshape(rows.size, kk)
+        del diff
         if Np is not None:
             dots = np.einsum("ikc,ic->ik", self.unit_normals[ci], Np[rows])
             d[dots <= cos_min] = np.inf
@@ -662,9 +718,13 @@ class NearbySurface:
         dmin = d.min(axis=1)
         tie = np.where(d == dmin[:, None], ci, np.iinfo(np.int64).max)
         j = np.argmax(tie == tie.min(axis=1)[:, None], axis=1)
-        r = np.arange(rows.size)
         ok = np.isfinite(dmin)
         sel = rows[ok]
-        dist[sel] = dmin[ok]
-        tri[sel] = self.ids[ci[r, j]][ok]
-        Q[sel] = q.reshape(rows.size, kk, 3)[r, j][ok]
+        best = ci[np.arange(rows.size), j][ok]
+        Fb = self.Fi[best]
+        Vd = self.V
+        qb = closest_points_fast(Pr[ok], Vd[Fb[:, 0]], Vd[Fb[:, 1]], Vd[Fb[:, 2]])
+        diff = Pr[ok] - qb
+        dist[sel] = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        tri[sel] = self.ids[best]
+        Q[sel] = qb

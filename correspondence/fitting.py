@@ -381,6 +381,12 @@ def pair_fitted(X, Vo_n, fitted, Vs, Fs, Vt, Ft, settings):
                           target_mask=~degenerate_triangles(Vt, Ft))
 
 
+def _paired_fraction(ids, m):
+    """Fraction of the m triangles that appear in ids (k,) (a count, not a hash: production-size
+    pair lists, issue 14)."""
+    return float(np.count_nonzero(np.bincount(ids, minlength=m)) / m) if ids.size else 0.0
+
+
 def fit_stats(pairs, Vs, Fs, Vt, Ft, M, dist, L, **counts):
     """Coverage and distance statistics of a fit (the ``stats`` of a Correspondence).
 
@@ -392,8 +398,8 @@ def fit_stats(pairs, Vs, Fs, Vt, Ft, M, dist, L, **counts):
     if not (math.isfinite(motion_scale) and motion_scale > 0):
         motion_scale = 1.0
     stats = {
-        "target_paired_fraction": float(np.unique(pairs[:, 1]).size / Ft.shape[0]) if pairs.size else 0.0,
-        "source_paired_fraction": float(np.unique(pairs[:, 0]).size / Fs.shape[0]) if pairs.size else 0.0,
+        "target_paired_fraction": _paired_fraction(pairs[:, 1], Ft.shape[0]),
+        "source_paired_fraction": _paired_fraction(pairs[:, 0], Fs.shape[0]),
         "mean_distance": float(dist.mean() * L),
         "max_distance": float(dist.max() * L),
         "mean_distance_relative": float(dist.mean()),

@@ -44,6 +44,7 @@ from dataclasses import replace
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from .errors import CorrespondenceError
 from ..solver.gradients import invert_frames, triangle_frames
@@ -57,13 +58,14 @@ __all__ = ["COARSE_ABOVE", "PROXY_TRIANGLES", "proxy_size", "other_proxy_size", 
 
 # fitted triangles above which the fit goes through a proxy, and the proxy's size
 COARSE_ABOVE = 60_000
-PROXY_TRIANGLES = 30_000
+PROXY_TRIANGLES = 20_000
 # the other mesh's proxy for the proxy fit (when it is larger than OTHER_PROXY_ABOVE)
 OTHER_PROXY_ABOVE = 120_000
 OTHER_PROXY_TRIANGLES = 60_000
 REFINE_PASSES = 2
 REFINE_SMOOTH = 1.0        # lambda: weight of the Laplacian of the refinement displacement
 _CG_ITERATIONS = 30
+_CG_RTOL = 1e-4
 
 
 def proxy_size(fitted_triangles, coarse=None):
@@ -295,28 +297,30 @@ def _adjacency(F, n):
 def _block_pcg(apply, B, dinv, iterations, rtol):
     """Jacobi-preconditioned conjugate gradients on the columns of B (n, k) at once (one
     sparse product per iteration for all columns): X (n, k) with ``apply(X) = B``; dinv (n,)
-    the inverse diagonal. Each column stops moving once its residual is below rtol of its
-    right-hand side (as ``scipy.sparse.linalg.cg``), after at most ``iterations``."""
+    the inverse diagonal (0 on rows held at 0, which B and apply leave at 0). Stops when every
+    column's residual is below rtol of its right-hand side (as ``scipy.sparse.linalg.cg``), or
+    after ``iterations``."""
     X = np.zeros_like(B)
     R = B.copy()
     Z = dinv[:, None] * R
     Pd = Z.copy()
     rz = np.einsum("ij,ij->j", R, Z)
-    tol = rtol * np.sqrt(np.einsum("ij,ij->j", B, B))
-    active = np.sqrt(np.einsum("ij,ij->j", R, R)) > tol
+    tol2 = rtol * rtol * np.einsum("ij,ij->j", B, B)
     for _ in range(iterations):
-        if not active.any():
+        if not (np.einsum("ij,ij->j", R, R) > tol2).any():
             break
         AP = apply(Pd)
         pap = np.einsum("ij,ij->j", Pd, AP)
-        alpha = np.where(active & (pap > 0), rz / np.where(pap > 0, pap, 1.0), 0.0)
+        alpha = np.divide(rz, pap, out=np.zeros_like(rz), where=pap > 0)
         X += alpha * Pd
-        R -= alpha * AP
-        active &= np.sqrt(np.einsum("ij,ij->j", R, R)) > tol
-        Z = dinv[:, None] * R
+        AP *= alpha
+        R -= AP
+        del AP
+        np.multiply(dinv[:, None], R, out=Z)
         rz_new = np.einsum("ij,ij->j", R, Z)
-        beta = np.where(rz > 0, rz_new / np.where(rz > 0, rz, 1.0), 0.0)
-        Pd = Z + beta * Pd
+        beta = np.divide(rz_new, rz, out=np.zeros_like(rz), where=rz > 0)
+        Pd *= beta
+        Pd += Z
         rz = rz_new
     return X
 
@@ -326,7 +330,9 @@ def _refine(x, Ff, fixed, fixed_pos, surface, max_angle, passes, report):
 
     x: (n,3) start positions (changed in place and returned); fixed: (q,) marker vertex ids
     held at fixed_pos (q,3); surface: the other surface's ``NearbySurface``. Each pass solves
-    ``(H + lambda L + eps I) u = H (c - x)`` on the free vertices (u = 0 on the fixed ones).
+    ``(H + lambda L + eps I) u = H (c - x)`` on the free vertices (u = 0 on the fixed ones) to
+    ``_CG_RTOL`` (the displacement to a small fraction of itself: far below the fit's
+    distances).
     Returns (x, tri of the last closest points, seconds per pass).
     """
     n = x.shape[0]
@@ -342,24 +348,23 @@ def _refine(x, Ff, fixed, fixed_pos, surface, max_angle, passes, report):
         report(p, passes)
         t0 = time.perf_counter()
         nrm = vertex_normals(x, Ff)
-        c, tri, _ = surface.query(x, nrm, max_angle)
+        c, tri, _ = surface.query(x, nrm, max_angle, warm=p > 0)   # moved little: warm
         del nrm
         has = ((tri >= 0) & free).astype(np.float64)
         rhs = np.where(np.isfinite(c), c - x, 0.0)
         rhs *= has[:, None]
         del c
-        shift = has + 1e-6
-        diag = shift + REFINE_SMOOTH * degree
+        diag = has + 1e-6 + REFINE_SMOOTH * degree
         dinv = np.where(free, 1.0 / diag, 0.0)
-        mask = free[:, None]
 
         def apply(U):
-            U = np.where(mask, U, 0.0)        # u = 0 on the fixed vertices
-            out = shift[:, None] * U + REFINE_SMOOTH * (degree[:, None] * U - adj @ U)
-            out[~free] = 0.0
+            out = adj @ U
+            out *= -REFINE_SMOOTH
+            out += diag[:, None] * U
+            out[fixed] = 0.0                      # u = 0 on the fixed vertices
             return out
 
-        x += _block_pcg(apply, rhs, dinv, _CG_ITERATIONS, 1e-6)
+        x += _block_pcg(apply, rhs, dinv, _CG_ITERATIONS, _CG_RTOL)
         times.append(time.perf_counter() - t0 + (t_adj if p == 0 else 0.0))
     return x, tri, times
 
@@ -446,6 +451,7 @@ def _pair_full(x, Ff, deg_f, other, Fo, fitted, mt, settings):
     nf = triangle_normals(x, Fv)
     del Fv
     co, no, tid_o, tree_o = other.centroids, other.unit_normals, other.ids, other.tree
+    tree_f = cKDTree(cf, balanced_tree=False)     # (exact neighbours; faster to build here)
     cos_min = 0.0 if settings.max_normal_angle_deg == 90.0 else \
         float(np.cos(np.radians(settings.max_normal_angle_deg)))
     # the radius: a fraction of the source's box (as placed; the vertices of its triangles)
@@ -454,10 +460,10 @@ def _pair_full(x, Ff, deg_f, other, Fo, fitted, mt, settings):
     used[Fsrc.ravel()] = True
     radius = settings.pair_threshold * bounding_box_diagonal(Vsrc[used])
     if fitted == "source":
-        return pair_centroids(cf, nf, tid_f, co, no, tid_o, radius, cos_min, mt, tree_t=tree_o,
-                              workers=_WORKERS)
+        return pair_centroids(cf, nf, tid_f, co, no, tid_o, radius, cos_min, mt, tree_s=tree_f,
+                              tree_t=tree_o, workers=_WORKERS)
     return pair_centroids(co, no, tid_o, cf, nf, tid_f, radius, cos_min, mt, tree_s=tree_o,
-                          workers=_WORKERS)
+                          tree_t=tree_f, workers=_WORKERS)
 
 
 def _proxy_fit(meshes, M, settings, fitted, proxy_triangles, other_triangles, fv, ov, report,
@@ -533,7 +539,7 @@ def _coarse_correspondence(meshes, M, settings, fitted, x, tri, surface, frame, 
     n_without = int((tri < 0).sum()) if tri is not None else 0
     on_surface = np.zeros(Vf.shape[0], dtype=bool)
     on_surface[Ff[~deg_f].ravel()] = True
-    dist = surface.query(x[on_surface], None)[2]
+    dist = surface.query(x, None, warm=True)[2][on_surface]     # the last pass's candidates
     stats = fit_stats(pairs, Vs, Fs, Vt, Ft, M, dist, L, n_markers=fv.size,
                       n_degenerate_fitted=deg_f.sum(), n_without_closest_point=n_without,
                       n_unknowns=cc.stats.get("n_unknowns", 0), n_measured_vertices=on_surface.sum())

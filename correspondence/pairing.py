@@ -119,5 +119,7 @@ def pair_centroids(cs, ns, sid, ct, nt, tid, radius, cos_min, n_target, tree_s=N
     if pairs.size == 0:
         return np.zeros((0, 2), dtype=np.int64)
     mt = np.int64(n_target)
-    key = np.unique(pairs[:, 0] * mt + pairs[:, 1])        # sorted by (source, target)
+    key = pairs[:, 0] * mt + pairs[:, 1]
+    key.sort()                                             # sorted by (source, target)
+    key = key[np.r_[True, key[1:] != key[:-1]]]            # (a sort: faster than a hash here)
     return np.stack([key // mt, key % mt], axis=1)

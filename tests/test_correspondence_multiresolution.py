@@ -123,3 +123,63 @@ def test_interpolation_reproduces_the_mesh_when_the_proxy_does_not_move():
     R = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1.0]])
     np.testing.assert_allclose(apply(a.vertices[rep] @ R.T + 1.0), a.vertices @ R.T + 1.0,
                                rtol=0, atol=1e-9)
+
+
+def test_nearby_surface_is_never_closer_than_the_exact_search_and_mostly_equal():
+    """closest.NearbySurface (the full-resolution passes' local query): against the exact
+    SurfaceIndex on points near another triangulation of the same surface, every answer is a
+    true point of the surface at its reported distance, never closer than the exact one, equal
+    for almost every point; warm start gives the same answers for points that did not move."""
+    from deformation_transfer.correspondence.closest import NearbySurface, SurfaceIndex
+    from deformation_transfer.solver.mesh import vertex_normals
+    a = make_creature("camel", target_triangles=8000, seed=1, triangulation="random")
+    b = make_creature("camel", target_triangles=6000, seed=0)
+    rng = np.random.default_rng(3)
+    P = b.vertices + rng.normal(scale=1e-4 * a.diagonal, size=b.vertices.shape)
+    N = vertex_normals(P, b.triangles)
+    Q0, t0, d0 = SurfaceIndex(a.vertices, a.triangles).query(P, N)
+    near = NearbySurface(a.vertices, a.triangles, workers=2)
+    Q1, t1, d1 = near.query(P, N)
+    ok = t1 >= 0
+    assert ok.mean() > 0.99 and np.all(t0[ok] >= 0)
+    np.testing.assert_allclose(np.linalg.norm(P[ok] - Q1[ok], axis=1), d1[ok], rtol=1e-12, atol=0)
+    assert np.all(d1[ok] >= d0[ok] - 1e-15)
+    assert (t1[ok] == t0[ok]).mean() > 0.95
+    Q2, t2, d2 = near.query(P, N, warm=True)
+    np.testing.assert_array_equal(t2, t1)
+
+
+def test_block_pcg_solves_the_refinement_system():
+    """The refinement's block conjugate gradients against a direct sparse solve."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+    a = make_creature("horse", target_triangles=3000, seed=0)
+    n = len(a.vertices)
+    adj, deg = mr._adjacency(a.triangles, n)
+    diag = 1.0 + deg
+    A = (sp.diags(diag) - adj).tocsc()
+    B = np.random.default_rng(0).normal(size=(n, 3))
+    X = mr._block_pcg(lambda U: diag[:, None] * U - adj @ U, B, 1.0 / diag, 200, 1e-10)
+    np.testing.assert_allclose(X, spla.spsolve(A, B), rtol=0, atol=1e-8)
+
+
+def test_small_mesh_onto_a_dense_one_goes_through_the_dense_mesh_proxy(creatures, monkeypatch):
+    """A small fitted mesh onto a dense other mesh is fitted onto the other's proxy, then
+    refined and paired at full resolution: transfers match the direct fit."""
+    a, b, M = creatures
+    monkeypatch.setattr(mr, "OTHER_PROXY_ABOVE", 4000)
+    monkeypatch.setattr(mr, "OTHER_PROXY_TRIANGLES", 3000)
+    direct = fit_correspondence(a.vertices, a.triangles, b.vertices, b.triangles, M, coarse=False)
+    auto = fit_correspondence(a.vertices, a.triangles, b.vertices, b.triangles, M)
+    assert auto.fitted == direct.fitted == "source"
+    assert "coarse_other_proxy_triangles" in auto.stats and "coarse_proxy_triangles" not in auto.stats
+    np.testing.assert_allclose(auto.fitted_vertices[M[:, 0]], b.vertices[M[:, 1]],
+                               rtol=0, atol=1e-12 * np.abs(b.vertices).max())
+    assert auto.stats["target_paired_fraction"] == 1.0
+    X = skin(a, walk_cycle(a, 6))
+    diag = np.linalg.norm(b.vertices.max(0) - b.vertices.min(0))
+    out = [TransferSolver(b.vertices, b.triangles, c.pairs, source_vertices=a.vertices,
+                          source_triangles=a.triangles, motion_scale=c.stats["motion_scale"]).transfer(X)
+           for c in (direct, auto)]
+    rms = np.sqrt(((out[0] - out[1]) ** 2).sum(-1).mean(-1)) / diag
+    assert rms.mean() < 1e-3, rms
