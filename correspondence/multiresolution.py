@@ -18,17 +18,25 @@ triangles, ``correspond.fit_correspondence`` hands the work to :func:`fit_coarse
    partners kept as proxy vertices), since far from a surface a closest-point query costs
    in proportion to the surface's density.
 3. **Interpolation** (a linear operator plus a per-triangle affine map): every fitted-mesh
-   vertex is projected onto the proxy's reference surface (normal-compatible closest point);
+   vertex is projected onto the proxy's reference surface (normal-compatible closest point
+   among the proxy triangles with the nearest centroids, ``closest.NearbySurface``);
    its fitted position is the barycentric combination of the proxy triangle's fitted corners
    plus its offset from the proxy surface mapped by that triangle's deformation gradient
    (the Sumner frame with the scaled normal as third column), so surface detail finer than
    the proxy rides along.
 4. **Refinement at full resolution** (``REFINE_PASSES`` passes): closest points on the other
-   surface, then the cheap vertex-only solve ``(H + lambda L + eps I) u = H (c - x)`` for the
+   surface (``NearbySurface``: local, the points are near it; candidate sets kept between the
+   passes), then the cheap vertex-only solve ``(H + lambda L + eps I) u = H (c - x)`` for the
    displacement u (H: 1 where a closest point exists, L: the graph Laplacian of the fitted
-   mesh), by Jacobi-preconditioned conjugate gradients; marker vertices are held exactly at
-   their partners (u = 0 there).
-5. **Pairing** runs at full resolution, as in the direct fit.
+   mesh), by block Jacobi-preconditioned conjugate gradients (three coordinates at once);
+   marker vertices are held exactly at their partners (u = 0 there).
+5. **Pairing** runs at full resolution, as in the direct fit (the other mesh's centroids,
+   normals and centroid tree reused from its ``NearbySurface``).
+
+A small fitted mesh onto a dense other mesh (more than ``OTHER_PROXY_ABOVE`` triangles) takes
+steps 2, 4 and 5 with the fitted mesh as its own proxy (``fit_coarse_to_fine`` with
+``proxy_triangles=0``): the schedule runs against the dense mesh's proxy, the passes and the
+pairing against the dense mesh itself.
 
 Memory and time grow with the mesh (the proxy fit is of fixed size); the direct fit's
 fourth-vertex system is never formed at full resolution.

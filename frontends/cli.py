@@ -115,7 +115,9 @@ def _add_correspond_arguments(p: argparse.ArgumentParser) -> None:
                         "refactors its matrix every step; see solver/sparse.py)")
     p.add_argument("--coarse", default="auto", metavar="auto|off|N",
                    help="coarse-to-fine fitting through a proxy of N triangles (default auto: "
-                        "a 30,000-triangle proxy when the fitted mesh has more than 60,000)")
+                        "a 20,000-triangle proxy when the fitted mesh has more than 60,000; a mesh "
+                        "onto one of more than 120,000 goes through that one's proxy; off: the "
+                        "direct fit)")
 
 
 def _coarse_option(value):
