@@ -573,7 +573,7 @@ class NearbySurface:
 
     V: (n, 3), F: (m, 3); ``triangles``: optional (t,) ids of the triangles to index (default
     every triangle); zero-area ones are always left out. ``workers``: threads (the blocks of a
-    query run on up to that many; -1 = every core).
+    query run on up to that many, at most ``MAX_THREADS``; -1 = every core).
 
     For a point near a surface whose triangles are not much larger than their neighbours (the
     coarse-to-fine fit's refinement: points within a small fraction of a triangle of a dense
@@ -625,9 +625,12 @@ class NearbySurface:
         self.tree = cKDTree(self.centroids, balanced_tree=False)
         self._cache = None          # (P (p, 3), candidates (p, k) int32, slack (p,))
 
+    MAX_THREADS = 8           # blocks in flight at once (each holds ~BLOCK pairs of temporaries)
+
     def _threads(self):
         import os
-        return max(1, os.cpu_count() or 1) if self.workers < 0 else max(1, self.workers)
+        n = (os.cpu_count() or 1) if self.workers < 0 else self.workers
+        return max(1, min(self.MAX_THREADS, n))
 
     def query(self, P, normals=None, max_angle_deg=90.0, k=8, max_k=None, warm=False):
         """Closest points of P (p, 3) among each point's candidates (class docstring), with the
