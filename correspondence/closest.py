@@ -196,6 +196,17 @@ def closest_points_fast(P, A, B, C):
     return Q
 
 
+
+def _query_start(P, normals, max_angle_deg):
+    """The common start of a closest-point query: P (p, 3) and normals (p, 3) or None as float64,
+    the cosine bound of the normal test, and the answers before any candidate (Q = P, no
+    triangle, infinite distance)."""
+    P = np.asarray(P, dtype=np.float64)
+    Np = None if normals is None else np.asarray(normals, dtype=np.float64)
+    cos_min = 0.0 if max_angle_deg == 90.0 else float(np.cos(np.radians(max_angle_deg)))
+    p = P.shape[0]
+    return P, Np, cos_min, P.copy(), np.full(p, -1, dtype=np.int64), np.full(p, np.inf)
+
 class SurfaceIndex:
     """Exact closest-point queries on a fixed triangle surface (see the module docstring).
 
@@ -354,13 +365,8 @@ class SurfaceIndex:
         centre is within d + R_class (R_class: the class's largest radius), which contains every
         triangle that could be closer (exact).
         """
-        P = np.asarray(P, dtype=np.float64)
+        P, Np, cos_min, Q, tri, dist = _query_start(P, normals, max_angle_deg)
         p = P.shape[0]
-        Np = None if normals is None else np.asarray(normals, dtype=np.float64)
-        cos_min = 0.0 if max_angle_deg == 90.0 else float(np.cos(np.radians(max_angle_deg)))
-        Q = P.copy()
-        tri = np.full(p, -1, dtype=np.int64)
-        dist = np.full(p, np.inf)
         self._first_candidates(P, Np, cos_min, Q, tri, dist, k, hint, max_k)
         # exact completion: from the previous query's candidate sets where they still cover
         # the search ball (warm start), else in blocks of points of similar distance
@@ -678,13 +684,8 @@ class NearbySurface:
         normal test of ``SurfaceIndex.query`` when ``normals`` (p, 3) are given (a zero or
         non-finite normal: no closest point). warm: reuse the previous query's candidate sets
         where they still hold (class docstring). Returns (Q (p, 3), tri (p,), dist (p,))."""
-        P = np.asarray(P, dtype=np.float64)
+        P, Np, cos_min, Q, tri, dist = _query_start(P, normals, max_angle_deg)
         p = P.shape[0]
-        Np = None if normals is None else np.asarray(normals, dtype=np.float64)
-        cos_min = 0.0 if max_angle_deg == 90.0 else float(np.cos(np.radians(max_angle_deg)))
-        Q = P.copy()
-        tri = np.full(p, -1, dtype=np.int64)
-        dist = np.full(p, np.inf)
         nt = self.ids.size
         cap = min(nt, int(self.MAX_K if max_k is None else max_k))
         kk = max(1, min(k, nt))
