@@ -96,6 +96,19 @@ def bend_rig(obj, length=4.0, frames=(1, 10), angle=1.0):
     return arm
 
 
+def animated_shape_key(obj, name, co, keys):
+    """A user shape key ``name`` on ``obj`` (a Basis first if it has none) with coordinates ``co``
+    ``(n, 3)`` and its value keyframed at ``keys``: ``((frame, value), ...)``."""
+    if obj.data.shape_keys is None:
+        obj.shape_key_add(name="Basis", from_mix=False)
+    kb = obj.shape_key_add(name=name, from_mix=False)
+    kb.data.foreach_set("co", np.asarray(co, dtype=np.float32).ravel())
+    for frame, value in keys:
+        kb.value = value
+        kb.keyframe_insert("value", frame=frame)
+    return kb
+
+
 def evaluated_world(obj, frame):
     """Evaluated world-space vertices of ``obj`` at ``frame`` (independent of blender/geometry)."""
     import bpy

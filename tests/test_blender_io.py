@@ -184,13 +184,7 @@ def test_evaluated_read_equals_to_mesh_and_the_job_reads_batches_into_one_buffer
     V, faces = S.tube()
     src = S.mesh_object("Src", V, faces, location=(1, 2, 3), rotation=(0.3, 0.2, 0.1), scale=(1, 2, 1))
     S.bend_rig(src, frames=(1, 7))
-    src.shape_key_add(name="Basis", from_mix=False)
-    kb = src.shape_key_add(name="Puff", from_mix=False)
-    kb.data.foreach_set("co", (V * [1.2, 1.2, 1]).astype(np.float32).ravel())
-    kb.value = 0.0
-    kb.keyframe_insert("value", frame=1)
-    kb.value = 1.0
-    kb.keyframe_insert("value", frame=7)
+    S.animated_shape_key(src, "Puff", V * [1.2, 1.2, 1], keys=((1, 0.0), (7, 1.0)))
     for f in (1, 4, 7):
         np.testing.assert_allclose(geometry.read_frames(scene, src, [f])[0], S.evaluated_world(src, f),
                                    atol=1e-5)

@@ -26,13 +26,7 @@ def _pair(name, offset, own_keys=True, angle=1.2, fit=True):
     tgt = S.mesh_object(name + "Tgt", V2, f2, location=(4, offset, 0), rotation=(0, 0, 0.7),
                         scale=(1.5, 1.5, 1.5))
     if own_keys:
-        tgt.shape_key_add(name="Basis", from_mix=False)
-        own = tgt.shape_key_add(name="Bulge", from_mix=False)
-        own.data.foreach_set("co", (V2 * [1.2, 1.2, 1]).astype(np.float32).ravel())
-        own.value = 0.0
-        own.keyframe_insert("value", frame=1)
-        own.value = 0.5
-        own.keyframe_insert("value", frame=8)
+        S.animated_shape_key(tgt, "Bulge", V2 * [1.2, 1.2, 1], keys=((1, 0.0), (8, 0.5)))
     s = bpy.context.scene.deformation_transfer
     s.source, s.target = src, tgt
     s.markers.clear()
