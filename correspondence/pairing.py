@@ -13,7 +13,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import CorrespondenceError
-from ..solver.mesh import bounding_box_diagonal, triangle_normals
+from ..solver.mesh import bounding_box_diagonal, sorted_unique, triangle_normals
 from .geometry import as_mesh
 
 __all__ = ["pair_triangles", "pair_centroids", "nearest_compatible"]
@@ -119,7 +119,5 @@ def pair_centroids(cs, ns, sid, ct, nt, tid, radius, cos_min, n_target, tree_s=N
     if pairs.size == 0:
         return np.zeros((0, 2), dtype=np.int64)
     mt = np.int64(n_target)
-    key = pairs[:, 0] * mt + pairs[:, 1]
-    key.sort()                                             # sorted by (source, target)
-    key = key[np.r_[True, key[1:] != key[:-1]]]            # (a sort: faster than a hash here)
+    key = sorted_unique(pairs[:, 0] * mt + pairs[:, 1])   # sorted by (source, target)
     return np.stack([key // mt, key % mt], axis=1)

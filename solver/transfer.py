@@ -26,7 +26,7 @@ import scipy.sparse as sp
 from .errors import CorrespondenceError, MeshError
 from .gradients import invert_frames, triangle_frames
 from .mesh import (as_triangles, as_vertices, bounding_box_diagonal, degenerate_edges, degenerate_triangles,
-                   triangle_areas, triangle_centroids, vertex_components)
+                   sorted_unique, triangle_areas, triangle_centroids, vertex_components)
 from .sparse import RHS_BLOCK, BackgroundFactor, FixedFreeSplit, factorize, single_threaded_blas
 
 # Frames per right-hand-side batch: bounds memory on long shots (k x K x 3 x 3 doubles per batch).
@@ -133,13 +133,6 @@ def _frames_major(X, n, k, out):
     else:
         out[...] = Xc.transpose(1, 0, 2)
     return out
-
-
-def _sorted_unique(a):
-    """``np.unique`` of a 1-D integer array by a sort and a mask (numpy 2's hash-based unique
-    is ~50x slower on millions of int64 keys: 3.0 s against 0.05 s for 1.4M pairs)."""
-    a = np.sort(a)
-    return a[np.r_[True, a[1:] != a[:-1]]] if len(a) else a
 
 
 def _as_source_map(source_map):
@@ -261,7 +254,7 @@ class _TransferSystem:
         key = pairs[:, 0] * width + pairs[:, 1]
         if len(key) < 2 or np.all(key[1:] > key[:-1]):  # already sorted and unique (a Correspondence's)
             return pairs
-        key = _sorted_unique(key)
+        key = sorted_unique(key)
         return np.stack([key // width, key % width], axis=1)
 
     def _setup_pairs(self, pairs, ok_source):
@@ -285,7 +278,7 @@ class _TransferSystem:
         supported = np.zeros(self.n, dtype=bool)
         supported[F[ok].reshape(-1)] = True
         # Renumber so that only supported vertices belong to components 0..c-1; others get -1.
-        comp_ids = _sorted_unique(labels[supported])
+        comp_ids = sorted_unique(labels[supported])
         remap = -np.ones(n_comp, dtype=np.int64)
         remap[comp_ids] = np.arange(len(comp_ids))
         self.components = np.where(supported, remap[labels], -1)
@@ -510,7 +503,7 @@ class _TransferSystem:
         Vs, Fs = self.source_vertices, self.source_triangles
         a_s = triangle_areas(Vs, Fs)
         # Each source triangle paired with a component counts once, however many pairs it has.
-        key = _sorted_unique(self.components[self.target_triangles[self.pairs[:, 1], 0]] * len(Fs) + self.pairs[:, 0])
+        key = sorted_unique(self.components[self.target_triangles[self.pairs[:, 1], 0]] * len(Fs) + self.pairs[:, 0])
         comp, ps = key // len(Fs), key % len(Fs)
         rows = np.repeat(comp, 3)
         cols = Fs[ps].reshape(-1)

@@ -7,7 +7,7 @@ import scipy.sparse as sp
 
 from deformation_transfer.solver import TransferSolver, bounding_box_diagonal, deformation_gradients
 from deformation_transfer.solver import sparse, transfer
-from deformation_transfer.solver.mesh import triangle_areas
+from deformation_transfer.solver.mesh import sorted_unique, triangle_areas
 from solver_meshes import icosphere, midpoint_subdivide, rotation, wobble
 
 
@@ -101,8 +101,8 @@ def test_unsorted_repeated_pairs_give_the_sorted_unique_ones():
     key = pairs[:, 0] * len(Ft) + pairs[:, 1]
     assert np.array_equal(s1.pairs[:, 0] * len(Ft) + s1.pairs[:, 1], np.unique(key))
     a = rng.integers(-5, 40, 300)
-    assert np.array_equal(transfer._sorted_unique(a), np.unique(a))
-    assert transfer._sorted_unique(np.zeros(0, np.int64)).size == 0
+    assert np.array_equal(sorted_unique(a), np.unique(a))
+    assert sorted_unique(np.zeros(0, np.int64)).size == 0
 
 
 def test_smaller_batches_on_large_targets_give_the_same_frames(monkeypatch):
