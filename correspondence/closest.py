@@ -33,6 +33,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import CorrespondenceError
+from ..solver.mesh import triangle_normals_raw
 
 __all__ = ["SurfaceIndex"]
 
@@ -651,9 +652,7 @@ class NearbySurface:
         F = np.asarray(F, dtype=np.int64)
         ids = np.arange(F.shape[0]) if triangles is None else np.asarray(triangles, dtype=np.int64)
         Fi = F[ids]
-        a = V[Fi[:, 0]]
-        c = np.cross(V[Fi[:, 1]] - a, V[Fi[:, 2]] - a)
-        del a
+        c = triangle_normals_raw(V, Fi)
         cn = np.sqrt(np.einsum("ij,ij->i", c, c))
         ok = cn > 0
         if not ok.any():
