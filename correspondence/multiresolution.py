@@ -224,6 +224,26 @@ def _proxy_faces(Fc, count):
 _MIN_QUALITY = 0.1
 
 
+def _barycentric(Q, Vc, Fc, tri):
+    """(n, 3) barycentric coordinates of points Q (n, 3) in their proxy triangles Fc[tri] of
+    Vc; (1, 0, 0) where a triangle has no area (its first corner carries the point)."""
+    A, B, C = Vc[Fc[tri, 0]], Vc[Fc[tri, 1]], Vc[Fc[tri, 2]]
+    e1, e2, q = B - A, C - A, Q - A
+    del A, B, C
+    d11 = np.einsum("ij,ij->i", e1, e1)
+    d12 = np.einsum("ij,ij->i", e1, e2)
+    d22 = np.einsum("ij,ij->i", e2, e2)
+    q1 = np.einsum("ij,ij->i", q, e1)
+    q2 = np.einsum("ij,ij->i", q, e2)
+    del e1, e2, q
+    den = d11 * d22 - d12 * d12
+    good = den > 1e-300
+    den = np.where(good, den, 1.0)
+    l1 = np.where(good, (d22 * q1 - d12 * q2) / den, 0.0)
+    l2 = np.where(good, (d11 * q2 - d12 * q1) / den, 0.0)
+    return np.stack([1.0 - l1 - l2, l1, l2], axis=1)
+
+
 def interpolation(V, F, Vc, Fc, fallback_linear, normals=None):
     """Operator taking proxy positions to full-resolution positions.
 
@@ -247,21 +267,7 @@ def interpolation(V, F, Vc, Fc, fallback_linear, normals=None):
     if miss.any():
         Q[miss], tri[miss], _ = surf.query(V[miss], None)
     del surf
-    A, B, C = Vc[Fc[tri, 0]], Vc[Fc[tri, 1]], Vc[Fc[tri, 2]]
-    e1, e2, q = B - A, C - A, Q - A
-    del A, B, C
-    d11 = np.einsum("ij,ij->i", e1, e1)
-    d12 = np.einsum("ij,ij->i", e1, e2)
-    d22 = np.einsum("ij,ij->i", e2, e2)
-    q1 = np.einsum("ij,ij->i", q, e1)
-    q2 = np.einsum("ij,ij->i", q, e2)
-    del e1, e2, q
-    den = d11 * d22 - d12 * d12
-    good = den > 1e-300
-    den = np.where(good, den, 1.0)
-    l1 = np.where(good, (d22 * q1 - d12 * q2) / den, 0.0)
-    l2 = np.where(good, (d11 * q2 - d12 * q1) / den, 0.0)
-    W = np.stack([1.0 - l1 - l2, l1, l2], axis=1)            # (n, 3) barycentric
+    W = _barycentric(Q, Vc, Fc, tri)                         # (n, 3)
     offset = V - Q                                            # (n, 3)
     del Q
     Rf = triangle_frames(Vc, Fc)
