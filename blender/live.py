@@ -13,7 +13,7 @@ Handlers (persistent, registered by :func:`register`):
 
 * ``frame_change_post`` (scrubbing, playback, ``frame_set``, and each frame of an animation render,
   where Blender passes the render depsgraph): read the source's evaluated vertices from the
-  handler's depsgraph with ``foreach_get`` into a preallocated buffer, solve with the cached
+  handler's depsgraph with the ``position`` attribute into a preallocated buffer, solve with the cached
   :class:`~deformation_transfer.solver.TransferSolver` (factorized once), write with
   ``foreach_set``. Blender re-evaluates the scene once more after ``frame_change_post`` when a
   handler tagged data, so the evaluated target shows the pose of the new frame when ``frame_set``
@@ -336,7 +336,7 @@ def _read_source(entry, src, depsgraph):
     if len(mesh.vertices) != entry.n_source:
         raise BlenderInputError(f"The evaluated source '{src.name}' has {len(mesh.vertices)} vertices, the live "
                                 f"preview was prepared for {entry.n_source}")
-    mesh.vertices.foreach_get("co", entry.src_buf)
+    geometry.positions_into(mesh, entry.src_buf)   # the position attribute: one copy, not RNA per vertex
     return geometry.apply_matrix(geometry.matrix_to_numpy(ob_eval.matrix_world), entry.src_buf.reshape(-1, 3))
 
 
