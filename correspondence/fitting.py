@@ -412,9 +412,10 @@ def fit_stats(pairs, Vs, Fs, Vt, Ft, M, dist, L, **counts):
     return stats
 
 
-def fit_direct(fit, progress=None, t_start=None):
+def fit_direct(fit, progress=None, t_start=None, pair=True):
     """The direct fit (thesis ch. 3) of checked inputs ``fit`` (:class:`FitInputs`): the fitted
-    mesh deformed onto the other by the weight schedule (then settled), its triangles paired.
+    mesh deformed onto the other by the weight schedule (then settled), its triangles paired
+    (pair=False: no pairs, for a proxy fit whose positions alone are used).
 
     progress: optional ``progress(fraction in [0, 1], message)``; exceptions it raises propagate.
     t_start: perf_counter() when the caller started (the total time includes validation).
@@ -431,10 +432,12 @@ def fit_direct(fit, progress=None, t_start=None):
     report(0.05, "building the fitting system")
     fit.build()
     x, state = _run_schedule(fit, report)
-    report(0.87, "pairing triangles")
-    t0 = time.perf_counter()
-    pairs = pair_fitted(x[:fit.n], fit.Vo_n, fit.fitted, fit.Vs, fit.Fs, fit.Vt, fit.Ft, fit.settings)
-    fit.timings["pairing"] = time.perf_counter() - t0
+    pairs = np.zeros((0, 2), np.int64)
+    if pair:
+        report(0.87, "pairing triangles")
+        t0 = time.perf_counter()
+        pairs = pair_fitted(x[:fit.n], fit.Vo_n, fit.fitted, fit.Vs, fit.Fs, fit.Vt, fit.Ft, fit.settings)
+        fit.timings["pairing"] = time.perf_counter() - t0
     report(0.95, "measuring the fit")
     corr = _measured_correspondence(fit, x[:fit.n], pairs, state, t_start)
     report(1.0, "done")

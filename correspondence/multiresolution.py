@@ -520,10 +520,11 @@ def _proxy_fit(meshes, M, settings, fitted, proxy_triangles, other_triangles, fv
         Voc, Foc = Vo, Fo
     t0 = time.perf_counter()
     cset = replace(settings, fitted=fitted)
+    # only the proxy fit's positions and distance figures are used: no pairing
     if fitted == "source":
-        cc = fit_direct(FitInputs(Vc, Fc, Voc, Foc, Mc, cset), coarse_progress)
+        cc = fit_direct(FitInputs(Vc, Fc, Voc, Foc, Mc, cset), coarse_progress, pair=False)
     else:
-        cc = fit_direct(FitInputs(Voc, Foc, Vc, Fc, Mc, cset), coarse_progress)
+        cc = fit_direct(FitInputs(Voc, Foc, Vc, Fc, Mc, cset), coarse_progress, pair=False)
     timings["coarse_fit"] = time.perf_counter() - t0
     for k, v in cc.timings.items():
         timings[f"coarse_{k}"] = v
