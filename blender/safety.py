@@ -2,10 +2,11 @@
 before any work.
 
 * **Shape keys.** ``ShapeKey`` is not an ID (no custom properties, 4.2 to 5.x), so the add-on's
-  keys are listed on their ``Key`` datablock: ``key["deformation_transfer_keys"] = {name:
-  [sum, weighted sum]}`` of the coordinates it wrote. A key is the add-on's only when its name is
-  listed *and* its coordinates still give that checksum: a user key of the same name, a key the
-  user renamed into the list or sculpted since, is the user's and is never touched.
+  keys are listed on their ``Key`` datablock: ``key["deformation_transfer_keys"] = {name: mark}``
+  of the coordinates it wrote (:func:`coordinate_digest`; marks saved by earlier releases,
+  ``[sum, weighted mean]``, still verify by their own rule). A key is the add-on's only when its
+  name is listed *and* its coordinates still give that mark: a user key of the same name, a key
+  the user renamed into the list or sculpted since, is the user's and is never touched.
 * **Modifier.** The Mesh Cache modifier is recognised by its ``persistent_uid`` (4.2+), stored on
   the object as ``obj["deformation_transfer_modifier"]``: a user modifier named "DT Point Cache"
   (any type) is never the add-on's, and renaming the add-on's modifier keeps it the add-on's.
@@ -34,30 +35,105 @@ SHAPE_KEY_BYTES_PER_VERTEX_FRAME = 3 * 4 + 2 * 3 * 8
 
 
 # ------------------------------------------------------------------------------------ shape keys
+#: words (8 bytes: two float32 coordinates) per block of :func:`coordinate_digest` (a 256 KB
+#: scratch block stays in the CPU cache whatever the mesh size)
+DIGEST_WORDS = 32768
+_MASK64 = (1 << 64) - 1
+_WEIGHTS = {}  # block size -> the read-only weights 1..size (uint64)
+
+
+def _mix64(z: int) -> int:
+    """A bijective 64-bit mixer (the splitmix64 finaliser): nearby sums give unrelated digests."""
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK64
+    return z ^ (z >> 31)
+
+
+def coordinate_digest(co) -> float:
+    """The mark of a shape key's float32 coordinates ``co`` (any shape, ``3 n`` values): an integer
+    in ``[0, 2**53)`` (exact as a float64, so it survives the .blend's ID properties).
+
+    The coordinates' bytes are read as little-endian 64-bit words ``v_j`` (two coordinates each;
+    an odd last one padded with zeros), and ``s1 = sum(v_j)``, ``s2 = sum((j + 1) v_j)`` (both mod
+    2**64) are mixed with the count into 53 bits. Integer sums do not depend on the order of the
+    additions, so the digest is the same bit for bit on every machine, numpy version and block
+    size (float sums are not), and any change of the bytes, down to one bit of one coordinate, makes
+    another digest but for a chance of about 2**-53. Block by block of :data:`DIGEST_WORDS` words
+    (no temporary of the key's size): ~2 ns a vertex, the same at 20,000 as at 700,000 vertices."""
+    u = np.ascontiguousarray(co, dtype=np.float32).reshape(-1).view(np.uint32)
+    n = len(u)
+    tail = int(u[-1]) if n % 2 else None
+    words = u[:n - n % 2].view(np.uint64)
+    size = DIGEST_WORDS
+    w = _WEIGHTS.get(size)
+    if w is None:
+        w = _WEIGHTS[size] = np.arange(1, size + 1, dtype=np.uint64)
+        w.flags.writeable = False
+    prod = np.empty(min(size, len(words)), dtype=np.uint64)
+    s1 = s2 = 0
+    for a in range(0, len(words), size):
+        v = words[a:a + size]
+        m = len(v)
+        c1 = int(v.sum())  # (uint64 arithmetic wraps mod 2**64: exact for these sums)
+        np.multiply(v, w[:m], out=prod[:m])
+        # sum((a + l) v_l) over the block's local l = 1..m
+        s2 = (s2 + int(prod[:m].sum()) + a * c1) & _MASK64
+        s1 = (s1 + c1) & _MASK64
+    if tail is not None:  # the odd last coordinate: word len(words), high half zero
+        s1 = (s1 + tail) & _MASK64
+        s2 = (s2 + (len(words) + 1) * tail) & _MASK64
+    return float(_mix64(s1 ^ _mix64(s2 ^ _mix64(n))) >> 11)
+
+
+def coordinate_mark(co) -> list:
+    """The mark this release writes for a key of float32 coordinates ``co``: ``[nan, digest]``
+    (:func:`coordinate_digest`). The NaN tells it from the marks of earlier releases (``[sum,
+    weighted mean]``, always finite), and an earlier release comparing its checksum with it never
+    finds a match: it keeps such a key as the user's rather than replace it."""
+    return [float("nan"), coordinate_digest(co)]
+
+
+def mark_matches(co, mark, work=None) -> bool:
+    """Whether float32 coordinates ``co`` still give ``mark`` (this release's :func:`coordinate_mark`
+    exactly, or an earlier release's ``[sum, weighted mean]`` by its own rule, to 1e-12);
+    ``work``: a :class:`ChecksumWork` for the earlier rule (else one is made)."""
+    mark = [float(x) for x in mark]
+    if len(mark) == 2 and np.isnan(mark[0]):
+        return coordinate_digest(co) == mark[1]
+    if len(mark) != 2 or not np.all(np.isfinite(mark)):
+        return False
+    return bool(np.allclose(float32_checksum(co, work), mark, rtol=1e-12, atol=1e-12))
+
+
 class ChecksumWork:
-    """Scratch arrays for the checksums of many keys of ``n`` coordinates each (one float32 read
-    buffer, one float64 buffer, the weights ``1..n``): a key's checksum then allocates nothing, and
-    on a big mesh (700,000 vertices: 17 MB per array) no fresh memory is touched per key."""
+    """Scratch arrays for the checksums of earlier releases' marks, for many keys of ``n``
+    coordinates each (one float64 buffer, the weights ``1..n``): a key's checksum then allocates
+    nothing, and on a big mesh (700,000 vertices: 17 MB per array) no fresh memory is touched per key."""
 
     def __init__(self, n_coordinates: int):
         n = int(n_coordinates)
-        self.read = np.empty(n, dtype=np.float32)
         self.scratch = np.empty(n, dtype=np.float64)
         self.weights = np.arange(1, n + 1, dtype=np.float64)
 
 
-def key_checksum(kb, work=None) -> list:
-    """``[sum, index-weighted mean]`` of a shape key's float32 coordinates (float64 arithmetic);
-    ``work``: a :class:`ChecksumWork` for this key's size (else one is made)."""
+def key_coordinates(kb, out=None) -> np.ndarray:
+    """A shape key's coordinates ``(3 n,)`` float32, into ``out`` when given (reused across keys)."""
     n = len(kb.data) * 3
-    if work is None or len(work.read) != n:
-        work = ChecksumWork(n)
-    getattr(kb, "points", kb.data).foreach_get("co", work.read)  # ``points``: the fast path (4.1+)
-    return float32_checksum(work.read, work)
+    if out is None or len(out) != n:
+        out = np.empty(n, dtype=np.float32)
+    getattr(kb, "points", kb.data).foreach_get("co", out)  # ``points``: the fast path (4.1+)
+    return out
+
+
+def key_checksum(kb, work=None) -> list:
+    """Earlier releases' mark of a shape key: ``[sum, index-weighted mean]`` of its float32
+    coordinates (float64 arithmetic); ``work``: a :class:`ChecksumWork` for this key's size."""
+    return float32_checksum(key_coordinates(kb), work)
 
 
 def float32_checksum(co, work=None) -> list:
-    """:func:`key_checksum` of float32 coordinates already in hand (what was just written).
+    """Earlier releases' mark (:func:`key_checksum`) of float32 coordinates already in hand; what
+    their marks are verified by.
 
     The same float64 sums as ``c = co.astype(float64); [c.sum(), (c * arange(1, n + 1)).sum() / n]``
     (bit for bit: the marks of files written before stay valid), without temporaries."""
@@ -120,24 +196,27 @@ def owned_keys(obj) -> list:
     if not table:
         return legacy_keys(key) if key is not None and KEYS_PROP not in key.keys() else []
     out = []
-    work = ChecksumWork(len(obj.data.vertices) * 3)
+    read = np.empty(len(obj.data.vertices) * 3, dtype=np.float32)  # one buffer for every key
+    work = None  # (earlier releases' marks only: their float64 scratch)
     for kb in key.key_blocks:
         want = table.get(kb.name)
         if want is None or kb == key.reference_key:
             continue
-        got = key_checksum(kb, work)
-        if np.allclose(got, want, rtol=1e-12, atol=1e-12):
+        co = key_coordinates(kb, read)
+        if work is None and not (len(want) == 2 and np.isnan(want[0])):
+            work = ChecksumWork(len(co))
+        if mark_matches(co, want, work):
             out.append(kb)
     return out
 
 
 def mark_keys(key, kbs, written=None):
-    """Record ``kbs`` (just written by the add-on) as owned, forgetting names no longer present.
-    ``written``: the float32 coordinates written into each (saves reading them back)."""
+    """Record ``kbs`` (just written by the add-on) as owned (:func:`coordinate_mark`), forgetting
+    names no longer present. ``written``: the float32 coordinates written into each (saves reading
+    them back)."""
     table = {k: v for k, v in _owned_table(key).items() if k in key.key_blocks}
-    work = ChecksumWork(len(kbs[0].data) * 3) if len(kbs) else None
     for i, kb in enumerate(kbs):
-        table[kb.name] = float32_checksum(written[i], work) if written is not None else key_checksum(kb, work)
+        table[kb.name] = coordinate_mark(written[i] if written is not None else key_coordinates(kb))
     key[KEYS_PROP] = table
 
 

@@ -4,9 +4,12 @@
 Each key is keyed to 1 on its own frame and 0 on the frames either side, with constant
 interpolation, so playback shows exactly the transferred pose on every frame; before the first
 and after the last frame the nearest transferred pose is held (as the point cache does).
-Re-running removes only the keys the add-on wrote (``safety.owned_keys``: listed on the Key and
+Re-running replaces only the keys the add-on wrote (``safety.owned_keys``: listed on the Key and
 unchanged since), never a user key of a similar name; a name taken by a user key is reported and
-the add-on's key gets Blender's next free name.
+the add-on's key gets Blender's next free name. A key of the previous run whose name is wanted
+again (the same frame) is rewritten in place, its settings reset to a new key's: Blender frees a
+removed key's coordinates and a new key's are fresh memory, which at 700,000 vertices costs more
+than writing them (page faults); the others are removed and new ones added.
 """
 from __future__ import annotations
 
@@ -31,20 +34,38 @@ def transfer_keys(obj, prefix: str = DEFAULT_PREFIX):
     return safety.owned_keys(obj)
 
 
-def remove_transfer_keys(obj, prefix: str = DEFAULT_PREFIX) -> int:
-    """Remove the keys of a previous transfer and their value F-curves; returns the number removed."""
+def remove_transfer_keys(obj, prefix: str = DEFAULT_PREFIX, keep=(), doomed=None) -> int:
+    """Remove the keys of a previous transfer and their value F-curves; returns the number removed.
+    ``keep``: names of those keys to leave in place (their F-curves are removed all the same: the
+    caller rewrites them); ``doomed``: the keys of the previous transfer when already found."""
     key = obj.data.shape_keys
     if key is None:
         return 0
-    doomed = transfer_keys(obj, prefix)
+    doomed = transfer_keys(obj, prefix) if doomed is None else doomed
     paths = {f'key_blocks["{kb.name}"].value' for kb in doomed}
     animation.remove_fcurves(animation.fcurve_collection(key, 'KEY', create=False), lambda p: p in paths)
-    names = [kb.name for kb in doomed]
-    for kb in reversed(doomed):
+    keep = set(keep)
+    gone = [kb for kb in doomed if kb.name not in keep]
+    names = [kb.name for kb in gone]
+    for kb in reversed(gone):
         obj.shape_key_remove(kb)
     if obj.data.shape_keys is not None:
         safety.forget_keys(obj.data.shape_keys, names)
-    return len(doomed)
+    return len(gone)
+
+
+def _reset_key(kb, basis):
+    """Give a reused key of the add-on the settings of a new one (what ``shape_key_add`` makes)."""
+    kb.relative_key = basis
+    kb.vertex_group = ""
+    kb.slider_max = max(kb.slider_max, 1.0)  # (each bound is clamped by the other: widen first)
+    kb.slider_min = 0.0
+    kb.slider_max = 1.0
+    kb.interpolation = 'KEY_LINEAR'
+    kb.mute = False
+    for prop in ("lock_shape", "select"):  # (lock_shape: 4.x and later; select: 5.x)
+        if hasattr(kb, prop):
+            setattr(kb, prop, False)
 
 
 def write_shape_keys(obj, frames_local: np.ndarray, frame_numbers, prefix: str = DEFAULT_PREFIX,
@@ -53,8 +74,8 @@ def write_shape_keys(obj, frames_local: np.ndarray, frame_numbers, prefix: str =
 
     The key of scene frame ``f`` is named ``<prefix>{f:04d}`` and keyed to 1 at ``f`` and 0 at the
     frames either side (constant interpolation); the first and last keys stay at 1 before/after the
-    range (the nearest pose is held).  Keys from a previous run are replaced; other shape keys and
-    other animation are left alone.  A name already taken by a key the add-on did not make is kept
+    range (the nearest pose is held).  Keys from a previous run are replaced (rewritten in place
+    where their name is wanted again); other shape keys and other animation are left alone.  A name already taken by a key the add-on did not make is kept
     by that key: the new key gets the next free name and a line goes to ``warnings`` (a list).
     Returns the list of key names.
     """
@@ -67,20 +88,26 @@ def write_shape_keys(obj, frames_local: np.ndarray, frame_numbers, prefix: str =
     flat = np.asarray(frames_local, dtype=np.float32).reshape(len(frames_local), -1)  # (no copy when float32)
     if not all(np.isfinite(row).all() for row in flat):  # (key by key: no (k, n, 3) mask)
         raise BlenderInputError("The transferred positions contain NaN or infinite values")
-    remove_transfer_keys(obj, prefix)
+    wanted = [key_name(prefix, f) for f in frame_numbers]
+    previous = transfer_keys(obj, prefix)
+    wanted_set = set(wanted)
+    reuse = {kb.name: kb for kb in previous if kb.name in wanted_set}  # (names are unique on a Key)
+    remove_transfer_keys(obj, prefix, keep=reuse, doomed=previous)
     if obj.data.shape_keys is None:
         obj.shape_key_add(name="Basis", from_mix=False)
     key = obj.data.shape_keys
     basis = key.reference_key
+    reuse = {name: key.key_blocks[name] for name in reuse}  # (fresh references after the removals)
     names, made, clashes = [], [], []
-    for i, f in enumerate(frame_numbers):
-        wanted = key_name(prefix, f)
-        kb = obj.shape_key_add(name=wanted, from_mix=False)
-        kb.relative_key = basis
+    for i, name in enumerate(wanted):
+        kb = reuse.get(name)
+        if kb is None:
+            kb = obj.shape_key_add(name=name, from_mix=False)
+        _reset_key(kb, basis)
         getattr(kb, "points", kb.data).foreach_set("co", flat[i])  # ``points``: the fast path (4.1+)
         kb.value = 0.0
-        if kb.name != wanted:
-            clashes.append((wanted, kb.name))
+        if kb.name != name:
+            clashes.append((name, kb.name))
         names.append(kb.name)
         made.append(kb)
     safety.mark_keys(key, made, flat)
