@@ -123,7 +123,7 @@ def _phase_repeats(scene, src, tgt, frames, result, repeats=3):
     origin = M[:3, 3].copy()
     to_local = np.eye(4)
     to_local[:3, :3] = np.linalg.inv(M[:3, :3])
-    world_rel = pipeline.world_frames(result) - origin
+    world_rel = pipeline.world_frames(result, tgt) - origin
     best = {"read": float("inf"), "write_first": float("inf"), "write_rerun": float("inf")}
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -138,7 +138,7 @@ def _phase_repeats(scene, src, tgt, frames, result, repeats=3):
             with pointcache.FrameSink(None, frames, nt, 1) as sink:
                 for b0 in range(0, frames, step):
                     sink.write(world_rel[b0:b0 + step], to_local)
-            pointcache.write_result(tgt, sink.frames(), numbers, 'SHAPE_KEYS', None, warnings=[])
+            pointcache.write_result(tgt, sink.take_frames(), numbers, 'SHAPE_KEYS', None, warnings=[])
             best[kind] = min(best[kind], time.perf_counter() - t0)
             del sink
     return best

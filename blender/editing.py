@@ -262,7 +262,8 @@ def propagate_job(scene, view_layer=None, blend_filepath=""):
     # ---- the scene changes only from here on
     t2 = time.perf_counter()
     res = _result_object(scene, obj, s)
-    local = sink.frames()
+    local = sink.take_frames()
+    world = None if local is None else np.stack([geometry.apply_matrix(M, f) for f in local])
     warnings = []
     pointcache.write_result(res, local, frames, s.output, path, warnings=warnings, pc2_written=True)
     t = dict(times, write_s=sink.seconds + time.perf_counter() - t2, frames=len(frames))
@@ -270,8 +271,8 @@ def propagate_job(scene, view_layer=None, blend_filepath=""):
                  f"{t['setup_s']:.2f} s, solve {t['solve_s']:.2f} s, write {t['write_s']:.2f} s")
     out = {"result": res, "frames": frames, "path": path, "core_timings": core, "warnings": warnings,
            "timings": {k: t[k] for k in ("read_s", "setup_s", "solve_s", "write_s", "frames")}}
-    if local is not None:
-        out["result_world"] = geometry.apply_matrix(M, local)
+    if world is not None:
+        out["result_world"] = world
     return out
 
 

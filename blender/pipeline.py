@@ -484,12 +484,23 @@ def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sin
     return core_timings
 
 
-def world_frames(result) -> np.ndarray:
-    """The world-space frames ``(k, n, 3)`` float64 of a shape-key :func:`transfer_job` result (made
-    on request from its ``result_local`` float32 frames and ``matrix_world``: at 700,000 vertices
-    and 48 frames the float64 copy alone is 800 MB, so the job does not make it)."""
+def local_frames(result, obj) -> np.ndarray:
+    """The frames ``(k, n, 3)`` float32 (``obj``'s local space) that a shape-key :func:`transfer_job`
+    wrote on ``obj``, read back from its keys (``result["keys"]``; the job itself keeps no copy: at
+    700,000 vertices and 48 frames that is 400 MB)."""
+    key = obj.data.shape_keys
+    out = np.empty((len(result["keys"]), len(obj.data.vertices), 3), dtype=np.float32)
+    for i, name in enumerate(result["keys"]):
+        kb = key.key_blocks[name]
+        getattr(kb, "points", kb.data).foreach_get("co", out[i].reshape(-1))
+    return out
+
+
+def world_frames(result, obj) -> np.ndarray:
+    """The world-space frames ``(k, n, 3)`` float64 of a shape-key :func:`transfer_job` result on
+    ``obj`` (:func:`local_frames` and the ``matrix_world`` of the job)."""
     M = result["matrix_world"]
-    local = result["result_local"]
+    local = local_frames(result, obj)
     out = np.empty(local.shape)
     for i in range(len(local)):
         geometry.affine_into(M, local[i], out[i])
@@ -526,9 +537,10 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
     # ---- the scene changes only from here on
     t2 = time.perf_counter()
     warnings = []
-    local = sink.frames()
+    local = sink.take_frames()  # (the writer lets each frame go once its key holds it)
     live_guard.stop(tgt)  # Bake: a live target is restored (Live off) before the result is written
-    pointcache.write_result(tgt, local, frames, output, path, warnings=warnings, pc2_written=True)
+    keys = pointcache.write_result(tgt, local, frames, output, path, warnings=warnings, pc2_written=True)
+    del local
     timings = dict(times, read_s=times["inputs_s"] + times["read_frames_s"],
                    write_s=sink.seconds + time.perf_counter() - t2, frames=len(frames))
     settings.transfer_timings = (f"{len(frames)} frames: read {timings['read_s']:.2f} s, factor "
@@ -536,6 +548,6 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
                                  f"{timings['write_s']:.2f} s")
     result = {"timings": timings, "core_timings": core_timings, "frames": frames, "path": path,
               "warnings": warnings}
-    if local is not None:  # the frames written (target local, float32); world_frames(result) in world space
-        result["result_local"], result["matrix_world"] = local, M
+    if keys is not None:  # the keys written, in frame order (local_frames / world_frames read them back)
+        result["keys"], result["matrix_world"] = keys, M
     return result

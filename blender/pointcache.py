@@ -152,11 +152,13 @@ class Pc2Stream:
 class FrameSink:
     """Where a batched job puts its frames (target local space, batches ``(b, n, 3)``): streamed into
     a PC2 file (``path`` given; :class:`Pc2Stream`, atomic) or kept in memory for the shape keys the
-    job writes at its end (``path`` None), in one float32 ``(k, n, 3)`` array allocated up front
-    (no list of batches joined at the end: that would hold the frames twice).
+    job writes at its end (``path`` None), one float32 ``(n, 3)`` array per frame (no list of
+    batches joined at the end: that would hold the frames twice; and one array per frame, so the
+    shape-key writer frees each frame once its key holds it: :func:`.shapekeys.write_shape_keys`).
 
     ``with FrameSink(path, k, n, start) as sink: sink.write(batch, matrix); ...``, then
-    ``sink.frames()``: the kept ``(k, n, 3)`` float32 frames, or None when streamed. ``matrix``
+    ``sink.take_frames()``: the kept frames (a list of ``(n, 3)`` float32 arrays, handed over: the
+    sink forgets them), or None when streamed. ``matrix``
     (4, 4), optional: applied to the batch on the way (world -> the object's local space), block by
     block (``geometry.affine_into``), straight into the float32 output. A non-finite result raises
     :class:`BlenderInputError` with ``nonfinite`` as its line. Leaving the ``with`` by an exception
@@ -168,7 +170,7 @@ class FrameSink:
                  nonfinite="The transferred positions contain NaN or infinite values"):
         self.stream = Pc2Stream(path, n_frames, n_points, start_frame) if path is not None else None
         self.k, self.n = int(n_frames), int(n_points)
-        self._keep = np.empty((self.k, self.n, 3), dtype=np.float32) if path is None else None
+        self._keep = [] if path is None else None
         self._scratch = None
         self.written = 0
         self.nonfinite = nonfinite
@@ -186,21 +188,20 @@ class FrameSink:
         b = len(batch)
         if batch.ndim != 3 or batch.shape[1:] != (self.n, 3) or self.written + b > self.k:
             raise BlenderInputError(f"Frame batch has shape {batch.shape}, expected (b, {self.n}, 3)")
-        if self._keep is not None:
-            dest = self._keep[self.written:self.written + b]
-        else:
-            if self._scratch is None or len(self._scratch) < b:
-                self._scratch = np.empty((b, self.n, 3), dtype=np.float32)
-            dest = self._scratch[:b]
+        if self._keep is None and (self._scratch is None or len(self._scratch) < b):
+            self._scratch = np.empty((b, self.n, 3), dtype=np.float32)
         for j in range(b):  # frame by frame: (n, 3) blocks, vectorised
+            dest = self._scratch[j] if self._keep is None else np.empty((self.n, 3), dtype=np.float32)
             if matrix is None:
-                dest[j] = batch[j]
+                dest[...] = batch[j]
             else:
-                affine_into(matrix, batch[j], dest[j])
-            if not np.isfinite(dest[j]).all():
+                affine_into(matrix, batch[j], dest)
+            if not np.isfinite(dest).all():
                 raise BlenderInputError(self.nonfinite)
+            if self._keep is not None:
+                self._keep.append(dest)
         if self.stream is not None:
-            self.stream.write(dest)
+            self.stream.write(self._scratch[:b])
         self.written += b
         self.seconds += time.perf_counter() - t
 
@@ -211,8 +212,12 @@ class FrameSink:
             self.seconds += time.perf_counter() - t
         return False
 
-    def frames(self):
-        return self._keep[:self.written] if self._keep is not None else None
+    def take_frames(self):
+        """The kept frames (a list of ``(n, 3)`` float32 arrays; None when streamed), handed over."""
+        if self._keep is None:
+            return None
+        out, self._keep = self._keep, []
+        return out
 
 
 def read_pc2(path: str) -> tuple[np.ndarray, float, float]:
@@ -293,7 +298,10 @@ def write_result(obj, frames_local, frame_numbers, output: str, path: str | None
     """Write a result onto ``obj``: ``output`` 'POINT_CACHE' (PC2 at ``path`` + Mesh Cache modifier,
     the object's DT shape keys removed) or 'SHAPE_KEYS' (one DT key per frame, the add-on's Mesh
     Cache modifier removed), so the two kinds never play on top of each other. Only what the add-on
-    made is removed (``safety``). ``pc2_written``: the PC2 file was already streamed to ``path``."""
+    made is removed (``safety``). ``pc2_written``: the PC2 file was already streamed to ``path``.
+    ``frames_local``: ``(k, n, 3)``, or for shape keys a list of ``(n, 3)`` float32 frames that is
+    emptied as the keys are written (:func:`.shapekeys.write_shape_keys`). Returns the shape keys'
+    names (None for a point cache)."""
     from . import shapekeys
     if output == 'POINT_CACHE':
         if not pc2_written:
@@ -313,4 +321,5 @@ def write_result(obj, frames_local, frame_numbers, output: str, path: str | None
         if mod is not None:
             obj.modifiers.remove(mod)
         safety.forget_modifier(obj)
-        shapekeys.write_shape_keys(obj, frames_local, frame_numbers, warnings=warnings)
+        return shapekeys.write_shape_keys(obj, frames_local, frame_numbers, warnings=warnings)
+    return None

@@ -210,13 +210,16 @@ def owned_keys(obj) -> list:
     return out
 
 
-def mark_keys(key, kbs, written=None):
+def mark_keys(key, kbs, written=None, marks=None):
     """Record ``kbs`` (just written by the add-on) as owned (:func:`coordinate_mark`), forgetting
-    names no longer present. ``written``: the float32 coordinates written into each (saves reading
-    them back)."""
+    names no longer present. ``written``: the float32 coordinates written into each, or ``marks``:
+    their :func:`coordinate_mark` already made (either saves reading the keys back)."""
     table = {k: v for k, v in _owned_table(key).items() if k in key.key_blocks}
     for i, kb in enumerate(kbs):
-        table[kb.name] = coordinate_mark(written[i] if written is not None else key_coordinates(kb))
+        if marks is not None:
+            table[kb.name] = list(marks[i])
+        else:
+            table[kb.name] = coordinate_mark(written[i] if written is not None else key_coordinates(kb))
     key[KEYS_PROP] = table
 
 

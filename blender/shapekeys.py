@@ -68,25 +68,36 @@ def _reset_key(kb, basis):
             setattr(kb, prop, False)
 
 
-def write_shape_keys(obj, frames_local: np.ndarray, frame_numbers, prefix: str = DEFAULT_PREFIX,
-                     warnings=None):
-    """Write ``frames_local`` ``(k, n, 3)`` (target local space) as shape keys on ``obj``.
+def write_shape_keys(obj, frames_local, frame_numbers, prefix: str = DEFAULT_PREFIX, warnings=None):
+    """Write ``frames_local`` (target local space) as shape keys on ``obj``: a ``(k, n, 3)`` array,
+    or a list of ``k`` ``(n, 3)`` float32 arrays (``FrameSink.take_frames``) that is emptied as the
+    keys are written: each frame is let go once its key holds it, so Blender's next key can take
+    the memory just freed (fresh memory costs more than writing it: page faults, 7 ns a vertex of
+    a key) and the frames and the keys are not all held at once.
 
     The key of scene frame ``f`` is named ``<prefix>{f:04d}`` and keyed to 1 at ``f`` and 0 at the
     frames either side (constant interpolation); the first and last keys stay at 1 before/after the
     range (the nearest pose is held).  Keys from a previous run are replaced (rewritten in place
-    where their name is wanted again); other shape keys and other animation are left alone.  A name already taken by a key the add-on did not make is kept
-    by that key: the new key gets the next free name and a line goes to ``warnings`` (a list).
-    Returns the list of key names.
+    where their name is wanted again); other shape keys and other animation are left alone.  A name
+    already taken by a key the add-on did not make is kept by that key: the new key gets the next
+    free name and a line goes to ``warnings`` (a list). Bad data (a wrong shape, a non-finite
+    value) is refused before anything changes. Returns the list of key names.
     """
-    frames_local = np.asarray(frames_local)
     frame_numbers = [int(f) for f in frame_numbers]
     n = len(obj.data.vertices)
-    if frames_local.ndim != 3 or frames_local.shape[1:] != (n, 3) or len(frame_numbers) != len(frames_local):
-        raise BlenderInputError(
-            f"Shape-key data has shape {frames_local.shape}, expected ({len(frame_numbers)}, {n}, 3)")
-    flat = np.asarray(frames_local, dtype=np.float32).reshape(len(frames_local), -1)  # (no copy when float32)
-    if not all(np.isfinite(row).all() for row in flat):  # (key by key: no (k, n, 3) mask)
+    if isinstance(frames_local, list):
+        rows = frames_local
+        shapes = {np.shape(r) for r in rows}
+        shape = (len(rows),) + (shapes.pop() if len(shapes) == 1 else (-1,) if rows else (n, 3))
+    else:
+        frames_local = np.asarray(frames_local)
+        rows, shape = None, frames_local.shape
+    if len(shape) != 3 or shape[1:] != (n, 3) or len(frame_numbers) != shape[0]:
+        raise BlenderInputError(f"Shape-key data has shape {shape}, expected ({len(frame_numbers)}, {n}, 3)")
+
+    def flat(i):  # frame i as float32 (3 n,) (no copy when float32)
+        return np.asarray(rows[i] if rows is not None else frames_local[i], dtype=np.float32).reshape(-1)
+    if not all(np.isfinite(flat(i)).all() for i in range(shape[0])):  # (key by key: no (k, n, 3) mask)
         raise BlenderInputError("The transferred positions contain NaN or infinite values")
     wanted = [key_name(prefix, f) for f in frame_numbers]
     previous = transfer_keys(obj, prefix)
@@ -98,19 +109,26 @@ def write_shape_keys(obj, frames_local: np.ndarray, frame_numbers, prefix: str =
     key = obj.data.shape_keys
     basis = key.reference_key
     reuse = {name: key.key_blocks[name] for name in reuse}  # (fresh references after the removals)
-    names, made, clashes = [], [], []
+    names, made, marks, clashes = [], [], [], []
     for i, name in enumerate(wanted):
         kb = reuse.get(name)
         if kb is None:
             kb = obj.shape_key_add(name=name, from_mix=False)
         _reset_key(kb, basis)
-        getattr(kb, "points", kb.data).foreach_set("co", flat[i])  # ``points``: the fast path (4.1+)
+        co = flat(i)
+        getattr(kb, "points", kb.data).foreach_set("co", co)  # ``points``: the fast path (4.1+)
+        marks.append(safety.coordinate_mark(co))  # (while the frame is in the cache)
+        del co
+        if rows is not None:
+            rows[i] = None  # (this frame's memory goes back for the next key)
         kb.value = 0.0
         if kb.name != name:
             clashes.append((name, kb.name))
         names.append(kb.name)
         made.append(kb)
-    safety.mark_keys(key, made, flat)
+    if rows is not None:
+        rows.clear()
+    safety.mark_keys(key, made, marks=marks)
     container = animation.fcurve_collection(key, 'KEY', create=True)
     group = prefix.strip() or "DT"
     last = len(frame_numbers) - 1

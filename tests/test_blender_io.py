@@ -194,6 +194,7 @@ def test_evaluated_read_equals_to_mesh_and_the_job_reads_batches_into_one_buffer
     s.use_scene_range, s.frame_start, s.frame_end = False, 1, 7
     jobs.run_sync(pipeline.identity_job(scene))
     whole = jobs.run_sync(pipeline.transfer_job(scene))
+    whole_local = pipeline.local_frames(whole, tgt)  # (read back from the keys before they are replaced)
     seen = []
     real = jobs.read_frames_stepwise
 
@@ -210,13 +211,16 @@ def test_evaluated_read_equals_to_mesh_and_the_job_reads_batches_into_one_buffer
         for f, x in zip(frames, X):
             np.testing.assert_allclose(x, S.evaluated_world(src, f) - origin, atol=1e-5)
     diag = np.linalg.norm(np.ptp(V, axis=0))
-    assert parts["result_local"].shape == (7, len(V), 3)
-    assert np.abs(parts["result_local"] - whole["result_local"]).max() <= 1e-6 * diag
+    parts_local = pipeline.local_frames(parts, tgt)
+    assert parts["keys"] == [f"DT {f:04d}" for f in range(1, 8)] and parts_local.shape == (7, len(V), 3)
+    assert np.abs(parts_local - whole_local).max() <= 1e-6 * diag
     keys = [k for k in tgt.data.shape_keys.key_blocks if k.name.startswith("DT ")]
     assert len(keys) == 7
     got = np.empty(len(V) * 3, np.float32)
     keys[3].data.foreach_get("co", got)
-    assert np.array_equal(got.reshape(-1, 3), parts["result_local"][3])
-    world = pipeline.world_frames(parts)
+    assert np.array_equal(got.reshape(-1, 3), parts_local[3])
+    for f in (1, 4, 7):  # what Blender plays on frame f is the frame's key
+        np.testing.assert_allclose(S.evaluated_local(tgt, f), parts_local[f - 1], atol=1e-5)
+    world = pipeline.world_frames(parts, tgt)
     M = np.array(tgt.matrix_world)
-    np.testing.assert_allclose(world, parts["result_local"].astype(np.float64) @ M[:3, :3].T + M[:3, 3])
+    np.testing.assert_allclose(world, parts_local.astype(np.float64) @ M[:3, :3].T + M[:3, 3])

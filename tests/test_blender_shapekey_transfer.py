@@ -540,7 +540,7 @@ def test_keys_equal_the_animation_path_showing_one_key_per_frame():
     s.source_kind, s.use_scene_range, s.frame_start, s.frame_end = 'ANIMATION', False, 1, len(order)
     anim = jobs.run_sync(pipeline.transfer_job(scene, bpy.context.view_layer))
     diag = np.linalg.norm(np.ptp(res["result_world"][0], axis=0))
-    assert np.abs(pipeline.world_frames(anim) - res["result_world"]).max() <= 1e-5 * diag
+    assert np.abs(pipeline.world_frames(anim, tgt) - res["result_world"]).max() <= 1e-5 * diag
 
 
 def _three_setups():
