@@ -165,6 +165,176 @@ def test_checksums_are_bit_identical_to_the_marks_written_before():
         assert safety.float32_checksum(c) == want
 
 
+def test_digest_is_its_integer_sums_whatever_the_blocks(monkeypatch):
+    """The shape-key mark's digest equals its definition computed from the bytes in Python
+    integers, for even and odd counts, with blocks of 1, 3 or 5 words as with the default."""
+    from deformation_transfer.blender import safety
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 7, 129, 8193, 66067):
+        c = (rng.standard_normal(n) * 10 + 3).astype(np.float32)
+        want = _reference_digest(c)
+        got = safety.coordinate_digest(c)
+        assert got == want and 0 <= got < 2 ** 53 and got == int(got)
+        for words in (1, 3, 5):
+            if n > 9000 and words < 5:
+                continue
+            monkeypatch.setattr(safety, "DIGEST_WORDS", words)
+            assert safety.coordinate_digest(c) == want
+        monkeypatch.undo()
+        assert safety.coordinate_digest(c.reshape(-1, 1)) == want  # (any shape: the values in order)
+        assert safety.coordinate_mark(c)[1] == want and np.isnan(safety.coordinate_mark(c)[0])
+    assert safety.coordinate_digest(np.zeros(0, np.float32)) == _reference_digest(np.zeros(0, np.float32))
+
+
+def _reference_digest(co):
+    """The digest by its definition, in Python integers from the bytes (independent of numpy's
+    arithmetic and of the blocks): 64-bit little-endian words (an odd last float padded with
+    zeros), s1 = sum v_j, s2 = sum (j + 1) v_j mod 2**64, splitmix64-mixed with the count."""
+    c = np.asarray(co, dtype="<f4").ravel()
+    raw = c.tobytes() + b"\0" * (-(c.size * 4) % 8)
+    words = [int.from_bytes(raw[i:i + 8], "little") for i in range(0, len(raw), 8)]
+    m = (1 << 64) - 1
+    s1 = sum(words) & m
+    s2 = sum((j + 1) * v for j, v in enumerate(words)) & m
+
+    def mix(z):
+        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & m
+        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & m
+        return z ^ (z >> 31)
+    return float(mix(s1 ^ mix(s2 ^ mix(c.size))) >> 11)
+
+
+def test_digest_notices_one_bit_one_ulp_and_a_swap():
+    """Any change of one coordinate (one bit, one float32 step up or down) and any swap of two
+    different coordinates gives another digest."""
+    from deformation_transfer.blender import safety
+    rng = np.random.default_rng(6)
+    c = (rng.standard_normal(3 * 1001) * 5).astype(np.float32)
+    d = safety.coordinate_digest(c)
+    seen = {d}
+    for _ in range(300):
+        i, j = rng.integers(len(c), size=2)
+        e = c.copy()
+        e.view(np.uint32)[i] ^= np.uint32(1) << np.uint32(rng.integers(32))
+        seen.add(safety.coordinate_digest(e))
+        for step in (np.inf, -np.inf):
+            e = c.copy()
+            e[i] = np.nextafter(e[i], np.float32(step))
+            seen.add(safety.coordinate_digest(e))
+        if c[i] != c[j]:
+            e = c.copy()
+            e[i], e[j] = c[j], c[i]
+            seen.add(safety.coordinate_digest(e))
+    assert len(seen) >= 1 + 300 * 3 and d in seen  # (every change its own digest: no collision either)
+
+
+def _key_co(kb):
+    co = np.empty(len(kb.data) * 3, np.float32)
+    kb.data.foreach_get("co", co)
+    return co
+
+
+def test_marks_of_earlier_releases_still_verify_and_are_renewed(scene):
+    """A file saved by the previous release ([sum, weighted mean] marks): its unchanged keys are
+    the add-on's and are replaced, a sculpted one stays the user's; the new marks are [nan, digest],
+    which the previous release's own comparison never takes for its checksum."""
+    from deformation_transfer.blender import safety
+    V, faces = S.tube()
+    obj = S.mesh_object("Tgt", V, faces)
+    rng = np.random.default_rng(7)
+    data = V[None] + rng.normal(scale=0.1, size=(4, len(V), 3))
+    shapekeys.write_shape_keys(obj, data, [1, 2, 3, 4])
+    key = obj.data.shape_keys
+    old = {}
+    for kb in key.key_blocks[1:]:  # the marks as the previous release wrote them
+        c = _key_co(kb).astype(np.float64)
+        old[kb.name] = [float(c.sum()), float((c * np.arange(1, len(c) + 1)).sum() / len(c))]
+    key[safety.KEYS_PROP] = old
+    assert [kb.name for kb in shapekeys.transfer_keys(obj)] == ["DT 0001", "DT 0002", "DT 0003", "DT 0004"]
+    sculpted = key.key_blocks["DT 0003"]
+    sculpted.data.foreach_set("co", _key_co(sculpted) + np.float32(1e-3))
+    assert [kb.name for kb in shapekeys.transfer_keys(obj)] == ["DT 0001", "DT 0002", "DT 0004"]
+    kept = _key_co(sculpted)
+    data2 = data * 1.1
+    names = shapekeys.write_shape_keys(obj, data2, [1, 2, 3, 4], warnings=(w := []))
+    assert names[2] != "DT 0003" and w and "did not make" in w[0]
+    assert np.array_equal(_key_co(key.key_blocks["DT 0003"]), kept)  # the user's now: untouched
+    table = {k: [float(x) for x in v] for k, v in key[safety.KEYS_PROP].items()}
+    assert set(names) <= set(table)  # ("DT 0003" keeps its stale old mark: it never verifies again)
+    for i, name in enumerate(names):
+        co = _key_co(key.key_blocks[name])
+        np.testing.assert_array_equal(co, data2[i].astype(np.float32).ravel())
+        assert np.isnan(table[name][0]) and table[name][1] == safety.coordinate_digest(co)
+        # the previous release's comparison (np.allclose with its checksum) never matches a new mark
+        assert not np.allclose(safety.float32_checksum(co), table[name], rtol=1e-12, atol=1e-12)
+    assert sorted(kb.name for kb in shapekeys.transfer_keys(obj)) == sorted(names) and "DT 0003" not in names
+
+
+def test_rerun_rewrites_its_keys_in_place_as_new_keys(scene):
+    """A re-run over overlapping frames rewrites the add-on's keys of the frames it writes again in
+    place (the same key blocks), with every setting of a new key (what a user changed on them
+    without touching the coordinates is reset, as removing and adding them did), removes the
+    others and adds the missing ones; playback shows the new frames."""
+    V, faces = S.tube()
+    obj = S.mesh_object("Tgt", V, faces)
+    obj.vertex_groups.new(name="Grp")
+    rng = np.random.default_rng(8)
+    data = V[None] + rng.normal(scale=0.1, size=(4, len(V), 3))
+    shapekeys.write_shape_keys(obj, data, [1, 2, 3, 4])
+    key = obj.data.shape_keys
+    fresh = obj.shape_key_add(name="Fresh", from_mix=False)  # what a new key has
+    settings = ("relative_key", "vertex_group", "slider_min", "slider_max", "interpolation", "mute", "lock_shape")
+    want = {p: getattr(fresh, p) for p in settings}
+    ptr = {kb.name: kb.as_pointer() for kb in key.key_blocks}
+    kb = key.key_blocks["DT 0003"]
+    kb.slider_max, kb.slider_min = 5.0, 3.0
+    kb.vertex_group, kb.interpolation, kb.mute, kb.lock_shape = "Grp", 'KEY_CARDINAL', True, True
+    kb.relative_key = fresh
+    assert len(shapekeys.transfer_keys(obj)) == 4  # (settings are not coordinates: still the add-on's)
+    data2 = V[None] + rng.normal(scale=0.1, size=(4, len(V), 3))
+    names = shapekeys.write_shape_keys(obj, data2, [2, 3, 4, 5])
+    assert names == ["DT 0002", "DT 0003", "DT 0004", "DT 0005"]
+    assert "DT 0001" not in key.key_blocks and "Fresh" in key.key_blocks
+    for name in ("DT 0002", "DT 0003", "DT 0004"):
+        assert key.key_blocks[name].as_pointer() == ptr[name]  # rewritten in place
+    for name in names:
+        kb = key.key_blocks[name]
+        assert {p: getattr(kb, p) for p in settings} == {**want, "relative_key": key.reference_key}
+        assert kb.value == 0.0
+    for i, f in enumerate([2, 3, 4, 5]):
+        np.testing.assert_allclose(S.evaluated_local(obj, f), data2[i], atol=1e-5)
+    paths = sorted(fc.data_path for fc in _fcurves(key))
+    assert paths == [f'key_blocks["{n}"].value' for n in names]
+
+
+def test_writer_lets_each_frame_of_a_list_go_and_refuses_bad_lists_first(scene):
+    """Frames given as a list (``FrameSink.take_frames``) are written like an array and the list is
+    emptied; a list with a non-finite value or a wrong shape anywhere changes nothing."""
+    V, faces = S.tube()
+    obj = S.mesh_object("Tgt", V, faces)
+    rng = np.random.default_rng(9)
+    data = (V[None] + rng.normal(scale=0.1, size=(3, len(V), 3))).astype(np.float32)
+    shapekeys.write_shape_keys(obj, data * 2, [1, 2, 3])
+    key = obj.data.shape_keys
+    before = {kb.name: _key_co(kb) for kb in key.key_blocks}
+    for bad in ([data[0], data[1], np.full_like(data[2], np.nan)], [data[0], data[1][:-1], data[2]]):
+        with pytest.raises(BlenderInputError):
+            shapekeys.write_shape_keys(obj, list(bad), [1, 2, 3])
+        assert {kb.name: _key_co(kb).tolist() for kb in key.key_blocks} == {k: v.tolist() for k, v in before.items()}
+    frames = [f.copy() for f in data]
+    names = shapekeys.write_shape_keys(obj, frames, [1, 2, 3])
+    assert frames == [] and names == ["DT 0001", "DT 0002", "DT 0003"]
+    for i, name in enumerate(names):
+        np.testing.assert_array_equal(_key_co(key.key_blocks[name]), data[i].ravel())
+    sink = pointcache.FrameSink(None, 3, len(V), 1)
+    with sink:
+        sink.write(data[:2].astype(np.float64))
+        sink.write(data[2:].astype(np.float64))
+    got = sink.take_frames()
+    assert sink.take_frames() == [] and len(got) == 3 and all(g.dtype == np.float32 for g in got)
+    assert np.array_equal(np.stack(got), data)
+
+
 def test_batches_are_bounded_by_bytes_and_keep_the_solver_batches_full():
     from deformation_transfer.blender import pipeline
     from deformation_transfer.solver.transfer import FRAME_BATCH
