@@ -127,9 +127,10 @@ def _phase_repeats(scene, src, tgt, frames, result, repeats=3):
     best = {"read": float("inf"), "write_first": float("inf"), "write_rerun": float("inf")}
     for _ in range(repeats):
         t0 = time.perf_counter()
-        for b0 in range(0, frames, step):
-            jobs.run_sync(jobs.read_frames_stepwise(scene, bpy.context.view_layer, src, numbers[b0:b0 + step],
-                                                    "source", out=buffer, shift=origin))
+        with geometry.frame_reader(scene, bpy.context.view_layer, src) as reader:  # (as the job: one reader)
+            for b0 in range(0, frames, step):
+                jobs.run_sync(jobs.read_frames_stepwise(scene, bpy.context.view_layer, src, numbers[b0:b0 + step],
+                                                        "source", out=buffer, shift=origin, reader=reader))
         best["read"] = min(best["read"], time.perf_counter() - t0)
         for kind in ("write_rerun", "write_first"):
             if kind == "write_first":

@@ -7,6 +7,8 @@ local space with :func:`to_local`.
 """
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 
 from .errors import BlenderInputError
@@ -155,25 +157,48 @@ def evaluated_vertices(obj, depsgraph, role: str = "source", out=None, shift=Non
     return affine_into(matrix_to_numpy(ob_eval.matrix_world), buf.reshape(n, 3), out, shift)
 
 
-def iter_frames(scene, view_layer, obj, frames, role: str = "source", out=None, shift=None):
+@contextlib.contextmanager
+def frame_reader(scene, view_layer, obj, role: str = "source"):
+    """Context manager for a job that reads ``obj`` batch by batch: ``(temporary scene, its view
+    layer)`` (``reading.reader_scene``, made once for all the batches and removed on exit, error or
+    cancel) when ``obj`` can be read apart, else None (read in the user's scene). Pass it to
+    :func:`iter_frames` as ``reader``: a new reader scene per batch would build its depsgraph and
+    evaluate the object from nothing again (at 700,000 vertices 70-130 ms a batch, 2-3 ms at
+    22,000: the add-on's share of reading would grow with the mesh)."""
+    from . import reading
+    if not reading.can_isolate(obj):
+        yield None
+        return
+    _check_evaluated(obj, view_layer, role)
+    with reading.reader_scene(scene, obj) as reader:
+        yield reader
+
+
+def _check_evaluated(obj, view_layer, role):
+    import bpy
+    depsgraph = view_layer.depsgraph if view_layer is not None else None
+    if depsgraph is None:
+        depsgraph = bpy.context.evaluated_depsgraph_get()
+    if not obj.evaluated_get(depsgraph).is_evaluated:
+        evaluated_vertices(obj, depsgraph, role)  # raises its clear message
+
+
+def iter_frames(scene, view_layer, obj, frames, role: str = "source", out=None, shift=None, reader=None):
     """Generator: for every frame number in ``frames`` set the scene there and yield
     ``(index, world vertices (n,3))``.  The caller restores the scene frame afterwards
     (see :func:`read_frames`). ``out`` ``(len(frames), n, 3)`` float64: frame ``i`` is written into
-    ``out[i]`` (and ``out[i]`` yielded); ``shift`` ``(3,)`` is subtracted from every frame."""
+    ``out[i]`` (and ``out[i]`` yielded); ``shift`` ``(3,)`` is subtracted from every frame;
+    ``reader``: the job's :func:`frame_reader` (None: a reader scene of this call's own when the
+    object can be read apart)."""
     from . import reading
     scratch = np.empty(len(obj.data.vertices) * 3, dtype=np.float32)
 
     def read(i, depsgraph):
         return evaluated_vertices(obj, depsgraph, role, out=None if out is None else out[i], shift=shift,
                                   scratch=scratch)
-    if reading.can_isolate(obj):  # only what the job reads is evaluated (blender/reading.py)
-        import bpy
-        depsgraph = view_layer.depsgraph if view_layer is not None else None
-        if depsgraph is None:
-            depsgraph = bpy.context.evaluated_depsgraph_get()
-        if not obj.evaluated_get(depsgraph).is_evaluated:
-            evaluated_vertices(obj, depsgraph, role)  # raises its clear message
-        with reading.reader_scene(scene, obj) as (tmp, tmp_layer):
+    if reader is not None or reading.can_isolate(obj):  # only what the job reads is evaluated (reading.py)
+        with contextlib.nullcontext(reader) if reader is not None else frame_reader(
+                scene, view_layer, obj, role) as (tmp, tmp_layer):
             for i, f in enumerate(frames):
                 tmp.frame_set(int(f))
                 yield i, read(i, tmp_layer.depsgraph)

@@ -34,25 +34,28 @@ class Work:
         self.fn, self.label = fn, label
 
 
-def read_frames_stepwise(scene, view_layer, obj, frames, role, share=1.0, start=0.0, out=None, shift=None):
+def read_frames_stepwise(scene, view_layer, obj, frames, role, share=1.0, start=0.0, out=None, shift=None,
+                         reader=None):
     """Generator for the jobs: read ``obj``'s world-space vertices at every frame, one
     :class:`Step` per frame (progress from ``start`` to ``start + share`` of the job), and return
     them ``(k, n, 3)`` (``X = yield from read_frames_stepwise(...)``). The reader is closed at
-    once, also on cancel (its temporary scene is removed), and the scene's frame is restored.
+    once, also on cancel (its temporary scene is removed, unless it is the job's ``reader``, which
+    the job's own ``with`` removes), and the scene's frame is restored.
     ``out``: a float64 buffer of at least ``(k, n, 3)`` to read into (a job reuses one for all its
-    batches: no fresh memory per batch); ``shift`` ``(3,)``: subtracted from every vertex."""
+    batches: no fresh memory per batch); ``shift`` ``(3,)``: subtracted from every vertex;
+    ``reader``: the job's ``geometry.frame_reader`` (one temporary reader scene for all its batches)."""
     import numpy as np
 
     from . import geometry, live_guard
     X = np.empty((len(frames), len(obj.data.vertices), 3)) if out is None else out[:len(frames)]
     old = (scene.frame_current, scene.frame_subframe)
     with live_guard.paused():  # no live-preview solve for the frames a job steps through
-        reader = geometry.iter_frames(scene, view_layer, obj, frames, role, out=X, shift=shift)
+        frames_read = geometry.iter_frames(scene, view_layer, obj, frames, role, out=X, shift=shift, reader=reader)
         try:
-            for i, _ in reader:
+            for i, _ in frames_read:
                 yield Step(start + share * (i + 1) / len(frames), f"Reading {role} frame {frames[i]}")
         finally:
-            reader.close()
+            frames_read.close()
             if (scene.frame_current, scene.frame_subframe) != old:
                 scene.frame_set(old[0], subframe=old[1])
     return X

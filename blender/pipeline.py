@@ -448,7 +448,8 @@ class _TransferInputs:
 
 def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sink, times):
     """Generator step of :func:`transfer_job`: read, solve and hand to ``sink`` (target local space)
-    the frames batch by batch (:func:`batch_frames`, read into one buffer reused by every batch);
+    the frames batch by batch (:func:`batch_frames`, read into one buffer reused by every batch,
+    in one reader scene: ``geometry.frame_reader``);
     the solver is factored after the first batch was read. ``times`` (dict) gets read_frames_s,
     factor_s and solve_s added; returns the core's timings."""
     n, nt = len(src.data.vertices), len(inputs.Vt)
@@ -457,7 +458,9 @@ def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sin
     step = batch_frames(n, nt, len(frames))
     buffer = np.empty((min(step, len(frames)), n, 3))
     solver, core_timings = None, {}
-    with live_guard.paused():  # no live-preview solve for the source frames the job steps through
+    # no live-preview solve for the source frames the job steps through; one reader scene for all
+    # the batches (removed when the job ends, fails or is cancelled)
+    with live_guard.paused(), geometry.frame_reader(scene, view_layer, src, "source") as reader:
         for b0 in range(0, len(frames), step):
             batch = frames[b0:b0 + step]
             share = (b0, len(batch), len(frames))
@@ -465,7 +468,7 @@ def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sin
             X = yield from read_frames_stepwise(scene, view_layer, src, batch, "source",
                                                 share=0.8 * len(batch) / len(frames),
                                                 start=0.1 + 0.8 * b0 / len(frames), out=buffer,
-                                                shift=inputs.origin)
+                                                shift=inputs.origin, reader=reader)
             times["read_frames_s"] += time.perf_counter() - tr
             if solver is None:  # factor once, after the first batch was read
                 solver, times["factor_s"] = yield Work(inputs.factor, "Factoring")

@@ -348,9 +348,10 @@ def test_batches_are_bounded_by_bytes_and_keep_the_solver_batches_full():
 @pytest.mark.usefixtures("registered")  # the add-on (conftest)
 def test_evaluated_read_equals_to_mesh_and_the_job_reads_batches_into_one_buffer(scene, monkeypatch):
     """The position attribute of the evaluated mesh is what ``to_mesh()`` gives (armature + shape
-    key); a transfer in 2-frame batches (one reused buffer, a reader per batch) writes the same keys
-    as one batch, and the frames a batch reads are the frames of its own range."""
-    from deformation_transfer.blender import jobs, pipeline
+    key); a transfer in 2-frame batches (one reused buffer, one reader scene for all the batches)
+    writes the same keys as one batch, and the frames a batch reads are the frames of its own range;
+    the reader scene is gone after the job and after a cancel during the solve."""
+    from deformation_transfer.blender import jobs, pipeline, reading
     V, faces = S.tube()
     src = S.mesh_object("Src", V, faces, location=(1, 2, 3), rotation=(0.3, 0.2, 0.1), scale=(1, 2, 1))
     S.bend_rig(src, frames=(1, 7))
@@ -374,8 +375,24 @@ def test_evaluated_read_equals_to_mesh_and_the_job_reads_batches_into_one_buffer
         return X
     monkeypatch.setattr(pipeline, "read_frames_stepwise", spy)
     monkeypatch.setattr(pipeline, "BATCH_BYTES", 2 * 24 * 2 * len(V) + 1)
+    made = []
+    real_reader = reading.reader_scene
+
+    def counting_reader(*a, **k):
+        made.append(a[1].name)
+        return real_reader(*a, **k)
+    monkeypatch.setattr(reading, "reader_scene", counting_reader)
     parts = jobs.run_sync(pipeline.transfer_job(scene))
     assert [f for f, _ in seen] == [[1, 2], [3, 4], [5, 6], [7]]
+    assert made == ["Src"] and reading.READER_SCENE not in bpy.data.scenes  # one reader for 4 batches
+    gen = pipeline.transfer_job(scene)
+    item = next(gen)
+    while not isinstance(item, jobs.Work):
+        item = gen.send(None)
+    item = gen.send(item.fn(jobs.Progress()))  # factored: the next Work is the first batch's solve
+    assert isinstance(item, jobs.Work) and reading.READER_SCENE in bpy.data.scenes
+    gen.close()  # a cancel while solving
+    assert reading.READER_SCENE not in bpy.data.scenes and len(made) == 2
     origin = np.array(tgt.matrix_world)[:3, 3]
     for frames, X in seen:
         for f, x in zip(frames, X):
