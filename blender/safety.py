@@ -60,10 +60,10 @@ def coordinate_digest(co) -> float:
     size (float sums are not), and any change of the bytes, down to one bit of one coordinate, makes
     another digest but for a chance of about 2**-53. Block by block of :data:`DIGEST_WORDS` words
     (no temporary of the key's size): ~2 ns a vertex, the same at 20,000 as at 700,000 vertices."""
-    u = np.ascontiguousarray(co, dtype=np.float32).reshape(-1).view(np.uint32)
+    u = np.ascontiguousarray(co, dtype="<f4").reshape(-1).view("<u4")  # (no copy on little-endian machines)
     n = len(u)
     tail = int(u[-1]) if n % 2 else None
-    words = u[:n - n % 2].view(np.uint64)
+    words = u[:n - n % 2].view("<u8")
     size = DIGEST_WORDS
     w = _WEIGHTS.get(size)
     if w is None:
