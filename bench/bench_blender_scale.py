@@ -123,13 +123,14 @@ def _phase_repeats(scene, src, tgt, frames, result, repeats=3):
     origin = M[:3, 3].copy()
     to_local = np.eye(4)
     to_local[:3, :3] = np.linalg.inv(M[:3, :3])
-    world_rel = pipeline.world_frames(result) - origin
+    world_rel = pipeline.world_frames(result, tgt) - origin
     best = {"read": float("inf"), "write_first": float("inf"), "write_rerun": float("inf")}
     for _ in range(repeats):
         t0 = time.perf_counter()
-        for b0 in range(0, frames, step):
-            jobs.run_sync(jobs.read_frames_stepwise(scene, bpy.context.view_layer, src, numbers[b0:b0 + step],
-                                                    "source", out=buffer, shift=origin))
+        with geometry.frame_reader(scene, bpy.context.view_layer, src) as reader:  # (as the job: one reader)
+            for b0 in range(0, frames, step):
+                jobs.run_sync(jobs.read_frames_stepwise(scene, bpy.context.view_layer, src, numbers[b0:b0 + step],
+                                                        "source", out=buffer, shift=origin, reader=reader))
         best["read"] = min(best["read"], time.perf_counter() - t0)
         for kind in ("write_rerun", "write_first"):
             if kind == "write_first":
@@ -138,7 +139,7 @@ def _phase_repeats(scene, src, tgt, frames, result, repeats=3):
             with pointcache.FrameSink(None, frames, nt, 1) as sink:
                 for b0 in range(0, frames, step):
                     sink.write(world_rel[b0:b0 + step], to_local)
-            pointcache.write_result(tgt, sink.frames(), numbers, 'SHAPE_KEYS', None, warnings=[])
+            pointcache.write_result(tgt, sink.take_frames(), numbers, 'SHAPE_KEYS', None, warnings=[])
             best[kind] = min(best[kind], time.perf_counter() - t0)
             del sink
     return best

@@ -448,7 +448,8 @@ class _TransferInputs:
 
 def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sink, times):
     """Generator step of :func:`transfer_job`: read, solve and hand to ``sink`` (target local space)
-    the frames batch by batch (:func:`batch_frames`, read into one buffer reused by every batch);
+    the frames batch by batch (:func:`batch_frames`, read into one buffer reused by every batch,
+    in one reader scene: ``geometry.frame_reader``);
     the solver is factored after the first batch was read. ``times`` (dict) gets read_frames_s,
     factor_s and solve_s added; returns the core's timings."""
     n, nt = len(src.data.vertices), len(inputs.Vt)
@@ -457,7 +458,9 @@ def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sin
     step = batch_frames(n, nt, len(frames))
     buffer = np.empty((min(step, len(frames)), n, 3))
     solver, core_timings = None, {}
-    with live_guard.paused():  # no live-preview solve for the source frames the job steps through
+    # no live-preview solve for the source frames the job steps through; one reader scene for all
+    # the batches (removed when the job ends, fails or is cancelled)
+    with live_guard.paused(), geometry.frame_reader(scene, view_layer, src, "source") as reader:
         for b0 in range(0, len(frames), step):
             batch = frames[b0:b0 + step]
             share = (b0, len(batch), len(frames))
@@ -465,7 +468,7 @@ def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sin
             X = yield from read_frames_stepwise(scene, view_layer, src, batch, "source",
                                                 share=0.8 * len(batch) / len(frames),
                                                 start=0.1 + 0.8 * b0 / len(frames), out=buffer,
-                                                shift=inputs.origin)
+                                                shift=inputs.origin, reader=reader)
             times["read_frames_s"] += time.perf_counter() - tr
             if solver is None:  # factor once, after the first batch was read
                 solver, times["factor_s"] = yield Work(inputs.factor, "Factoring")
@@ -484,12 +487,23 @@ def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sin
     return core_timings
 
 
-def world_frames(result) -> np.ndarray:
-    """The world-space frames ``(k, n, 3)`` float64 of a shape-key :func:`transfer_job` result (made
-    on request from its ``result_local`` float32 frames and ``matrix_world``: at 700,000 vertices
-    and 48 frames the float64 copy alone is 800 MB, so the job does not make it)."""
+def local_frames(result, obj) -> np.ndarray:
+    """The frames ``(k, n, 3)`` float32 (``obj``'s local space) that a shape-key :func:`transfer_job`
+    wrote on ``obj``, read back from its keys (``result["keys"]``; the job itself keeps no copy: at
+    700,000 vertices and 48 frames that is 400 MB)."""
+    key = obj.data.shape_keys
+    out = np.empty((len(result["keys"]), len(obj.data.vertices), 3), dtype=np.float32)
+    for i, name in enumerate(result["keys"]):
+        kb = key.key_blocks[name]
+        getattr(kb, "points", kb.data).foreach_get("co", out[i].reshape(-1))
+    return out
+
+
+def world_frames(result, obj) -> np.ndarray:
+    """The world-space frames ``(k, n, 3)`` float64 of a shape-key :func:`transfer_job` result on
+    ``obj`` (:func:`local_frames` and the ``matrix_world`` of the job)."""
     M = result["matrix_world"]
-    local = result["result_local"]
+    local = local_frames(result, obj)
     out = np.empty(local.shape)
     for i in range(len(local)):
         geometry.affine_into(M, local[i], out[i])
@@ -526,9 +540,10 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
     # ---- the scene changes only from here on
     t2 = time.perf_counter()
     warnings = []
-    local = sink.frames()
+    local = sink.take_frames()  # (the writer lets each frame go once its key holds it)
     live_guard.stop(tgt)  # Bake: a live target is restored (Live off) before the result is written
-    pointcache.write_result(tgt, local, frames, output, path, warnings=warnings, pc2_written=True)
+    keys = pointcache.write_result(tgt, local, frames, output, path, warnings=warnings, pc2_written=True)
+    del local
     timings = dict(times, read_s=times["inputs_s"] + times["read_frames_s"],
                    write_s=sink.seconds + time.perf_counter() - t2, frames=len(frames))
     settings.transfer_timings = (f"{len(frames)} frames: read {timings['read_s']:.2f} s, factor "
@@ -536,6 +551,6 @@ def transfer_job(scene, view_layer=None, blend_filepath=""):
                                  f"{timings['write_s']:.2f} s")
     result = {"timings": timings, "core_timings": core_timings, "frames": frames, "path": path,
               "warnings": warnings}
-    if local is not None:  # the frames written (target local, float32); world_frames(result) in world space
-        result["result_local"], result["matrix_world"] = local, M
+    if keys is not None:  # the keys written, in frame order (local_frames / world_frames read them back)
+        result["keys"], result["matrix_world"] = keys, M
     return result

@@ -4,9 +4,12 @@
 Each key is keyed to 1 on its own frame and 0 on the frames either side, with constant
 interpolation, so playback shows exactly the transferred pose on every frame; before the first
 and after the last frame the nearest transferred pose is held (as the point cache does).
-Re-running removes only the keys the add-on wrote (``safety.owned_keys``: listed on the Key and
+Re-running replaces only the keys the add-on wrote (``safety.owned_keys``: listed on the Key and
 unchanged since), never a user key of a similar name; a name taken by a user key is reported and
-the add-on's key gets Blender's next free name.
+the add-on's key gets Blender's next free name. A key of the previous run whose name is wanted
+again (the same frame) is rewritten in place, its settings reset to a new key's: Blender frees a
+removed key's coordinates and a new key's are fresh memory, which at 700,000 vertices costs more
+than writing them (page faults); the others are removed and new ones added.
 """
 from __future__ import annotations
 
@@ -31,59 +34,101 @@ def transfer_keys(obj, prefix: str = DEFAULT_PREFIX):
     return safety.owned_keys(obj)
 
 
-def remove_transfer_keys(obj, prefix: str = DEFAULT_PREFIX) -> int:
-    """Remove the keys of a previous transfer and their value F-curves; returns the number removed."""
+def remove_transfer_keys(obj, prefix: str = DEFAULT_PREFIX, keep=(), doomed=None) -> int:
+    """Remove the keys of a previous transfer and their value F-curves; returns the number removed.
+    ``keep``: names of those keys to leave in place (their F-curves are removed all the same: the
+    caller rewrites them); ``doomed``: the keys of the previous transfer when already found."""
     key = obj.data.shape_keys
     if key is None:
         return 0
-    doomed = transfer_keys(obj, prefix)
+    doomed = transfer_keys(obj, prefix) if doomed is None else doomed
     paths = {f'key_blocks["{kb.name}"].value' for kb in doomed}
     animation.remove_fcurves(animation.fcurve_collection(key, 'KEY', create=False), lambda p: p in paths)
-    names = [kb.name for kb in doomed]
-    for kb in reversed(doomed):
+    keep = set(keep)
+    gone = [kb for kb in doomed if kb.name not in keep]
+    names = [kb.name for kb in gone]
+    for kb in reversed(gone):
         obj.shape_key_remove(kb)
     if obj.data.shape_keys is not None:
         safety.forget_keys(obj.data.shape_keys, names)
-    return len(doomed)
+    return len(gone)
 
 
-def write_shape_keys(obj, frames_local: np.ndarray, frame_numbers, prefix: str = DEFAULT_PREFIX,
-                     warnings=None):
-    """Write ``frames_local`` ``(k, n, 3)`` (target local space) as shape keys on ``obj``.
+def _reset_key(kb, basis):
+    """Give a reused key of the add-on the settings of a new one (what ``shape_key_add`` makes)."""
+    kb.relative_key = basis
+    kb.vertex_group = ""
+    kb.slider_max = max(kb.slider_max, 1.0)  # (each bound is clamped by the other: widen first)
+    kb.slider_min = 0.0
+    kb.slider_max = 1.0
+    kb.interpolation = 'KEY_LINEAR'
+    kb.mute = False
+    for prop in ("lock_shape", "select"):  # (lock_shape: 4.x and later; select: 5.x)
+        if hasattr(kb, prop):
+            setattr(kb, prop, False)
+
+
+def write_shape_keys(obj, frames_local, frame_numbers, prefix: str = DEFAULT_PREFIX, warnings=None):
+    """Write ``frames_local`` (target local space) as shape keys on ``obj``: a ``(k, n, 3)`` array,
+    or a list of ``k`` ``(n, 3)`` float32 arrays (``FrameSink.take_frames``) that is emptied as the
+    keys are written: each frame is let go once its key holds it, so Blender's next key can take
+    the memory just freed (fresh memory costs more than writing it: page faults, 7 ns a vertex of
+    a key) and the frames and the keys are not all held at once.
 
     The key of scene frame ``f`` is named ``<prefix>{f:04d}`` and keyed to 1 at ``f`` and 0 at the
     frames either side (constant interpolation); the first and last keys stay at 1 before/after the
-    range (the nearest pose is held).  Keys from a previous run are replaced; other shape keys and
-    other animation are left alone.  A name already taken by a key the add-on did not make is kept
-    by that key: the new key gets the next free name and a line goes to ``warnings`` (a list).
-    Returns the list of key names.
+    range (the nearest pose is held).  Keys from a previous run are replaced (rewritten in place
+    where their name is wanted again); other shape keys and other animation are left alone.  A name
+    already taken by a key the add-on did not make is kept by that key: the new key gets the next
+    free name and a line goes to ``warnings`` (a list). Bad data (a wrong shape, a non-finite
+    value) is refused before anything changes. Returns the list of key names.
     """
-    frames_local = np.asarray(frames_local)
     frame_numbers = [int(f) for f in frame_numbers]
     n = len(obj.data.vertices)
-    if frames_local.ndim != 3 or frames_local.shape[1:] != (n, 3) or len(frame_numbers) != len(frames_local):
-        raise BlenderInputError(
-            f"Shape-key data has shape {frames_local.shape}, expected ({len(frame_numbers)}, {n}, 3)")
-    flat = np.asarray(frames_local, dtype=np.float32).reshape(len(frames_local), -1)  # (no copy when float32)
-    if not all(np.isfinite(row).all() for row in flat):  # (key by key: no (k, n, 3) mask)
+    if isinstance(frames_local, list):
+        rows = frames_local
+        shapes = {np.shape(r) for r in rows}
+        shape = (len(rows),) + (shapes.pop() if len(shapes) == 1 else (-1,) if rows else (n, 3))
+    else:
+        frames_local = np.asarray(frames_local)
+        rows, shape = None, frames_local.shape
+    if len(shape) != 3 or shape[1:] != (n, 3) or len(frame_numbers) != shape[0]:
+        raise BlenderInputError(f"Shape-key data has shape {shape}, expected ({len(frame_numbers)}, {n}, 3)")
+
+    def flat(i):  # frame i as float32 (3 n,) (no copy when float32)
+        return np.asarray(rows[i] if rows is not None else frames_local[i], dtype=np.float32).reshape(-1)
+    if not all(np.isfinite(flat(i)).all() for i in range(shape[0])):  # (key by key: no (k, n, 3) mask)
         raise BlenderInputError("The transferred positions contain NaN or infinite values")
-    remove_transfer_keys(obj, prefix)
+    wanted = [key_name(prefix, f) for f in frame_numbers]
+    previous = transfer_keys(obj, prefix)
+    wanted_set = set(wanted)
+    reuse = {kb.name: kb for kb in previous if kb.name in wanted_set}  # (names are unique on a Key)
+    remove_transfer_keys(obj, prefix, keep=reuse, doomed=previous)
     if obj.data.shape_keys is None:
         obj.shape_key_add(name="Basis", from_mix=False)
     key = obj.data.shape_keys
     basis = key.reference_key
-    names, made, clashes = [], [], []
-    for i, f in enumerate(frame_numbers):
-        wanted = key_name(prefix, f)
-        kb = obj.shape_key_add(name=wanted, from_mix=False)
-        kb.relative_key = basis
-        getattr(kb, "points", kb.data).foreach_set("co", flat[i])  # ``points``: the fast path (4.1+)
+    reuse = {name: key.key_blocks[name] for name in reuse}  # (fresh references after the removals)
+    names, made, marks, clashes = [], [], [], []
+    for i, name in enumerate(wanted):
+        kb = reuse.get(name)
+        if kb is None:
+            kb = obj.shape_key_add(name=name, from_mix=False)
+        _reset_key(kb, basis)
+        co = flat(i)
+        getattr(kb, "points", kb.data).foreach_set("co", co)  # ``points``: the fast path (4.1+)
+        marks.append(safety.coordinate_mark(co))  # (while the frame is in the cache)
+        del co
+        if rows is not None:
+            rows[i] = None  # (this frame's memory goes back for the next key)
         kb.value = 0.0
-        if kb.name != wanted:
-            clashes.append((wanted, kb.name))
+        if kb.name != name:
+            clashes.append((name, kb.name))
         names.append(kb.name)
         made.append(kb)
-    safety.mark_keys(key, made, flat)
+    if rows is not None:
+        rows.clear()
+    safety.mark_keys(key, made, marks=marks)
     container = animation.fcurve_collection(key, 'KEY', create=True)
     group = prefix.strip() or "DT"
     last = len(frame_numbers) - 1
