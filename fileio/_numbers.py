@@ -86,30 +86,58 @@ def _map(fn, jobs):
     return [fn(j) for j in jobs]
 
 
-def _padded(buf, blank=None):
-    """``buf`` after _PAD bytes of '0' and before 8 more (a copy, with the bytes at offsets
-    ``blank`` made spaces), and its (n,) unaligned uint64 view: ``words[p]`` is the
-    little-endian word of the 8 bytes from ``p`` (text offset ``p - _PAD``)."""
-    out = np.empty(buf.size + _PAD + 8, np.uint8)
-    out[:_PAD] = 48
-    out[_PAD:_PAD + buf.size] = buf
-    out[_PAD + buf.size:] = 32
-    if blank is not None:
-        out[blank + _PAD] = 32
+def _padded_block(buf, lo, hi):
+    """A private copy of the whole lines ``buf[lo:hi]`` ((n,) uint8, ending in a newline) as
+    ``(t, words, base)``: ``t`` (hi - lo + 1,) uint8 is a newline then those lines (writable);
+    ``words`` (m,) the little-endian uint64 words at every byte offset of the copy (an unaligned
+    strided view), ``words[base + i]`` the 8 bytes from ``t[i]``; _PAD bytes before ``t`` and 8
+    after keep every window a step reads inside the copy."""
+    m = hi - lo
+    out = np.empty(m + _PAD + 8, np.uint8)
+    out[:_PAD - 1] = 48
+    out[_PAD - 1] = 10
+    out[_PAD:_PAD + m] = buf[lo:hi]
+    out[_PAD + m:] = 32
     # little-endian whatever the machine (the digit arithmetic reads the first byte lowest)
     words = np.ndarray(shape=(out.size - 7,), dtype="<u8", buffer=out, strides=(1,))
-    return out, words
+    return out[_PAD - 1:_PAD + m], words, _PAD - 1
 
 
-def _blocks(line_first, n):
-    """``(a, b, lo, hi)``: lines ``a..b-1`` of a text of ``n`` bytes whose lines start at
-    ``line_first`` ((L,) increasing), bytes ``lo..hi-1``, about _CHUNK bytes a block."""
-    L = line_first.size
-    cuts = np.unique(np.concatenate([[0], np.searchsorted(line_first, np.arange(_CHUNK, n, _CHUNK)),
-                                     [L]]))
-    bounds = np.append(line_first, n)
-    return [(int(a), int(b), int(bounds[a]), int(bounds[b])) for a, b in zip(cuts[:-1], cuts[1:])
-            if b > a]
+def _blocks(buf):
+    """``[(lo, hi), ...]``: ``buf`` ((n,) uint8 of whole lines, ending in a newline) cut after
+    newlines into runs of about _CHUNK bytes."""
+    n = buf.size
+    cuts = [0]
+    for c in range(_CHUNK, n, _CHUNK):
+        if c <= cuts[-1]:
+            continue
+        j = _newline_from(buf, c)
+        if j < 0 or j + 1 >= n:
+            break
+        cuts.append(j + 1)
+    cuts.append(n)
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
+def _newline_from(buf, c):
+    """Offset of the first newline at or after ``c`` in ``buf`` ((n,) uint8), -1 when none."""
+    step = 4096
+    while c < buf.size:
+        hit = np.flatnonzero(buf[c:c + step] == 10)
+        if hit.size:
+            return c + int(hit[0])
+        c += step
+        step *= 4
+    return -1
+
+
+def _by_blocks(buf, step):
+    """``[step(t, words, base) for each block]`` (see _padded_block), or None when a block gives
+    None; threads for the blocks (each has its own copy: a block may run twice)."""
+    def job(lohi):
+        return step(*_padded_block(buf, *lohi))
+    parts = _map(job, _blocks(buf))
+    return None if any(p is None for p in parts) else parts
 
 
 def _eight_digits(w):
@@ -170,49 +198,45 @@ def _first_in_word(w, length, pattern):
 
 # ----------------------------------------------------------------------------- face corners
 
-def parse_face_corners(fa, line_first, blank_first: bool = False):
-    """The corners of OBJ face lines: ``fa`` (n,) uint8 holds the lines, each starting with two
-    spaces (the 'f' made a space, then its own), corners separated by single spaces, ending in a
-    newline;
-    ``line_first`` (P,) each line's first offset.  A corner is ``a``, ``a/b``, ``a//c`` or
-    ``a/b/c`` with the same number of slashes in every corner of a block; only ``a`` is read.
-    Returns ``(counts (P,) int64, a (L,) int64 as written)``, or None for anything else
-    (negative indices, tabs, double or trailing spaces, other characters, > 8 digits): the caller
-    then uses its general reader.  ``blank_first``: the lines start with their 'f' (read as a
-    space).  ``fa`` is not written to."""
-    P = line_first.size
-    if P == 0:
+def parse_face_corners(fa, lead: int = 102):
+    """The corners of OBJ face lines: ``fa`` (n,) uint8 holds whole lines, each the byte
+    ``lead`` ('f'), a space, corners separated by single spaces, and a newline.  A corner is
+    ``a``, ``a/b``, ``a//c`` or ``a/b/c`` with the same number of slashes in every corner of a
+    block; only ``a`` is read.  Returns ``(counts (P,) int64, a (L,) int64 as written)``, or None
+    for anything else (negative indices, tabs, double or trailing spaces, empty lines, other
+    characters, > 8 digits): the caller then uses its general reader.  ``fa`` is not written to."""
+    if fa.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    text, words = _padded(fa, line_first if blank_first else None)
-    counts = np.empty(P, np.int64)
-
-    def block(job):
-        a, b, lo, hi = job
-        got = _corners_block(text[lo + _PAD:hi + _PAD], words, lo + _PAD, b - a)
-        if got is not None:
-            counts[a:b] = got[0]
-        return got
-    parts = _map(block, _blocks(line_first, fa.size))
-    if any(p is None for p in parts):
+    if fa[-1] != 10:
         return None
-    return counts, np.concatenate([p[1] for p in parts])
-
-
-def _corners_block(t, words, base, n_lines):
-    if t[0] != 32 or t[-1] != 10:
+    parts = _by_blocks(fa, lambda t, words, base: _corners_block(t, words, base, lead))
+    if parts is None:
         return None
-    if np.count_nonzero(t < 32) != n_lines or np.count_nonzero(t > 57):
-        return None                                  # only '\n' below ' ', nothing above '9'
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+def _corners_block(t, words, base, lead):
+    """parse_face_corners of one block ``t`` (a newline, then whole lines; see _padded_block)."""
+    if t[-1] != 10:
+        return None
     pos = np.flatnonzero(t <= 32)
+    nlp = np.flatnonzero(t[pos] == 10)              # the newlines among the separators (t[0] first)
+    n_lines = nlp.size - 1
+    if np.count_nonzero(t < 32) != nlp.size or np.count_nonzero(t > 57) != n_lines:
+        return None              # only '\n' below ' ', only the lead bytes (checked next) above '9'
     gap = np.diff(pos)
-    # adjacent separators only where a line starts: '\n', the 'f' made a space, its separator
-    if np.count_nonzero(gap == 1) != 2 * n_lines - 1:
+    if np.count_nonzero(gap == 1):                  # double or trailing spaces, empty lines
         return None
-    nl = np.flatnonzero(t[pos] == 10)               # each line's newline among the separators
-    counts = np.diff(nl, prepend=-1) - 2            # c corners: 2 leading + (c - 1) + newline
-    tok = np.flatnonzero(gap > 1)
-    s = pos[tok] + 1
-    length = pos[tok + 1] - s
+    # every separator but the last starts a token: after each newline the lead, alone
+    first = pos[nlp[:-1]] + 1
+    if (t[first] != lead).any() or (pos[nlp[:-1] + 1] != first + 1).any() or (
+            t[first + 1] != 32).any():
+        return None
+    counts = np.diff(nlp) - 1                       # the tokens of a line: the lead + its corners
+    corner = np.ones(pos.size - 1, bool)
+    corner[nlp[:-1]] = False
+    s = pos[:-1][corner] + 1
+    length = pos[1:][corner] - s
     w = words[s + base]                              # each corner's first 8 bytes
     other = np.count_nonzero(t < 48) - pos.size      # bytes in '!'..'/': only '/' (a/b, a//c)
     if other:
@@ -222,7 +246,7 @@ def _corners_block(t, words, base, n_lines):
         head = np.where(j < 8, j, length)            # the vertex index ends at the first '/'
     else:
         head = length
-    if head.min() < 1 or head.max() > 8:             # > 8 digits: beyond MAX_TEXT_BYTES anyway
+    if head.size and (head.min() < 1 or head.max() > 8):   # > 8 digits: beyond MAX_TEXT_BYTES
         return None
     return counts, _left_digits(w, head).view(np.int64)
 
@@ -235,87 +259,138 @@ def _left_digits(w, c):
 
 # ----------------------------------------------------------------------------- decimals
 
-def parse_decimals(buf, line_first, per_line: int = 3, blank_first: bool = False):
+def parse_decimals(buf, per_line: int = 3, lead: int | None = None):
     """Decimal numbers (``[+-]digits[.digits][(e|E)[+-]digits]``, one of the two digit runs may
-    be empty) of the text ``buf`` ((n,) uint8, lines starting with whitespace, ending in a
-    newline, numbers whitespace separated), as float64 identical to ``float()`` of each token.
+    be empty) of the text ``buf`` ((n,) uint8, whole lines each ending in a newline, numbers
+    whitespace separated), as float64 identical to ``float()`` of each token.
 
-    ``line_first``: (L,) offset of each line's first byte: every line must hold exactly
-    ``per_line`` numbers; ``blank_first``: read each line's first byte as a space (the 'v').
-    ``buf`` is not written to.  Returns the (per_line * L,) float64 array, or None when a token is not
-    such a number or a line has another count (the caller's slow path decides).
+    Every line must hold exactly ``per_line`` numbers, after the byte ``lead`` (such as 'v') as
+    the line's first token where it is given.  ``buf`` is not written to.  Returns the
+    (per_line * lines,) float64 array, or None when a token is not such a number or a line has
+    another layout (the caller's slow path decides).
     """
-    L = line_first.size
-    out = np.empty(per_line * L, np.float64)
-    if L == 0:
-        return out
-    text, words = _padded(buf, line_first if blank_first else None)
-
-    def block(job):
-        a, b, lo, hi = job
-        x = _decimals_block(text[lo + _PAD:hi + _PAD], words, lo + _PAD, line_first[a:b] - lo,
-                            per_line)
-        if x is not None:
-            out[a * per_line:b * per_line] = x
-        return x is not None
-    return out if all(_map(block, _blocks(line_first, buf.size))) else None
+    if buf.size == 0:
+        return np.zeros(0, np.float64)
+    if buf[-1] != 10:
+        return None
+    parts = _by_blocks(buf, lambda t, words, base: _decimals_block(t, words, base, per_line,
+                                                                    lead))
+    return None if parts is None else np.concatenate(parts)
 
 
-def _decimals_block(t, words, base, line_first, per_line):
-    """parse_decimals of one block ``t`` of whole lines (``words`` offsets: ``base`` + offset)."""
-    n = t.size
-    if t[0] > 32 or t[-1] != 10:
+def _decimals_block(t, words, base, per_line, lead):
+    """parse_decimals of one block ``t`` (a newline, then whole lines; see _padded_block)."""
+    got = _number_tokens(t, per_line, lead)
+    if got is None:
         return None
-    pos = np.flatnonzero(t <= 32)                    # separators
-    n_sep = pos.size
-    ctrl = np.count_nonzero(t < 32)                  # only \t \n \v \f \r may be there
-    if ctrl != line_first.size and ctrl != np.count_nonzero((t - np.uint8(9)) < 5):
-        return None
-    gap = np.diff(pos)
-    tok = np.flatnonzero(gap > 1)
-    s = pos[tok] + 1                                   # token starts
-    e = pos[tok + 1]                                   # token ends (exclusive)
-    del pos, gap, tok
-    k = s.size
-    if k != per_line * line_first.size:
-        return None
-    line_end = np.append(line_first[1:], n)
-    if (s[::per_line] < line_first).any() or (e[per_line - 1::per_line] > line_end).any():
-        return None
+    s, e, n_low = got
     c0 = t[s]
     neg = c0 == 45
     signed = neg | (c0 == 43)
     mant0 = s + signed                                 # first mantissa byte
-    # exponent markers ('e'/'E', the only bytes above '9' allowed), at most one per token
-    mant_end = e.copy()
-    exp_val = None
-    n_esign = 0
-    ep = np.flatnonzero(t > 57)
-    if ep.size:
-        ce = t[ep]
-        if not ((ce == 101) | (ce == 69)).all():
-            return None
-        et = np.searchsorted(s, ep, side="right") - 1
-        if (np.diff(et) == 0).any():
-            return None
-        mant_end[et] = ep
-        es = t[ep + 1]
-        eneg = es == 45
-        esign = eneg | (es == 43)
-        n_esign = int(np.count_nonzero(esign))
-        x0 = ep + 1 + esign
-        xlen = e[et] - x0
-        if xlen.min() < 1 or xlen.max() > 8:
-            return None
-        xv = _runs(words, e[et] + base, xlen, 1).view(np.int64)
-        exp_val = np.zeros(k, np.int64)
-        exp_val[et] = np.where(eneg, -xv, xv)
-    del ep
-    # the decimal point: the first '.' among the mantissa's first 24 bytes (tokens longer are
-    # left to float())
+    got = _exponents(t, words, base, s, e)
+    if got is None:
+        return None
+    mant_end, exp_val, n_esign = got
     mlen = mant_end - mant0
-    at = mant0 + base
-    w0 = words[at]                                     # each mantissa's first 8 bytes
+    w0, dot, todo, n_dot = _points(words, base + mant0, mant0, mant_end, mlen)
+    # every byte below '0' is a separator, a sign at a token's start or after its 'e', or the
+    # point found above: none other (a second point, a stray sign, '/', ',' ...)
+    if np.count_nonzero(t < 48) != n_low + int(np.count_nonzero(signed)) + n_esign + n_dot:
+        return None
+    int_len = dot - mant0
+    frac_len = mant_end - np.minimum(dot + 1, mant_end)
+    if (int_len + frac_len < 1).any():
+        return None
+    slow = None
+    if todo.size:                                      # a mantissa of more than 24 bytes
+        slow = np.zeros(s.size, bool)
+        slow[todo] = True
+    if mlen.max() <= 8:                                # every mantissa in its first word
+        M = _short_mantissas(w0, int_len, frac_len)
+        e10 = -frac_len
+    else:
+        M, e10, slow = _long_mantissas(words, base, w0, dot, mant_end, int_len, frac_len, slow)
+    if exp_val is not None:
+        e10 = e10 + exp_val
+    x, ok = _to_float(M, e10)
+    if slow is not None:
+        ok &= ~slow
+    return _signed_or_parsed(x, ok, neg, t, s, e)
+
+
+def _number_tokens(t, per_line, lead):
+    """``(s, e, n_low)`` of a block ``t`` (a newline, then whole lines): the (k,) first and end
+    (exclusive) offsets of its number tokens, ``per_line`` a line after the lead byte (then
+    made a space in ``t``), and how many bytes of ``t`` are separators (below '!'), or None for
+    another layout or control bytes other than tab, newline, vertical tab, form feed, return."""
+    if t[0] != 10 or t[-1] != 10:
+        return None
+    pos = np.flatnonzero(t <= 32)                    # separators
+    nl = pos[t[pos] == 10]                           # t[0] and each line's newline
+    n_lines = nl.size - 1
+    ctrl = np.count_nonzero(t < 32)
+    if ctrl != nl.size and ctrl != np.count_nonzero((t - np.uint8(9)) < 5):
+        return None
+    tok = np.flatnonzero(np.diff(pos) > 1)
+    s = pos[tok] + 1                                   # token starts
+    e = pos[tok + 1]                                   # token ends (exclusive)
+    q = per_line + (lead is not None)
+    if s.size != q * n_lines:
+        return None
+    # token q*i starts after newline i, token q*i + q - 1 ends before newline i + 1: with the
+    # count, every line holds q tokens
+    if (s[::q] <= nl[:-1]).any() or (e[q - 1::q] > nl[1:]).any():
+        return None
+    n_low = pos.size
+    if lead is not None:                 # the lead: a line's first byte, alone, then ' ' or tab
+        first = s[::q]
+        after = t[first + 1]
+        if ((first != nl[:-1] + 1).any() or (e[::q] != first + 1).any()
+                or (t[first] != lead).any() or ((after != 32) & (after != 9)).any()):
+            return None
+        t[first] = 32
+        n_low += n_lines
+        s = s.reshape(n_lines, q)[:, 1:].ravel()
+        e = e.reshape(n_lines, q)[:, 1:].ravel()
+    return s, e, n_low
+
+
+def _exponents(t, words, base, s, e):
+    """``(mant_end (k,), exp_val (k,) int64 or None (no exponent), n_esign)`` of the tokens
+    ``s``/``e`` of ``t``: each mantissa's end (its 'e'/'E' or the token's end), the exponents'
+    values and how many carry a sign; None for bytes above '9' other than one 'e'/'E' a token
+    followed by 1 to 8 digits."""
+    ep = np.flatnonzero(t > 57)
+    if ep.size == 0:
+        return e, None, 0
+    ce = t[ep]
+    if not ((ce == 101) | (ce == 69)).all():
+        return None
+    et = np.searchsorted(s, ep, side="right") - 1
+    if (np.diff(et) == 0).any():
+        return None
+    mant_end = e.copy()
+    mant_end[et] = ep
+    es = t[ep + 1]
+    eneg = es == 45
+    esign = eneg | (es == 43)
+    x0 = ep + 1 + esign
+    xlen = e[et] - x0
+    if xlen.min() < 1 or xlen.max() > 8:
+        return None
+    xv = _runs(words, e[et] + base, xlen, 1).view(np.int64)
+    exp_val = np.zeros(s.size, np.int64)
+    exp_val[et] = np.where(eneg, -xv, xv)
+    return mant_end, exp_val, int(np.count_nonzero(esign))
+
+
+def _points(words, at, mant0, mant_end, mlen):
+    """``(w0, dot, todo, n_dot)``: each mantissa's first 8 bytes (k,) uint64 (``at``: its
+    offsets in ``words``), the offset of its decimal point (the first '.' among its first 24
+    bytes; ``mant_end`` where none), the (j,) tokens of more than 24 bytes without one there
+    (left to float()), and how many points were found."""
+    w0 = words[at]
     j = _first_in_word(w0, np.minimum(mlen, 8), _DOTS)
     found = j < 8
     dot = np.where(found, mant0 + j, mant_end)
@@ -328,29 +403,12 @@ def _decimals_block(t, words, base, line_first, per_line):
         found = j < 8
         dot[todo[found]] = mant0[todo[found]] + 8 * i + j[found]
         todo = todo[~found & (left > 8)]
-    n_dot = k - int(np.count_nonzero(dot == mant_end))
-    # every byte below '0' is a separator, a sign at a token's start or after its 'e', or the
-    # point found above: none other (a second point, a stray sign, '/', ',' ...)
-    if np.count_nonzero(t < 48) != n_sep + int(np.count_nonzero(signed)) + n_esign + n_dot:
-        return None
-    int_len = dot - mant0
-    frac_len = mant_end - np.minimum(dot + 1, mant_end)
-    if (int_len + frac_len < 1).any():
-        return None
-    slow = None
-    if todo.size:                                      # a mantissa of more than 24 bytes
-        slow = np.zeros(k, bool)
-        slow[todo] = True
-    if mlen.max() <= 8:                                # every mantissa in its first word
-        M = _short_mantissas(w0, int_len, frac_len)
-        e10 = -frac_len
-    else:
-        M, e10, slow = _long_mantissas(words, base, w0, dot, mant_end, int_len, frac_len, slow)
-    if exp_val is not None:
-        e10 = e10 + exp_val
-    x, ok = _to_float(M, e10)
-    if slow is not None:
-        ok &= ~slow
+    return w0, dot, todo, mant0.size - int(np.count_nonzero(dot == mant_end))
+
+
+def _signed_or_parsed(x, ok, neg, t, s, e):
+    """The (k,) float64 ``x`` with the sign bits of ``neg``, the tokens not ``ok`` parsed by
+    ``float()`` from ``t[s:e]``."""
     x = (x.view(np.uint64) | (neg.view(np.uint8).astype(np.uint64) << _U(63))).view(np.float64)
     if not ok.all():
         text = t.tobytes()

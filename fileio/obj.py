@@ -297,6 +297,111 @@ def _lines_bytes(data, buf, starts, ends, lines):
     return arr, first
 
 
+_LEAD_V, _LEAD_F = 118, 102      # 'v', 'f'
+
+
+def _line_table(buf):
+    """``(starts, ends, isv, isf)`` of the lines of ``buf`` ((n,) uint8): (L,) each line's first
+    offset and its end (exclusive, at its newline), and (L,) bool whether it is a 'v' or an 'f'
+    line ('v ' / 'v\\t' ...); None when a line is indented (the per-line reader's layout)."""
+    n = buf.size
+    nl = np.flatnonzero(buf == 10)
+    starts = np.concatenate([[0], nl + 1])
+    ends = np.concatenate([nl, [n]])
+    del nl
+    long_ = (ends - starts) >= 2
+    s2 = np.where(long_, starts, 0)
+    c0 = buf[s2]
+    if (long_ & ((c0 == 32) | (c0 == 9))).any():
+        return None
+    c1 = buf[s2 + 1]
+    sep = long_ & ((c1 == 32) | (c1 == 9))
+    return starts, ends, sep & (c0 == _LEAD_V), sep & (c0 == _LEAD_F)
+
+
+def _runs_of_lines(data, buf):
+    """``((v0, v1), (f0, f1) or None)``: the byte ranges of a file's v lines and of its f lines
+    (None: no faces) when each may be one run of lines, the v lines first (found with a few
+    byte searches: the v run ends at the first line holding a byte no v line has, 'n' 't' '#',
+    or at the first face line; the f run at the end of the last 'f ' line); the lines outside
+    both are checked to be neither v nor f lines nor indented.  None for other layouts (the
+    lines are then classified one by one).  Whether the runs hold nothing but v lines and f
+    lines is for the parsers to check."""
+    n = len(data)
+    v0 = 0 if data.startswith(b"v ") else data.find(b"\nv ") + 1
+    if v0 == 0 and not data.startswith(b"v "):
+        return None
+    f0 = _first_face_line(data, v0)
+    if f0 is None:
+        return None
+    stop = n if f0 < 0 else f0
+    v1 = stop
+    for c in (b"n", b"t", b"#"):                 # vn, vt lines, comments
+        p = data.find(c, v0, v1)
+        if p >= 0:
+            v1 = data.rfind(b"\n", v0, p) + 1
+    if v1 <= v0:
+        return None
+    f = None
+    outside = [(0, v0), (v1, stop)]
+    if f0 >= 0:
+        last = max(f0, data.rfind(b"\nf ") + 1)
+        f1 = data.find(b"\n", last) + 1 or n
+        f = (f0, f1)
+        outside.append((f1, n))
+    for a, b in outside:
+        if b > a:
+            table = _line_table(buf[a:b])
+            if table is None or table[2].any() or table[3].any():
+                return None
+    return (v0, v1), f
+
+
+def _first_face_line(data, start):
+    """Offset of the first line of ``data`` from ``start`` (a line start) that starts with
+    'f ', -1 when there is none, None when the letter is too common to look for it this way."""
+    p = start - 1
+    for _ in range(256):
+        p = data.find(b"f", p + 1)
+        if p < 0:
+            return -1
+        if (p == start or data[p - 1] == 10) and data[p + 1:p + 2] == b" ":
+            return p
+    return None
+
+
+def _whole_lines(buf, a, b):
+    """``buf[a:b]`` ending in a newline (a view; a copy with one added at the end of the file)."""
+    if b > a and buf[b - 1] == 10:
+        return buf[a:b]
+    return np.concatenate([buf[a:b], np.array([10], np.uint8)])
+
+
+def _read_runs(buf, v, f, faces_of):
+    """_read_obj_fast of a file whose v lines and f lines are the runs ``v`` and ``f`` (byte
+    ranges, see _runs_of_lines), or None when they hold other lines or layouts."""
+    vals = parse_decimals(_whole_lines(buf, *v), 3, lead=_LEAD_V)
+    if vals is None:
+        return None
+    V = vals.reshape(-1, 3)
+    nv = V.shape[0]
+    if nv == 0 or not np.isfinite(V).all():
+        return None
+    if f is None:
+        z = np.zeros(0, np.int64)
+        return V, z, z, z, None
+    fa = _whole_lines(buf, *f)
+    digest = hashlib.sha256(fa).digest()
+    if (faces_of is not None and faces_of.face_digest == digest
+            and faces_of.n_vertices == nv):
+        return V, None, None, None, digest
+    corners = parse_face_corners(fa, _LEAD_F)
+    if corners is None:
+        return None
+    counts, raw = corners
+    return V, counts, raw, (lambda: np.full(counts.size, nv, np.int64)), digest
+
+
 def _read_obj_fast(data: bytes, faces_of: "ObjMesh | None" = None):
     """Vectorised reader for the common layout (no line continuations, no leading blanks,
     face corners separated by single spaces and all of one form). Returns (V (n,3), counts
@@ -315,28 +420,24 @@ def _read_obj_fast(data: bytes, faces_of: "ObjMesh | None" = None):
     n = buf.size
     if n < 2:
         return None
-    nl = np.flatnonzero(buf == 10)
     if b"\\\n" in data if b"\\" in data else False:    # a line continuation
         return None
-    starts = np.concatenate([[0], nl + 1])
-    ends = np.concatenate([nl, [n]])
-    long_ = (ends - starts) >= 2
-    s2 = np.where(long_, starts, 0)
-    c0 = buf[s2]
-    if (long_ & ((c0 == 32) | (c0 == 9))).any():            # an indented line
+    runs = _runs_of_lines(data, buf)
+    if runs is not None:
+        got = _read_runs(buf, *runs, faces_of)
+        if got is not None:
+            return got
+    table = _line_table(buf)
+    if table is None:                            # an indented line
         return None
-    c1 = buf[s2 + 1]
-    sep = long_ & ((c1 == 32) | (c1 == 9))
-    isv = sep & (c0 == 118)                      # "v " / "v\t"
-    isf = sep & (c0 == 102)                      # "f " / "f\t"
+    starts, ends, isv, isf = table
     vl = np.flatnonzero(isv)
     fl = np.flatnonzero(isf)
-    del nl, long_, s2, c0, c1, sep
     nv = vl.size
     if nv == 0:
         return None
     va, vfirst = _lines_bytes(data, buf, starts, ends, vl)
-    vals = parse_decimals(va, vfirst, 3, blank_first=True)
+    vals = parse_decimals(va, 3, lead=_LEAD_V)
     del va
     if vals is None:
         return None
@@ -364,7 +465,7 @@ def _fast_face_corners(fa, ffirst):
     """(counts (P,), raw corner indices (L,)) of the 'f' lines' bytes ``fa`` (uint8, each line
     starting at ``ffirst`` with its 'f', ending in a newline), or None for a layout the fast
     reader leaves to the per-line one."""
-    fast = parse_face_corners(fa, ffirst, blank_first=True)
+    fast = parse_face_corners(fa, _LEAD_F)
     if fast is not None:
         return fast
     fa = fa.copy()
@@ -517,7 +618,7 @@ def _vertices_of_lines(lines, where):
     if nv == 0:
         raise FileFormatError(f"{where} has no vertices ('v' lines)")
     buf = np.frombuffer(("".join(f" {b}\n" for b in vb)).encode("utf-8"), np.uint8)
-    vals = parse_decimals(buf, np.append(0, np.flatnonzero(buf == 10)[:-1] + 1), 3)
+    vals = parse_decimals(buf, 3)
     if vals is not None:            # three plain numbers a line
         V = vals.reshape(nv, 3)
     else:                           # 'v x y z w', colours, an error: line by line

@@ -45,8 +45,7 @@ def _parse(tokens, per_line=3):
     tokens = tokens[:len(tokens) - len(tokens) % per_line]
     lines = [" ".join(tokens[i:i + per_line]) for i in range(0, len(tokens), per_line)]
     text = "".join(f" {ln}\n" for ln in lines).encode()
-    first = np.cumsum([0] + [len(ln) + 2 for ln in lines[:-1]])
-    return tokens, _numbers.parse_decimals(np.frombuffer(text, np.uint8), first, per_line)
+    return tokens, _numbers.parse_decimals(np.frombuffer(text, np.uint8), per_line)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -74,7 +73,7 @@ def test_anything_else_is_left_to_the_slow_reader(bad):
 
 def test_a_line_with_another_count_is_left_to_the_slow_reader():
     text = b" 1 2\n 3 4 5 6\n"
-    assert _numbers.parse_decimals(np.frombuffer(text, np.uint8), np.array([0, 5]), 3) is None
+    assert _numbers.parse_decimals(np.frombuffer(text, np.uint8), 3) is None
 
 
 def _write(path, text):
