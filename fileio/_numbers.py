@@ -150,13 +150,21 @@ def _eight_digits(w):
 
 def _runs(words, end, length, n_words, estimate=False):
     """(k,) uint64 values of the digit runs ending at ``end`` (exclusive, padded offsets) of
-    ``length`` digits each (0..8*n_words; 0 gives 0); windows of 8 read backwards from the end.
-    ``estimate``: return ``(values, float64 approximations)`` (right where the uint64 wraps)."""
+    ``length`` digits each (0..8*n_words; 0 gives 0); windows of 8 read backwards from the end
+    (the n_words words of a run in one gather).  ``estimate``: return ``(values, float64
+    approximations)`` (right where the uint64 wraps)."""
+    if n_words == 1:
+        got = [words[end - 8]]
+    else:
+        buf = words.base                 # the bytes under the word view (words[p]: buf[p:p + 8])
+        span = np.ndarray(shape=(buf.size - 8 * n_words + 1,), dtype=f"V{8 * n_words}",
+                          buffer=buf, strides=(1,))
+        g = span[end - 8 * n_words].view("<u8").reshape(-1, n_words)
+        got = [g[:, n_words - 1 - i] for i in range(n_words)]
     value = approx = None
-    for i in range(n_words):
+    for i, w in enumerate(got):
         keep = _KEEP_AT[i][length]
-        w = (words[end - 8 * (i + 1)] & keep) | (_ZEROS & ~keep)
-        v = _eight_digits(w)
+        v = _eight_digits((w & keep) | (_ZEROS & ~keep))
         if value is None:
             value = v
             if estimate:
@@ -252,7 +260,7 @@ def _corners_block(t, words, base, lead):
 
 
 def _left_digits(w, c):
-    """(k,) uint64 values of the first ``c`` ((k,) 1..8) bytes of the words ``w``: digits."""
+    """(k,) uint64 values of the first ``c`` ((k,) 0..8) bytes of the words ``w``: digits."""
     keep = _KEEP[c]
     return _eight_digits((w << (_U(64) - _U(8) * c.astype(np.uint64))) | (_ZEROS & ~keep))
 
@@ -327,32 +335,32 @@ def _number_tokens(t, per_line, lead):
     if t[0] != 10 or t[-1] != 10:
         return None
     pos = np.flatnonzero(t <= 32)                    # separators
-    nl = pos[t[pos] == 10]                           # t[0] and each line's newline
+    nlp = np.flatnonzero(t[pos] == 10)               # t[0] and each line's newline, among them
+    nl = pos[nlp]
     n_lines = nl.size - 1
     ctrl = np.count_nonzero(t < 32)
     if ctrl != nl.size and ctrl != np.count_nonzero((t - np.uint8(9)) < 5):
         return None
-    tok = np.flatnonzero(np.diff(pos) > 1)
-    s = pos[tok] + 1                                   # token starts
-    e = pos[tok + 1]                                   # token ends (exclusive)
-    q = per_line + (lead is not None)
-    if s.size != q * n_lines:
-        return None
-    # token q*i starts after newline i, token q*i + q - 1 ends before newline i + 1: with the
-    # count, every line holds q tokens
-    if (s[::q] <= nl[:-1]).any() or (e[q - 1::q] > nl[1:]).any():
-        return None
+    gap = np.diff(pos)
     n_low = pos.size
     if lead is not None:                 # the lead: a line's first byte, alone, then ' ' or tab
-        first = s[::q]
+        first = nl[:-1] + 1
         after = t[first + 1]
-        if ((first != nl[:-1] + 1).any() or (e[::q] != first + 1).any()
-                or (t[first] != lead).any() or ((after != 32) & (after != 9)).any()):
+        if ((gap[nlp[:-1]] != 2).any() or (t[first] != lead).any()
+                or ((after != 32) & (after != 9)).any()):
             return None
+        gap[nlp[:-1]] = 0                # not a number token
         t[first] = 32
         n_low += n_lines
-        s = s.reshape(n_lines, q)[:, 1:].ravel()
-        e = e.reshape(n_lines, q)[:, 1:].ravel()
+    tok = np.flatnonzero(gap > 1)
+    s = pos[tok] + 1                                   # token starts
+    e = pos[tok + 1]                                   # token ends (exclusive)
+    if s.size != per_line * n_lines:
+        return None
+    # token p*i starts after newline i, token p*i + p - 1 ends before newline i + 1: with the
+    # count, every line holds p tokens
+    if (s[::per_line] <= nl[:-1]).any() or (e[per_line - 1::per_line] > nl[1:]).any():
+        return None
     return s, e, n_low
 
 
@@ -418,20 +426,13 @@ def _signed_or_parsed(x, ok, neg, t, s, e):
 
 
 def _short_mantissas(w0, int_len, frac_len):
-    """(k,) uint64 mantissas (digits without the point) of mantissas of at most 8 bytes, which
-    the words ``w0`` hold from their first byte: ``int_len`` digits, the point if ``frac_len``."""
-    ival = _left_digits(w0, np.maximum(int_len, 1))
-    if int_len.min() < 1:
-        ival = np.where(int_len > 0, ival, _U(0))
-    if frac_len.max() < 1:
-        return ival
-    # the fraction: bytes int_len + 1 .. int_len + frac_len, moved to the word's high bytes
-    has = frac_len > 0
-    sh1 = np.where(has, 8 * (int_len + 1), 0).astype(np.uint64)
-    sh2 = (64 - 8 * np.maximum(frac_len, 1)).astype(np.uint64)
-    keep = _KEEP[frac_len]
-    fw = (((w0 >> sh1) << sh2) & keep) | (_ZEROS & ~keep)
-    return ival * _POW10_U[frac_len] + _eight_digits(fw)
+    """(k,) uint64 mantissas (digits without the point) of the first bytes of the words ``w0``:
+    ``int_len`` digits, the point, ``frac_len`` digits, at most 8 digits in all (at most 7 with
+    a point): the bytes after the point are moved down over it, one pass of digit arithmetic
+    reads them all."""
+    low = _FIRST[int_len]
+    joined = (w0 & low) | ((w0 >> _S8) & ~low)
+    return _left_digits(joined, int_len + frac_len)
 
 
 def _long_mantissas(words, base, w0, dot, mant_end, int_len, frac_len, slow):
@@ -456,7 +457,7 @@ def _long_mantissas(words, base, w0, dot, mant_end, int_len, frac_len, slow):
         head = _runs(words, dot + base, int_len, _windows(max_int))
         rest = frac_len
     max_rest = int(rest.max())
-    wide = max_int + max_frac > 19
+    wide = int((int_len + frac_len).max()) > 19      # more digits than a uint64 surely holds
     if max_rest == 0:
         M = head
     else:
@@ -481,17 +482,81 @@ _ULP = _U(52 << 52)
 def _to_float(M, e10):
     """RN(M * 10**e10) of (k,) uint64 M (< 10**19) and int64 e10, as (x (k,) float64, ok (k,)
     bool): where ok is False x is not certified (the caller parses those tokens itself)."""
-    k = M.size
     Mf = M.astype(np.float64)
+    if int(e10.max()) <= 0 and int(e10.min()) >= -22:
+        # no exponent beyond the exact powers of ten (what writers produce): one path for all
+        kk = -e10
+        if float(Mf.max()) <= _TWO53:                    # Clinger: one exact division each
+            return Mf / _P_HI[kk], np.ones(M.size, bool)
+        hi, lo = _dd_quotient(M, Mf, kk)
+        return hi, _certified(hi, lo) | (M == 0)
+    return _to_float_general(M, Mf, e10)
+
+
+def _dd_quotient(M, Mf, kk):
+    """``(hi, lo)`` (k,) float64: M / 10**kk as a double-double (error below 2**-100 relative)
+    of (k,) uint64 M (Mf: M rounded to float64) and int kk (0.._KMAX): the first quotient, its
+    remainder exactly (Dekker's product of the quotient and 10**kk's high part), a correction."""
+    ml = (M - Mf.astype(np.uint64)).view(np.int64).astype(np.float64)   # M = Mf + ml exactly
+    ph, phh, phl = _P_HI[kk], _P_HH[kk], _P_HL[kk]
+    q1 = Mf / ph
+    c = q1 * _SPLIT
+    qh = c - (c - q1)
+    ql = q1 - qh
+    p = q1 * ph
+    pe = ((qh * phh - p) + qh * phl + ql * phh) + ql * phl           # q1 * ph = p + pe exactly
+    r = ((Mf - p) - pe) + ml                                         # ~ M - q1 * ph
+    if int(kk.max()) > 22:                                           # 10**kk not a double
+        r -= q1 * _P_LO[kk]
+    q2 = r / ph
+    hi = q1 + q2
+    return hi, q2 - (hi - q1)
+
+
+def _dd_product(M, Mf, kk):
+    """``(hi, lo)`` (k,) float64: M * 10**kk as a double-double of (k,) uint64 M (Mf: M as
+    float64) and int kk (0..22: 10**kk exact): Dekker's product plus the low part's."""
+    ml = (M - Mf.astype(np.uint64)).view(np.int64).astype(np.float64)
+    ph, phh, phl = _P_HI[kk], _P_HH[kk], _P_HL[kk]
+    c = Mf * _SPLIT
+    mhh = c - (c - Mf)
+    mhl = Mf - mhh
+    p = Mf * ph
+    pe = ((mhh * phh - p) + mhh * phl + mhl * phh) + mhl * phl
+    t = pe + ml * ph
+    hi = p + t
+    return hi, t - (hi - p)
+
+
+_HALF_SAFE = 0.5 - 2.0 ** -37           # |lo| below this many ulps of hi: hi is RN(hi + lo)
+_QUARTER_SAFE = 0.25 - 2.0 ** -37
+
+
+def _certified(hi, lo):
+    """(k,) bool: ``hi`` (normal, >= 2**-960) is the double nearest ``hi + lo`` (a double-double
+    within 2**-100 relative of a decimal) however that error falls: ``hi + lo`` is farther
+    than 2**-37 ulps (more than the error) from the midpoints around hi (the one below is a
+    quarter ulp away when hi is a power of two)."""
+    bits = hi.view(np.uint64)
+    ulp = ((bits & _EXP) - _ULP).view(np.float64)       # hi's ulp
+    alo = np.abs(lo)
+    good = alo < ulp * _HALF_SAFE
+    pow2 = (bits & _MANT) == 0
+    if pow2.any():
+        good &= ~(pow2 & (lo < 0)) | (alo < ulp * _QUARTER_SAFE)
+    return good
+
+
+def _to_float_general(M, Mf, e10):
+    """_to_float of any exponents: exact where Clinger's conditions hold, double-double
+    quotients and products where certified, the rest not ok (left to float())."""
+    k = M.size
     ae = np.abs(e10)
     easy = (Mf <= _TWO53) & (ae <= 22)
     n_easy = int(np.count_nonzero(easy))
     if n_easy:
         P = _P_HI[np.minimum(ae, 22)]
-        if (e10 <= 0).all():
-            x = Mf / P
-        else:
-            x = np.where(e10 < 0, Mf / P, Mf * P)
+        x = np.where(e10 < 0, Mf / P, Mf * P)
         ok = easy
     else:
         x = np.empty(k, np.float64)
@@ -499,60 +564,14 @@ def _to_float(M, e10):
     if n_easy == k:
         return x, ok
     hard = ~easy
-    div = hard & (e10 < 0) & (e10 >= -_KMAX)
-    mul = hard & (e10 >= 0) & (e10 <= 22)
-    if 2 * int(np.count_nonzero(div)) > k:
-        # most need the quotient (17-digit files): every token with e10 <= 0 takes it (it is
-        # right for the easy ones too), with no gathers of subsets
-        div = (e10 <= 0) & (e10 >= -_KMAX)
-        ok = easy & (e10 > 0)
-    for sel, divide in ((div, True), (mul, False)):
-        n_sel = int(np.count_nonzero(sel))
-        if not n_sel:
+    for sel, step in ((hard & (e10 < 0) & (e10 >= -_KMAX), _dd_quotient),
+                      (hard & (e10 >= 0) & (e10 <= 22), _dd_product)):
+        idx = np.flatnonzero(sel)
+        if not idx.size:
             continue
-        idx = np.flatnonzero(sel) if 2 * n_sel < k else slice(None)
-        m = M[idx]
-        mh = Mf[idx]
-        ml = (m - mh.astype(np.uint64)).view(np.int64).astype(np.float64)   # m = mh + ml exactly
-        kk = np.minimum(ae[idx], _KMAX)
-        ph_, phh, phl = _P_HI[kk], _P_HH[kk], _P_HL[kk]
-        if divide:
-            q1 = mh / ph_
-            c = q1 * _SPLIT
-            qh = c - (c - q1)
-            ql = q1 - qh
-            p = q1 * ph_
-            pe = ((qh * phh - p) + qh * phl + ql * phh) + ql * phl      # q1*ph_ = p + pe exactly
-            r = ((mh - p) - pe + ml) - q1 * _P_LO[kk]                   # ~ m - q1 * 10**kk
-            q2 = r / ph_
-            hi = q1 + q2
-            lo = q2 - (hi - q1)
-        else:                                                            # 10**kk exact here
-            c = mh * _SPLIT
-            mhh = c - (c - mh)
-            mhl = mh - mhh
-            p = mh * ph_
-            pe = ((mhh * phh - p) + mhh * phl + mhl * phh) + mhl * phl
-            t = pe + ml * ph_
-            hi = p + t
-            lo = t - (hi - p)
-        # certified when hi + lo is farther than 2**-90 hi from the midpoints around hi (the
-        # one below is a quarter of hi's ulp away when hi is a power of two)
-        bits = hi.view(np.uint64)
-        ulp = ((bits & _EXP) - _ULP).view(np.float64)   # hi's ulp (hi normal, >= 2**-960)
-        margin = hi * _MARGIN
-        alo = np.abs(lo)
-        good = alo < ulp * 0.5 - margin
-        low_half = ((bits & _MANT) == 0) & (lo < 0)
-        if low_half.any():
-            good &= ~low_half | (alo < ulp * 0.25 - margin)
-        good &= (hi >= _TINY) & (hi < _HUGE)
-        if isinstance(idx, slice):        # all computed: keep the selected ones
-            x = np.where(sel, hi, x)
-            ok |= good & sel
-        else:
-            x[idx] = hi
-            ok[idx] = good
+        hi, lo = step(M[idx], Mf[idx], ae[idx])
+        x[idx] = hi
+        ok[idx] = _certified(hi, lo) & (hi >= _TINY) & (hi < _HUGE)
     zero = M == 0
     if zero.any():
         x[zero] = 0.0
