@@ -59,7 +59,9 @@ _MARGIN = 2.0 ** -90
 _TINY, _HUGE = 2.0 ** -960, 2.0 ** 1000
 
 
-_CHUNK = 1 << 20                # text bytes per block: the temporaries stay in the caches
+# text bytes per block: about 50,000 numbers (full-precision coordinates), 50,000 corners
+_CHUNK = 1 << 20
+_FACE_CHUNK = 1 << 18
 
 
 def _workers() -> int:
@@ -103,12 +105,12 @@ def _padded_block(buf, lo, hi):
     return out[_PAD - 1:_PAD + m], words, _PAD - 1
 
 
-def _blocks(buf):
+def _blocks(buf, chunk):
     """``[(lo, hi), ...]``: ``buf`` ((n,) uint8 of whole lines, ending in a newline) cut after
-    newlines into runs of about _CHUNK bytes."""
+    newlines into runs of about ``chunk`` bytes."""
     n = buf.size
     cuts = [0]
-    for c in range(_CHUNK, n, _CHUNK):
+    for c in range(chunk, n, chunk):
         if c <= cuts[-1]:
             continue
         j = _newline_from(buf, c)
@@ -131,12 +133,13 @@ def _newline_from(buf, c):
     return -1
 
 
-def _by_blocks(buf, step):
-    """``[step(t, words, base) for each block]`` (see _padded_block), or None when a block gives
-    None; threads for the blocks (each has its own copy: a block may run twice)."""
+def _by_blocks(buf, step, chunk):
+    """``[step(t, words, base) for each block]`` (see _padded_block; blocks of about ``chunk``
+    bytes), or None when a block gives None; threads for the blocks (each has its own copy: a
+    block may run twice)."""
     def job(lohi):
         return step(*_padded_block(buf, *lohi))
-    parts = _map(job, _blocks(buf))
+    parts = _map(job, _blocks(buf, chunk))
     return None if any(p is None for p in parts) else parts
 
 
@@ -217,34 +220,39 @@ def parse_face_corners(fa, lead: int = 102):
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     if fa[-1] != 10:
         return None
-    parts = _by_blocks(fa, lambda t, words, base: _corners_block(t, words, base, lead))
+    parts = _by_blocks(fa, lambda t, words, base: _corners_block(t, words, base, lead),
+                       _FACE_CHUNK)
     if parts is None:
         return None
     return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
 
 def _corners_block(t, words, base, lead):
-    """parse_face_corners of one block ``t`` (a newline, then whole lines; see _padded_block)."""
+    """parse_face_corners of one block ``t`` (a newline, then whole lines; see _padded_block;
+    its lead bytes are made spaces)."""
     if t[-1] != 10:
+        return None
+    is_lead = t == lead
+    n_lead = np.count_nonzero(is_lead)
+    np.subtract(t, is_lead.view(np.uint8) * np.uint8(lead - 32), out=t)      # leads: spaces
+    if np.count_nonzero(t > 57):                     # nothing else above '9'
         return None
     pos = np.flatnonzero(t <= 32)
     nlp = np.flatnonzero(t[pos] == 10)              # the newlines among the separators (t[0] first)
     n_lines = nlp.size - 1
-    if np.count_nonzero(t < 32) != nlp.size or np.count_nonzero(t > 57) != n_lines:
-        return None              # only '\n' below ' ', only the lead bytes (checked next) above '9'
+    if np.count_nonzero(t < 32) != nlp.size or n_lead != n_lines:
+        return None                                  # only '\n' below ' '; a lead a line
+    first = pos[nlp[:-1]] + 1                        # each line's first byte: its lead, then ' '
+    if not is_lead[first].all() or (t[first + 1] != 32).any():
+        return None
     gap = np.diff(pos)
-    if np.count_nonzero(gap == 1):                  # double or trailing spaces, empty lines
+    # adjacent separators only where a line starts: '\n', the lead made a space, its space
+    if np.count_nonzero(gap == 1) != 2 * n_lines:
         return None
-    # every separator but the last starts a token: after each newline the lead, alone
-    first = pos[nlp[:-1]] + 1
-    if (t[first] != lead).any() or (pos[nlp[:-1] + 1] != first + 1).any() or (
-            t[first + 1] != 32).any():
-        return None
-    counts = np.diff(nlp) - 1                       # the tokens of a line: the lead + its corners
-    corner = np.ones(pos.size - 1, bool)
-    corner[nlp[:-1]] = False
-    s = pos[:-1][corner] + 1
-    length = pos[1:][corner] - s
+    counts = np.diff(nlp) - 2                        # c corners: 2 leading + (c - 1) + newline
+    tok = np.flatnonzero(gap > 1)
+    s = pos[tok] + 1
+    length = pos[tok + 1] - s
     w = words[s + base]                              # each corner's first 8 bytes
     other = np.count_nonzero(t < 48) - pos.size      # bytes in '!'..'/': only '/' (a/b, a//c)
     if other:
@@ -259,10 +267,14 @@ def _corners_block(t, words, base, lead):
     return counts, _left_digits(w, head).view(np.int64)
 
 
+# _SHL[c]: the shift moving a word's first c bytes to its top; _FILL[c]: '0' in the rest
+_SHL = np.array([64 - 8 * c for c in range(9)], dtype=np.uint64)
+_FILL = _ZEROS & ~_KEEP
+
+
 def _left_digits(w, c):
     """(k,) uint64 values of the first ``c`` ((k,) 0..8) bytes of the words ``w``: digits."""
-    keep = _KEEP[c]
-    return _eight_digits((w << (_U(64) - _U(8) * c.astype(np.uint64))) | (_ZEROS & ~keep))
+    return _eight_digits((w << _SHL[c]) | _FILL[c])
 
 
 # ----------------------------------------------------------------------------- decimals
@@ -282,7 +294,7 @@ def parse_decimals(buf, per_line: int = 3, lead: int | None = None):
     if buf[-1] != 10:
         return None
     parts = _by_blocks(buf, lambda t, words, base: _decimals_block(t, words, base, per_line,
-                                                                    lead))
+                                                                    lead), _CHUNK)
     return None if parts is None else np.concatenate(parts)
 
 
