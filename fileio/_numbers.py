@@ -28,7 +28,7 @@ import os
 
 import numpy as np
 
-__all__ = ["parse_decimals", "parse_face_corners"]
+__all__ = ["parse_decimals", "parse_face_corners", "parse_together"]
 
 _U = np.uint64
 _H = _U(0x8080808080808080)
@@ -133,16 +133,6 @@ def _newline_from(buf, c):
     return -1
 
 
-def _by_blocks(buf, step, chunk):
-    """``[step(t, words, base) for each block]`` (see _padded_block; blocks of about ``chunk``
-    bytes), or None when a block gives None; threads for the blocks (each has its own copy: a
-    block may run twice)."""
-    def job(lohi):
-        return step(*_padded_block(buf, *lohi))
-    parts = _map(job, _blocks(buf, chunk))
-    return None if any(p is None for p in parts) else parts
-
-
 def _eight_digits(w):
     """(k,) uint64 values of words of 8 ASCII digits (first = most significant, lowest byte)."""
     w = w - _ZEROS
@@ -216,15 +206,7 @@ def parse_face_corners(fa, lead: int = 102):
     block; only ``a`` is read.  Returns ``(counts (P,) int64, a (L,) int64 as written)``, or None
     for anything else (negative indices, tabs, double or trailing spaces, empty lines, other
     characters, > 8 digits): the caller then uses its general reader.  ``fa`` is not written to."""
-    if fa.size == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    if fa[-1] != 10:
-        return None
-    parts = _by_blocks(fa, lambda t, words, base: _corners_block(t, words, base, lead),
-                       _FACE_CHUNK)
-    if parts is None:
-        return None
-    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+    return parse_together(corners=(fa, lead))[1]
 
 
 def _corners_block(t, words, base, lead):
@@ -289,13 +271,50 @@ def parse_decimals(buf, per_line: int = 3, lead: int | None = None):
     (per_line * lines,) float64 array, or None when a token is not such a number or a line has
     another layout (the caller's slow path decides).
     """
-    if buf.size == 0:
-        return np.zeros(0, np.float64)
-    if buf[-1] != 10:
-        return None
-    parts = _by_blocks(buf, lambda t, words, base: _decimals_block(t, words, base, per_line,
-                                                                    lead), _CHUNK)
-    return None if parts is None else np.concatenate(parts)
+    return parse_together(decimals=(buf, per_line, lead))[0]
+
+
+def parse_together(decimals=None, corners=None, also=None):
+    """``(parse_decimals(*decimals), parse_face_corners(*corners), also())``, each None where
+    not asked for, with the blocks of both texts and the call ``also`` (a hash, say: something
+    that releases the GIL) shared among the same threads, so that none waits for another's
+    last block."""
+    jobs = []
+    if also is not None:
+        jobs.append((2, None, None))
+    texts = [None, None]
+    for kind, spec, chunk in ((0, decimals, _CHUNK), (1, corners, _FACE_CHUNK)):
+        if spec is None:
+            continue
+        buf = spec[0]
+        if buf.size and buf[-1] != 10:
+            texts[kind] = False
+            continue
+        texts[kind] = spec
+        jobs += [(kind, buf, lohi) for lohi in _blocks(buf, chunk)]
+
+    def run(job):
+        kind, buf, lohi = job
+        if kind == 2:
+            return also()
+        if kind == 0:
+            return _decimals_block(*_padded_block(buf, *lohi), decimals[1], decimals[2])
+        return _corners_block(*_padded_block(buf, *lohi), corners[1])
+    got = _map(run, jobs)
+    out = [None, None, got[0] if also is not None else None]
+    for kind in (0, 1):
+        if not texts[kind]:
+            continue
+        parts = [g for (j, g) in zip(jobs, got) if j[0] == kind]
+        if any(p is None for p in parts):
+            continue
+        if kind == 0:
+            out[0] = np.concatenate(parts) if parts else np.zeros(0, np.float64)
+        elif parts:
+            out[1] = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        else:
+            out[1] = np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return tuple(out)
 
 
 def _decimals_block(t, words, base, per_line, lead):

@@ -32,7 +32,7 @@ import numpy as np
 
 from ._common import (FileFormatError, atomic_write, decode_text, fromstring_checked,
                       read_bytes)
-from ._numbers import parse_decimals, parse_face_corners
+from ._numbers import parse_decimals, parse_face_corners, parse_together
 
 __all__ = ["ObjMesh", "read_obj", "read_obj_pose", "write_obj", "obj_faces_text", "triangulate_fan",
            "normalize_polygons",
@@ -336,10 +336,12 @@ def _runs_of_lines(data, buf):
         return None
     stop = n if f0 < 0 else f0
     v1 = stop
-    for c in (b"n", b"t", b"#"):                 # vn, vt lines, comments
-        p = data.find(c, v0, v1)
-        if p >= 0:
-            v1 = data.rfind(b"\n", v0, p) + 1
+    before = data.rfind(b"\n", 0, stop - 1) + 1       # the line before the faces (or the end)
+    if data[before:before + 2] != b"v ":          # not a v line: the v lines end earlier
+        for c in (b"n", b"t", b"#"):             # vn, vt lines, comments
+            p = data.find(c, v0, v1)
+            if p >= 0:
+                v1 = data.rfind(b"\n", v0, p) + 1
     if v1 <= v0:
         return None
     f = None
@@ -379,23 +381,28 @@ def _whole_lines(buf, a, b):
 
 def _read_runs(buf, v, f, faces_of):
     """_read_obj_fast of a file whose v lines and f lines are the runs ``v`` and ``f`` (byte
-    ranges, see _runs_of_lines), or None when they hold other lines or layouts."""
-    vals = parse_decimals(_whole_lines(buf, *v), 3, lead=_LEAD_V)
+    ranges, see _runs_of_lines), or None when they hold other lines or layouts.  The numbers,
+    the faces' hash and (unless ``faces_of``'s hash may spare them) the corners are read by the
+    same threads."""
+    va = _whole_lines(buf, *v)
+    fa = None if f is None else _whole_lines(buf, *f)
+    spare = faces_of is not None and faces_of.face_digest is not None and fa is not None
+    vals, corners, digest = parse_together(
+        decimals=(va, 3, _LEAD_V), corners=None if fa is None or spare else (fa, _LEAD_F),
+        also=None if fa is None else (lambda: hashlib.sha256(fa).digest()))
     if vals is None:
         return None
     V = vals.reshape(-1, 3)
     nv = V.shape[0]
     if nv == 0 or not np.isfinite(V).all():
         return None
-    if f is None:
+    if fa is None:
         z = np.zeros(0, np.int64)
         return V, z, z, z, None
-    fa = _whole_lines(buf, *f)
-    digest = hashlib.sha256(fa).digest()
-    if (faces_of is not None and faces_of.face_digest == digest
-            and faces_of.n_vertices == nv):
+    if spare and faces_of.face_digest == digest and faces_of.n_vertices == nv:
         return V, None, None, None, digest
-    corners = parse_face_corners(fa, _LEAD_F)
+    if spare:
+        corners = parse_face_corners(fa, _LEAD_F)
     if corners is None:
         return None
     counts, raw = corners
@@ -557,25 +564,31 @@ def _mesh(V, counts, idx, path):
 def _mesh_if_valid(V, counts, raw, nv_before, digest, path):
     """The fast reader's result as an ObjMesh, or None when a face is invalid (fewer than 3
     corners, an index 0 or out of range): the per-line reader then words the error."""
-    idx = _valid_corners(V.shape[0], counts, raw, nv_before)
+    positive = bool(raw.size) and raw.min() > 0   # no index relative to the v lines before
+    idx = _valid_corners(V.shape[0], counts, raw, nv_before, in_place=True)
     if idx is None:
         return None
     mesh = _mesh(V, counts, idx, path)
-    if raw.size and raw.min() > 0:          # no index relative to the vertices before its line
+    if positive:
         mesh.face_digest = digest
     return mesh
 
 
-def _valid_corners(nv, counts, raw, nv_before):
+def _valid_corners(nv, counts, raw, nv_before, in_place=False):
     """0-based corners (L,) of raw OBJ indices, or None when a face has fewer than 3 corners or
     an index is 0 or out of range (for ``nv`` vertices); ``nv_before()``: (P,) the v lines
-    before each face line (negative indices count back from there)."""
+    before each face line (negative indices count back from there).  ``in_place``: ``raw`` (the
+    caller's own) may become the answer."""
     if counts.size and counts.min() < 3:
         return None
     if raw.size == 0:
         return raw
     if raw.min() > 0:
-        return None if raw.max() > nv else raw - 1
+        if raw.max() > nv:
+            return None
+        if in_place and raw.flags.c_contiguous and raw.flags.writeable:
+            return np.subtract(raw, 1, out=raw)
+        return raw - 1
     idx = raw - 1
     neg = raw < 0
     face_of_corner = np.repeat(np.arange(counts.size, dtype=np.int64), counts)

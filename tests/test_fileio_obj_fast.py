@@ -226,3 +226,121 @@ def test_face_corners_beyond_the_fast_grammar(tmp_path, corner):
     else:
         with pytest.raises(FileFormatError):
             read_obj(p)
+
+
+# full-precision tokens: the quotient path every block takes when its exponents lie in -22..0
+PRECISE_TOKENS = [
+    "0", "-0", "+0", "-0.0", "0e0", "-0e-5", "1", "-1", "0.5", "-0.25", "1.5", "2", "4.0",
+    "0.30000000000000004", "0.1", "-0.1", "0.050000000000000003", "1.3", "-1.2999831032372735",
+    "9007199254740993", "9007199254740995", "-9007199254740993.0", "1.7976931348623157",
+    "0.99999999999999994", "0.99999999999999995", "0.999999999999999944", "1.0000000000000002",
+    "1.0000000000000001", "1.00000000000000011", "0.0000000000000000000012345678",
+    "1234567890123456789", "9999999999999999999", "123456789012.34567", "4.4501477170144023e-6",
+    "2.2250738585072014e-6", "-6.1232339957367660e-5", "1.2246467991473532e-6", "1e-22",
+    "9.8813129168249309e-5", "7.2057594037927933e-1", "0.12345678901234567e2",
+]
+
+
+def test_full_precision_decimals_are_float_to_the_bit(monkeypatch):
+    """Values that need 17 significant digits (what write_obj prints), 18 and 19 digit
+    mantissas, signs, zeros, powers of two (where the neighbour below is half as far), near
+    ties: float()'s bits, through the one-quotient path (no exponent outside -22..0)."""
+    rng = np.random.default_rng(7)
+    X = rng.standard_normal(40000) * np.exp(rng.uniform(-8, 8, 40000))
+    X = X[(np.abs(X) >= 1e-4) & (np.abs(X) < 1e5)]          # no exponent in %.17g .. %.19g
+    tokens = ["%.17g" % x for x in X.tolist()] + ["%.18g" % x for x in X[:3000].tolist()]
+    tokens += ["%.19g" % x for x in X[:3000].tolist()] + PRECISE_TOKENS * 30
+    tokens, x = _parse(tokens)
+    ref = np.array([float(t) for t in tokens])
+    assert x is not None
+    assert x.view(np.uint64).tolist() == ref.view(np.uint64).tolist()
+    quotients = []                      # every block took the one-quotient path
+    real = _numbers._dd_quotient
+    monkeypatch.setattr(_numbers, "_dd_quotient", lambda *a: quotients.append(1) or real(*a))
+    monkeypatch.setattr(_numbers, "_to_float_general", None)
+    assert _parse(tokens)[1].tobytes() == x.tobytes() and quotients
+
+
+@pytest.mark.parametrize("token", PRECISE_TOKENS + ["-1e-30", "1e+30", "5e-324", "1e400",
+                                                   "0.0000000000000000000012345678901234567",
+                                                   "-6.1232339957367660e-17", "-0e5"])
+def test_each_precise_token_alone(token):
+    """One token a block (no other token decides the block's path)."""
+    tokens, x = _parse([token, "-" + token.lstrip("+-"), "0"])
+    assert x is not None
+    ref = np.array([float(t) for t in tokens])
+    assert x.view(np.uint64).tolist() == ref.view(np.uint64).tolist()
+
+
+def _per_line(path):
+    """The per-line reader's mesh of ``path`` (the reference for the vectorised one)."""
+    from deformation_transfer.fileio import obj
+    data = path.read_bytes()
+    return obj._read_obj_lines(data, str(path), "OBJ file")
+
+
+@pytest.mark.parametrize("layout, runs", [
+    ("ours", True), ("blender", True), ("comment_between", True), ("comment_inside_v", False),
+    ("v_after_faces", False), ("tabs_in_v", True), ("no_final_newline", True),
+    ("vertices_only", True), ("usemtl_between_faces", False), ("vt_inside_v", False),
+    ("indented_outside", False)])
+def test_runs_of_lines_read_what_the_per_line_reader_reads(tmp_path, layout, runs):
+    """The v and f lines found as runs by byte searches: taken where the layout allows it (else
+    the lines are classified one by one), the same mesh as the per-line reader either way."""
+    from deformation_transfer.fileio import obj
+    V, quads = _grid(3000)
+    vl = ["v %.17g %.17g %.17g" % tuple(v) for v in V.tolist()]
+    fl = ["f " + " ".join(str(c + 1) for c in q) for q in quads.tolist()]
+    head = ["# test", "o thing"]
+    if layout == "blender":
+        lines = head + vl + ["vn 0 0 1"] * 50 + ["vt 0.5 0.5"] * 50 + ["s 1", "usemtl M"] + fl
+    elif layout == "comment_between":
+        lines = head + vl + ["# faces"] + fl
+    elif layout == "comment_inside_v":
+        lines = head + vl[:100] + ["# more"] + vl[100:] + fl
+    elif layout == "v_after_faces":
+        lines = head + vl[:-10] + fl + vl[-10:]
+    elif layout == "tabs_in_v":
+        lines = head + vl[:50] + [ln.replace(" ", "\t") for ln in vl[50:60]] + vl[60:] + fl
+    elif layout == "vertices_only":
+        lines = head + vl
+    elif layout == "usemtl_between_faces":
+        lines = head + vl + fl[:100] + ["usemtl B"] + fl[100:]
+    elif layout == "vt_inside_v":
+        lines = head + vl[:100] + ["vt 0 0"] + vl[100:] + fl
+    elif layout == "indented_outside":
+        lines = head + vl + fl + ["  # note"]
+    else:
+        lines = vl + fl
+    text = "\n".join(lines) + ("" if layout == "no_final_newline" else "\n")
+    p = _write(tmp_path / "r.obj", text)
+    data = p.read_bytes()
+    buf = np.frombuffer(data, np.uint8)
+    found = obj._runs_of_lines(data, buf)
+    taken = found is not None and obj._read_runs(buf, *found, None) is not None
+    assert taken == runs
+    m, ref = read_obj(p), _per_line(p)
+    assert m.vertices.tobytes() == ref.vertices.tobytes()
+    assert m.loop_total.tolist() == ref.loop_total.tolist()
+    assert m.corner_verts.tolist() == ref.corner_verts.tolist()
+    if layout not in ("vertices_only", "indented_outside"):    # (indented: the per-line reader)
+        assert m.face_digest is not None
+        X, same = read_obj_pose(p, m)
+        assert same is True and X.tobytes() == ref.vertices.tobytes()
+
+
+def test_runs_with_lines_the_per_line_reader_skips(tmp_path):
+    """'v1 2 3' and 'f' alone are not vertex or face lines: inside a run they send the file to
+    the general readers, which skip them."""
+    for extra in ("v1 2 3", "f", "v", "vx 1 2 3", "v 1 2 3 4"):
+        text = "v 0 0 0\nv 1 0 0\n" + extra + "\nv 0 1 0\nf 1 2 3\n"
+        p = _write(tmp_path / "s.obj", text)
+        try:
+            ref = _per_line(p)
+        except FileFormatError as exc:
+            with pytest.raises(FileFormatError, match=str(exc).split(": ", 1)[-1][:20]):
+                read_obj(p)
+            continue
+        m = read_obj(p)
+        assert m.vertices.tobytes() == ref.vertices.tobytes()
+        assert m.corner_verts.tolist() == ref.corner_verts.tolist()
