@@ -424,12 +424,33 @@ def _exponents(t, words, base, s, e):
     return mant_end, exp_val, int(np.count_nonzero(esign))
 
 
+_BYTE1, _DOT1 = _U(0xFF00), _U(0x2E00)
+
+
 def _points(words, at, mant0, mant_end, mlen):
     """``(w0, dot, todo, n_dot)``: each mantissa's first 8 bytes (k,) uint64 (``at``: its
     offsets in ``words``), the offset of its decimal point (the first '.' among its first 24
     bytes; ``mant_end`` where none), the (j,) tokens of more than 24 bytes without one there
-    (left to float()), and how many points were found."""
+    (left to float()), and how many points were found.  A point as the second byte (one digit
+    before it, as most coordinates are written) is taken from one byte test; the others are
+    searched."""
     w0 = words[at]
+    second = ((w0 & _BYTE1) == _DOT1) & (mlen >= 2)          # (the byte inside the mantissa)
+    dot = mant0 + 1
+    todo = np.zeros(0, np.int64)
+    if not second.all():
+        if 4 * int(np.count_nonzero(second)) < 3 * mant0.size:     # many others: all of them
+            dot, todo = _search_points(words, at, mant0, mant_end, mlen, w0)
+        else:
+            rest = np.flatnonzero(~second)
+            dot[rest], todo = _search_points(words, at[rest], mant0[rest], mant_end[rest],
+                                             mlen[rest], w0[rest])
+            todo = rest[todo]
+    return w0, dot, todo, mant0.size - int(np.count_nonzero(dot == mant_end))
+
+
+def _search_points(words, at, mant0, mant_end, mlen, w0):
+    """``(dot, todo)`` of _points, by a search of the mantissas' first 24 bytes."""
     j = _first_in_word(w0, np.minimum(mlen, 8), _DOTS)
     found = j < 8
     dot = np.where(found, mant0 + j, mant_end)
@@ -442,7 +463,7 @@ def _points(words, at, mant0, mant_end, mlen):
         found = j < 8
         dot[todo[found]] = mant0[todo[found]] + 8 * i + j[found]
         todo = todo[~found & (left > 8)]
-    return w0, dot, todo, mant0.size - int(np.count_nonzero(dot == mant_end))
+    return dot, todo
 
 
 def _signed_or_parsed(x, ok, neg, t, s, e):
