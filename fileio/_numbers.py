@@ -59,9 +59,11 @@ _MARGIN = 2.0 ** -90
 _TINY, _HUGE = 2.0 ** -960, 2.0 ** 1000
 
 
-# text bytes per block: about 50,000 numbers (full-precision coordinates), 50,000 corners
-_CHUNK = 1 << 20
-_FACE_CHUNK = 1 << 18
+# text bytes per block: about 100,000 numbers (full-precision coordinates) or 200,000 corners
+# (a few MiB of temporaries a thread; larger blocks measured faster than 256 KiB ones here: less
+# Python between the array operations, which is what the threads wait on)
+_CHUNK = 1 << 21
+_FACE_CHUNK = 1 << 20
 
 
 def _workers() -> int:

@@ -9,6 +9,14 @@ import pytest
 from deformation_transfer.fileio import (FileFormatError, read_obj, read_obj_pose, write_obj)
 from deformation_transfer.fileio import _numbers   # the package's own helper, tested directly
 
+@pytest.fixture(autouse=True)
+def small_blocks(monkeypatch):
+    """Blocks of 64 KiB (numbers) and 32 KiB (faces) instead of the reader's few MiB: the texts
+    here span many blocks, so every block boundary case is met."""
+    monkeypatch.setattr(_numbers, "_CHUNK", 1 << 16)
+    monkeypatch.setattr(_numbers, "_FACE_CHUNK", 1 << 15)
+
+
 EDGE_TOKENS = [
     "0", "-0", "0.0", "-0.0", "+0", ".5", "5.", "-.5", "+1", "1e5", "1E-5", "1e+05", "-1e-05",
     "9007199254740992", "9007199254740993", "9007199254740993.0", "9007199254740992.5",
@@ -49,8 +57,10 @@ def _parse(tokens, per_line=3):
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_decimals_are_float_to_the_bit(seed):
-    tokens, x = _parse(_tokens(60000, seed))   # > 1 MiB: several blocks
+def test_decimals_are_float_to_the_bit(seed, monkeypatch):
+    if seed:
+        monkeypatch.setattr(_numbers, "_CHUNK", 1 << 21)        # the reader's own block size
+    tokens, x = _parse(_tokens(60000, seed))   # > 1 MiB: several blocks (seed 0)
     ref = np.array([float(t) for t in tokens])
     assert x is not None and x.shape == ref.shape
     assert x.view(np.uint64).tolist() == ref.view(np.uint64).tolist()   # signed zeros too
