@@ -3,15 +3,21 @@
 numpy's own text parsers (``np.fromstring(sep=" ")``, ``float()`` per token, ``np.array(tokens,
 float)``) all run at about 40 MB/s; these work on the bytes as arrays instead (about 5x faster):
 
+* the text is cut after newlines into blocks of a few MiB, each copied once between padding (so
+  every word read stays inside) and read on its own thread (numpy releases the GIL); a block's
+  lines are found from its newlines, a line's lead byte ('v', 'f') is checked and made a space;
 * the separators are found with one byte comparison and one ``flatnonzero``;
 * each token's digit runs are read eight ASCII digits at a time as little-endian ``uint64`` words
-  (an unaligned strided view of the bytes, gathered at each run's end) and combined with the
-  three-multiplication "SWAR" digit reduction;
+  (an unaligned strided view of the bytes, gathered at each run's end, a run's words in one
+  gather) and combined with the three-multiplication "SWAR" digit reduction; the first word's
+  point is moved out by one shift, so one reduction reads the digits around it;
 * a decimal ``M * 10**e`` becomes the float64 that ``float()`` gives (correct rounding): exactly
   by one IEEE operation when ``M <= 2**53`` and ``|e| <= 22`` (both exact as doubles: Clinger's
   fast path), otherwise by a double-double quotient or product (Dekker's exact products) whose error
-  is below ``2**-100`` relative, accepted only when that approximation is farther than ``2**-90``
-  relative from a rounding boundary (a midpoint between two doubles); the few tokens left (about
+  is below ``2**-100`` relative, accepted only when that approximation is farther than ``2**-37``
+  ulp from a rounding boundary (a midpoint between two doubles); a block whose exponents all
+  lie in -22..0 (full-precision files, as ``write_obj`` prints them) takes the quotient for every
+  token (no subsets); the few tokens left (about
   none in real files: near-ties, more than 19 digits, exponents beyond the table, results
   near under/overflow) are parsed by ``float()`` itself.
 
@@ -55,7 +61,6 @@ _P_HH = _c - (_c - _P_HI)
 _P_HL = _P_HI - _P_HH
 del _c
 _TWO53 = float(2 ** 53)
-_MARGIN = 2.0 ** -90
 _TINY, _HUGE = 2.0 ** -960, 2.0 ** 1000
 
 

@@ -15,9 +15,10 @@ diagonal); n-gons with more than four corners may be split differently from
 Blender's ear clipping (the output always keeps the original polygons, so this only
 affects which triangles carry the deformation).
 
-Parsing uses numpy's C number parser on joined lines (about 1 s for a 200k-vertex /
-400k-triangle file on a slow core); a slow per-line path is only taken to locate an
-error or for unusual layouts (``v x y z w`` / vertex colours, mixed corner forms).
+Parsing is vectorised (``_numbers``: the v lines and f lines found as runs by byte searches,
+numbers and corners read in blocks on a few threads, at a few hundred MB/s); a slow per-line
+path is only taken to locate an error or for unusual layouts (``v x y z w`` / vertex colours,
+mixed corner forms, indented lines).
 
 Units: coordinates are whatever the file holds (Blender writes metres); arrays are
 float64 ``(n, 3)`` and int64 indices.
