@@ -148,11 +148,10 @@ def _eight_digits(w):
     return ((w & _M3) * _K3) >> _S32
 
 
-def _runs(words, end, length, n_words, estimate=False):
+def _runs(words, end, length, n_words):
     """(k,) uint64 values of the digit runs ending at ``end`` (exclusive, padded offsets) of
-    ``length`` digits each (0..8*n_words; 0 gives 0); windows of 8 read backwards from the end
-    (the n_words words of a run in one gather).  ``estimate``: return ``(values, float64
-    approximations)`` (right where the uint64 wraps)."""
+    ``length`` digits each (0..8*n_words; 0 gives 0; more than 19 wrap); windows of 8 read
+    backwards from the end (the n_words words of a run in one gather)."""
     if n_words == 1:
         got = [words[end - 8]]
     else:
@@ -161,19 +160,12 @@ def _runs(words, end, length, n_words, estimate=False):
                           buffer=buf, strides=(1,))
         g = span[end - 8 * n_words].view("<u8").reshape(-1, n_words)
         got = [g[:, n_words - 1 - i] for i in range(n_words)]
-    value = approx = None
+    value = None
     for i, w in enumerate(got):
         keep = _KEEP_AT[i][length]
         v = _eight_digits((w & keep) | (_ZEROS & ~keep))
-        if value is None:
-            value = v
-            if estimate:
-                approx = v.astype(np.float64)
-        else:
-            value = value + v * _POW10_U[8 * i]
-            if estimate:
-                approx = approx + v.astype(np.float64) * float(10 ** (8 * i))
-    return (value, approx) if estimate else value
+        value = v if value is None else value + v * _POW10_U[8 * i]
+    return value
 
 
 def _windows(max_len):
@@ -373,11 +365,12 @@ def _number_tokens(t, per_line, lead):
     if t[0] != 10 or t[-1] != 10:
         return None
     pos = np.flatnonzero(t <= 32)                    # separators
-    nlp = np.flatnonzero(t[pos] == 10)               # t[0] and each line's newline, among them
+    sep = t[pos]
+    nlp = np.flatnonzero(sep == 10)                  # t[0] and each line's newline, among them
     nl = pos[nlp]
     n_lines = nl.size - 1
-    ctrl = np.count_nonzero(t < 32)
-    if ctrl != nl.size and ctrl != np.count_nonzero((t - np.uint8(9)) < 5):
+    ctrl = np.count_nonzero(sep < 32)
+    if ctrl != nl.size and ctrl != np.count_nonzero((sep - np.uint8(9)) < 5):
         return None
     gap = np.diff(pos)
     n_low = pos.size
@@ -516,19 +509,21 @@ def _long_mantissas(words, base, w0, dot, mant_end, int_len, frac_len, slow):
         head = _runs(words, dot + base, int_len, _windows(max_int))
         rest = frac_len
     max_rest = int(rest.max())
-    wide = int((int_len + frac_len).max()) > 19      # more digits than a uint64 surely holds
     if max_rest == 0:
         M = head
     else:
-        got = _runs(words, mant_end + base, rest, _windows(max_rest), estimate=wide)
-        tail = got[0] if wide else got
-        if wide:           # M = head * 10**rest + tail must fit in uint64: checked in float
-            est = head.astype(np.float64) * _P_HI[rest] + got[1]
-            over = est >= 9.9e18
-            if over.any():
-                slow = over if slow is None else slow | over
-                head = np.where(over, _U(0), head)
-                tail = np.where(over, _U(0), tail)
+        tail = _runs(words, mant_end + base, rest, _windows(max_rest))
+        wide = np.flatnonzero(int_len + frac_len > 19)     # digits a uint64 may not hold
+        if wide.size:      # M = head * 10**rest + tail must fit in uint64: checked in float
+            rw = rest[wide]
+            est = head[wide].astype(np.float64) * _P_HI[rw] + tail[wide].astype(np.float64)
+            over = wide[(est >= 9.9e18) | (rw > 19)]
+            if over.size:
+                if slow is None:
+                    slow = np.zeros(k, bool)
+                slow[over] = True
+                head[over] = 0
+                tail[over] = 0
         M = head * _POW10_U[np.minimum(rest, 19)] + tail
     return M, -frac_len, slow
 
