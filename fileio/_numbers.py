@@ -219,9 +219,10 @@ def _corners_block(t, words, base, lead):
     if np.count_nonzero(t > 57):                     # nothing else above '9'
         return None
     pos = np.flatnonzero(t <= 32)
-    nlp = np.flatnonzero(t[pos] == 10)              # the newlines among the separators (t[0] first)
+    sep = t[pos]
+    nlp = np.flatnonzero(sep == 10)                 # the newlines among the separators (t[0] first)
     n_lines = nlp.size - 1
-    if np.count_nonzero(t < 32) != nlp.size or n_lead != n_lines:
+    if np.count_nonzero(sep < 32) != nlp.size or n_lead != n_lines:
         return None                                  # only '\n' below ' '; a lead a line
     first = pos[nlp[:-1]] + 1                        # each line's first byte: its lead, then ' '
     if not is_lead[first].all() or (t[first + 1] != 32).any():
