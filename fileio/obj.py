@@ -382,9 +382,10 @@ def _whole_lines(buf, a, b):
 
 def _read_runs(buf, v, f, faces_of):
     """_read_obj_fast of a file whose v lines and f lines are the runs ``v`` and ``f`` (byte
-    ranges, see _runs_of_lines), or None when they hold other lines or layouts.  The numbers,
-    the faces' hash and (unless ``faces_of``'s hash may spare them) the corners are read by the
-    same threads."""
+    ranges, see _runs_of_lines); only the vertices V (n, 3) when the f run holds other lines
+    too (material groups: 'usemtl' lines between the faces), None when the v run does.  The
+    numbers, the faces' hash and (unless ``faces_of``'s hash may spare them) the corners are
+    read by the same threads."""
     va = _whole_lines(buf, *v)
     fa = None if f is None else _whole_lines(buf, *f)
     spare = faces_of is not None and faces_of.face_digest is not None and fa is not None
@@ -405,7 +406,7 @@ def _read_runs(buf, v, f, faces_of):
     if spare:
         corners = parse_face_corners(fa, _LEAD_F)
     if corners is None:
-        return None
+        return V
     counts, raw = corners
     return V, counts, raw, (lambda: np.full(counts.size, nv, np.int64)), digest
 
@@ -431,10 +432,12 @@ def _read_obj_fast(data: bytes, faces_of: "ObjMesh | None" = None):
     if b"\\\n" in data if b"\\" in data else False:    # a line continuation
         return None
     runs = _runs_of_lines(data, buf)
+    V = None
     if runs is not None:
         got = _read_runs(buf, *runs, faces_of)
-        if got is not None:
+        if isinstance(got, tuple):
             return got
+        V = got                                  # the vertices, read (or None)
     table = _line_table(buf)
     if table is None:                            # an indented line
         return None
@@ -444,14 +447,15 @@ def _read_obj_fast(data: bytes, faces_of: "ObjMesh | None" = None):
     nv = vl.size
     if nv == 0:
         return None
-    va, vfirst = _lines_bytes(data, buf, starts, ends, vl)
-    vals = parse_decimals(va, 3, lead=_LEAD_V)
-    del va
-    if vals is None:
-        return None
-    V = vals.reshape(nv, 3)
-    if not np.isfinite(V).all():
-        return None
+    if V is None or V.shape[0] != nv:
+        va, vfirst = _lines_bytes(data, buf, starts, ends, vl)
+        vals = parse_decimals(va, 3, lead=_LEAD_V)
+        del va
+        if vals is None:
+            return None
+        V = vals.reshape(nv, 3)
+        if not np.isfinite(V).all():
+            return None
     if fl.size == 0:
         z = np.zeros(0, np.int64)
         return V, z, z, z, None

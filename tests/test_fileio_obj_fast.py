@@ -327,8 +327,10 @@ def test_runs_of_lines_read_what_the_per_line_reader_reads(tmp_path, layout, run
     data = p.read_bytes()
     buf = np.frombuffer(data, np.uint8)
     found = obj._runs_of_lines(data, buf)
-    taken = found is not None and obj._read_runs(buf, *found, None) is not None
-    assert taken == runs
+    got = None if found is None else obj._read_runs(buf, *found, None)
+    assert isinstance(got, tuple) == runs
+    if layout == "usemtl_between_faces":             # the vertices read as a run all the same
+        assert got is not None and got.tobytes() == _per_line(p).vertices.tobytes()
     m, ref = read_obj(p), _per_line(p)
     assert m.vertices.tobytes() == ref.vertices.tobytes()
     assert m.loop_total.tolist() == ref.loop_total.tolist()
