@@ -64,11 +64,11 @@ _TWO53 = float(2 ** 53)
 _TINY, _HUGE = 2.0 ** -960, 2.0 ** 1000
 
 
-# text bytes per block: about 100,000 numbers (full-precision coordinates) or 200,000 corners
-# (a few MiB of temporaries a thread; larger blocks measured faster than 256 KiB ones here: less
-# Python between the array operations, which is what the threads wait on)
+# text bytes per block: about 100,000 numbers (full-precision coordinates) or 100,000 corners
+# (a few MiB of temporaries a thread; larger blocks measured faster than 256 KiB ones here, with
+# two threads: less Python between the array operations, which is what the threads wait on)
 _CHUNK = 1 << 21
-_FACE_CHUNK = 1 << 20
+_FACE_CHUNK = 1 << 19
 
 
 def _workers() -> int:
