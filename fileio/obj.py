@@ -15,9 +15,10 @@ diagonal); n-gons with more than four corners may be split differently from
 Blender's ear clipping (the output always keeps the original polygons, so this only
 affects which triangles carry the deformation).
 
-Parsing uses numpy's C number parser on joined lines (about 1 s for a 200k-vertex /
-400k-triangle file on a slow core); a slow per-line path is only taken to locate an
-error or for unusual layouts (``v x y z w`` / vertex colours, mixed corner forms).
+Parsing is vectorised (``_numbers``: the v lines and f lines found as runs by byte searches,
+numbers and corners read in blocks on a few threads, at a few hundred MB/s); a slow per-line
+path is only taken to locate an error or for unusual layouts (``v x y z w`` / vertex colours,
+mixed corner forms, indented lines).
 
 Units: coordinates are whatever the file holds (Blender writes metres); arrays are
 float64 ``(n, 3)`` and int64 indices.
@@ -32,7 +33,7 @@ import numpy as np
 
 from ._common import (FileFormatError, atomic_write, decode_text, fromstring_checked,
                       read_bytes)
-from ._numbers import parse_decimals, parse_face_corners
+from ._numbers import parse_decimals, parse_face_corners, parse_together
 
 __all__ = ["ObjMesh", "read_obj", "read_obj_pose", "write_obj", "obj_faces_text", "triangulate_fan",
            "normalize_polygons",
@@ -297,6 +298,119 @@ def _lines_bytes(data, buf, starts, ends, lines):
     return arr, first
 
 
+_LEAD_V, _LEAD_F = 118, 102      # 'v', 'f'
+
+
+def _line_table(buf):
+    """``(starts, ends, isv, isf)`` of the lines of ``buf`` ((n,) uint8): (L,) each line's first
+    offset and its end (exclusive, at its newline), and (L,) bool whether it is a 'v' or an 'f'
+    line ('v ' / 'v\\t' ...); None when a line is indented (the per-line reader's layout)."""
+    n = buf.size
+    nl = np.flatnonzero(buf == 10)
+    starts = np.concatenate([[0], nl + 1])
+    ends = np.concatenate([nl, [n]])
+    del nl
+    long_ = (ends - starts) >= 2
+    s2 = np.where(long_, starts, 0)
+    c0 = buf[s2]
+    if (long_ & ((c0 == 32) | (c0 == 9))).any():
+        return None
+    c1 = buf[s2 + 1]
+    sep = long_ & ((c1 == 32) | (c1 == 9))
+    return starts, ends, sep & (c0 == _LEAD_V), sep & (c0 == _LEAD_F)
+
+
+def _runs_of_lines(data, buf):
+    """``((v0, v1), (f0, f1) or None)``: the byte ranges of a file's v lines and of its f lines
+    (None: no faces) when each may be one run of lines, the v lines first (found with a few
+    byte searches: the v run ends at the first line holding a byte no v line has, 'n' 't' '#',
+    or at the first face line; the f run at the end of the last 'f ' line); the lines outside
+    both are checked to be neither v nor f lines nor indented.  None for other layouts (the
+    lines are then classified one by one).  Whether the runs hold nothing but v lines and f
+    lines is for the parsers to check."""
+    n = len(data)
+    v0 = 0 if data.startswith(b"v ") else data.find(b"\nv ") + 1
+    if v0 == 0 and not data.startswith(b"v "):
+        return None
+    f0 = _first_face_line(data, v0)
+    if f0 is None:
+        return None
+    stop = n if f0 < 0 else f0
+    v1 = stop
+    before = data.rfind(b"\n", 0, stop - 1) + 1       # the line before the faces (or the end)
+    if data[before:before + 2] != b"v ":          # not a v line: the v lines end earlier
+        for c in (b"n", b"t", b"#"):             # vn, vt lines, comments
+            p = data.find(c, v0, v1)
+            if p >= 0:
+                v1 = data.rfind(b"\n", v0, p) + 1
+    if v1 <= v0:
+        return None
+    f = None
+    outside = [(0, v0), (v1, stop)]
+    if f0 >= 0:
+        last = max(f0, data.rfind(b"\nf ") + 1)
+        f1 = data.find(b"\n", last) + 1 or n
+        f = (f0, f1)
+        outside.append((f1, n))
+    for a, b in outside:
+        if b > a:
+            table = _line_table(buf[a:b])
+            if table is None or table[2].any() or table[3].any():
+                return None
+    return (v0, v1), f
+
+
+def _first_face_line(data, start):
+    """Offset of the first line of ``data`` from ``start`` (a line start) that starts with
+    'f ', -1 when there is none, None when the letter is too common to look for it this way."""
+    p = start - 1
+    for _ in range(256):
+        p = data.find(b"f", p + 1)
+        if p < 0:
+            return -1
+        if (p == start or data[p - 1] == 10) and data[p + 1:p + 2] == b" ":
+            return p
+    return None
+
+
+def _whole_lines(buf, a, b):
+    """``buf[a:b]`` ending in a newline (a view; a copy with one added at the end of the file)."""
+    if b > a and buf[b - 1] == 10:
+        return buf[a:b]
+    return np.concatenate([buf[a:b], np.array([10], np.uint8)])
+
+
+def _read_runs(buf, v, f, faces_of):
+    """_read_obj_fast of a file whose v lines and f lines are the runs ``v`` and ``f`` (byte
+    ranges, see _runs_of_lines); only the vertices V (n, 3) when the f run holds other lines
+    too (material groups: 'usemtl' lines between the faces), None when the v run does.  The
+    numbers, the faces' hash and (unless ``faces_of``'s hash may spare them) the corners are
+    read by the same threads."""
+    va = _whole_lines(buf, *v)
+    fa = None if f is None else _whole_lines(buf, *f)
+    spare = faces_of is not None and faces_of.face_digest is not None and fa is not None
+    vals, corners, digest = parse_together(
+        decimals=(va, 3, _LEAD_V), corners=None if fa is None or spare else (fa, _LEAD_F),
+        also=None if fa is None else (lambda: hashlib.sha256(fa).digest()))
+    if vals is None:
+        return None
+    V = vals.reshape(-1, 3)
+    nv = V.shape[0]
+    if nv == 0 or not np.isfinite(V).all():
+        return None
+    if fa is None:
+        z = np.zeros(0, np.int64)
+        return V, z, z, z, None
+    if spare and faces_of.face_digest == digest and faces_of.n_vertices == nv:
+        return V, None, None, None, digest
+    if spare:
+        corners = parse_face_corners(fa, _LEAD_F)
+    if corners is None:
+        return V
+    counts, raw = corners
+    return V, counts, raw, (lambda: np.full(counts.size, nv, np.int64)), digest
+
+
 def _read_obj_fast(data: bytes, faces_of: "ObjMesh | None" = None):
     """Vectorised reader for the common layout (no line continuations, no leading blanks,
     face corners separated by single spaces and all of one form). Returns (V (n,3), counts
@@ -315,34 +429,33 @@ def _read_obj_fast(data: bytes, faces_of: "ObjMesh | None" = None):
     n = buf.size
     if n < 2:
         return None
-    nl = np.flatnonzero(buf == 10)
     if b"\\\n" in data if b"\\" in data else False:    # a line continuation
         return None
-    starts = np.concatenate([[0], nl + 1])
-    ends = np.concatenate([nl, [n]])
-    long_ = (ends - starts) >= 2
-    s2 = np.where(long_, starts, 0)
-    c0 = buf[s2]
-    if (long_ & ((c0 == 32) | (c0 == 9))).any():            # an indented line
+    runs = _runs_of_lines(data, buf)
+    V = None
+    if runs is not None:
+        got = _read_runs(buf, *runs, faces_of)
+        if isinstance(got, tuple):
+            return got
+        V = got                                  # the vertices, read (or None)
+    table = _line_table(buf)
+    if table is None:                            # an indented line
         return None
-    c1 = buf[s2 + 1]
-    sep = long_ & ((c1 == 32) | (c1 == 9))
-    isv = sep & (c0 == 118)                      # "v " / "v\t"
-    isf = sep & (c0 == 102)                      # "f " / "f\t"
+    starts, ends, isv, isf = table
     vl = np.flatnonzero(isv)
     fl = np.flatnonzero(isf)
-    del nl, long_, s2, c0, c1, sep
     nv = vl.size
     if nv == 0:
         return None
-    va, vfirst = _lines_bytes(data, buf, starts, ends, vl)
-    vals = parse_decimals(va, vfirst, 3, blank_first=True)
-    del va
-    if vals is None:
-        return None
-    V = vals.reshape(nv, 3)
-    if not np.isfinite(V).all():
-        return None
+    if V is None or V.shape[0] != nv:
+        va, vfirst = _lines_bytes(data, buf, starts, ends, vl)
+        vals = parse_decimals(va, 3, lead=_LEAD_V)
+        del va
+        if vals is None:
+            return None
+        V = vals.reshape(nv, 3)
+        if not np.isfinite(V).all():
+            return None
     if fl.size == 0:
         z = np.zeros(0, np.int64)
         return V, z, z, z, None
@@ -364,7 +477,7 @@ def _fast_face_corners(fa, ffirst):
     """(counts (P,), raw corner indices (L,)) of the 'f' lines' bytes ``fa`` (uint8, each line
     starting at ``ffirst`` with its 'f', ending in a newline), or None for a layout the fast
     reader leaves to the per-line one."""
-    fast = parse_face_corners(fa, ffirst, blank_first=True)
+    fast = parse_face_corners(fa, _LEAD_F)
     if fast is not None:
         return fast
     fa = fa.copy()
@@ -456,25 +569,31 @@ def _mesh(V, counts, idx, path):
 def _mesh_if_valid(V, counts, raw, nv_before, digest, path):
     """The fast reader's result as an ObjMesh, or None when a face is invalid (fewer than 3
     corners, an index 0 or out of range): the per-line reader then words the error."""
-    idx = _valid_corners(V.shape[0], counts, raw, nv_before)
+    positive = bool(raw.size) and raw.min() > 0   # no index relative to the v lines before
+    idx = _valid_corners(V.shape[0], counts, raw, nv_before, in_place=True)
     if idx is None:
         return None
     mesh = _mesh(V, counts, idx, path)
-    if raw.size and raw.min() > 0:          # no index relative to the vertices before its line
+    if positive:
         mesh.face_digest = digest
     return mesh
 
 
-def _valid_corners(nv, counts, raw, nv_before):
+def _valid_corners(nv, counts, raw, nv_before, in_place=False):
     """0-based corners (L,) of raw OBJ indices, or None when a face has fewer than 3 corners or
     an index is 0 or out of range (for ``nv`` vertices); ``nv_before()``: (P,) the v lines
-    before each face line (negative indices count back from there)."""
+    before each face line (negative indices count back from there).  ``in_place``: ``raw`` (the
+    caller's own) may become the answer."""
     if counts.size and counts.min() < 3:
         return None
     if raw.size == 0:
         return raw
     if raw.min() > 0:
-        return None if raw.max() > nv else raw - 1
+        if raw.max() > nv:
+            return None
+        if in_place and raw.flags.c_contiguous and raw.flags.writeable:
+            return np.subtract(raw, 1, out=raw)
+        return raw - 1
     idx = raw - 1
     neg = raw < 0
     face_of_corner = np.repeat(np.arange(counts.size, dtype=np.int64), counts)
@@ -517,7 +636,7 @@ def _vertices_of_lines(lines, where):
     if nv == 0:
         raise FileFormatError(f"{where} has no vertices ('v' lines)")
     buf = np.frombuffer(("".join(f" {b}\n" for b in vb)).encode("utf-8"), np.uint8)
-    vals = parse_decimals(buf, np.append(0, np.flatnonzero(buf == 10)[:-1] + 1), 3)
+    vals = parse_decimals(buf, 3)
     if vals is not None:            # three plain numbers a line
         V = vals.reshape(nv, 3)
     else:                           # 'v x y z w', colours, an error: line by line
