@@ -16,6 +16,8 @@ coordinate is a right-hand-side column of one batched back-substitution. Each co
 component has one vertex fixed internally (so the matrix is never singular) and is then translated so
 that its area-weighted centroid moves like the centroid of the source triangles paired with it.
 """
+import os
+import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -40,6 +42,38 @@ _IN_FLIGHT_BYTES = 64 << 20  # ... within this many bytes of right-hand sides (a
 # (right-hand sides, the solution, CHOLMOD's copies): 1.4M target vertices -> 4 frames a batch,
 # one block, ~0.5 GB less at the peak than 8 frames; up to ~350k vertices all FRAME_BATCH.
 _BATCH_BYTES = 192 << 20
+# The right-hand sides of transfer() run in two halves on two threads (the offsets' numpy loops
+# and scipy's sparse product release the GIL) when a batch has this many (triangle, frame) pairs
+_RHS_THREADS = 2
+_RHS_THREAD_MIN = 1 << 15
+_rhs_pool_lock = threading.Lock()
+_rhs_pool_executor = None
+
+
+def _rhs_pool():
+    """The shared worker thread(s) of the right-hand sides (made on first use)."""
+    global _rhs_pool_executor
+    with _rhs_pool_lock:
+        if _rhs_pool_executor is None:
+            _rhs_pool_executor = ThreadPoolExecutor(max_workers=_RHS_THREADS - 1,
+                                                    thread_name_prefix="deformation-transfer-rhs")
+        return _rhs_pool_executor
+
+
+def _in_parallel(task, parts, threads=True):
+    """``task(i)`` for i in range(parts): all but the last on the shared worker thread(s) when
+    ``threads`` (and the machine has more than one CPU), the last on this thread; waits for all
+    and re-raises the first error."""
+    if not threads or parts < 2 or (os.cpu_count() or 1) < 2:
+        for i in range(parts):
+            task(i)
+        return
+    futures = [_rhs_pool().submit(task, i) for i in range(parts - 1)]
+    try:
+        task(parts - 1)
+    finally:
+        for f in futures:
+            f.result()
 
 
 def _in_plane_basis(E):
@@ -72,52 +106,70 @@ class _Workspace:
         return arr
 
 
-def _fourth_vertex_offsets_columns(X, F, work=None, out=None):
-    """Fourth-vertex offsets ``c/sqrt(|c|)`` of frames X (k, n, 3) as a (m, 3k) array whose columns
-    are ordered (frame, axis), like the solver's right-hand sides.
+def _fourth_vertex_offsets_rows(Xv, T, out, work=None):
+    """Fourth-vertex offsets ``c/sqrt(|c|)`` of the triangles T (mt, 3) (row indices into Xv)
+    of vertex rows Xv (nv, 3k) (columns ordered (frame, axis), like the solver's right-hand
+    sides), written into ``out`` (mt, 3k) (rows C-contiguous); returns ``out``.
 
-    Works on coordinate planes (3, n, k) with ``np.take`` and in-place arithmetic: every gather and
-    product is then over contiguous rows, several times faster than on interleaved xyz triples.
-    ``work``: an optional :class:`_Workspace` for the temporaries (the result lives in it too,
-    unless ``out``, an (m, 3k) C-contiguous array, is given).
+    Per chunk of triangles, three row gathers (each row is a vertex's 3k coordinates, contiguous)
+    and in-place arithmetic on the chunk, whose temporaries stay in cache (the passes are
+    memory-bound on whole-mesh arrays). ``work``: an optional :class:`_Workspace` for the
+    temporaries. A zero-area posed triangle gets a zero offset, never NaN.
     """
     work = work or _Workspace()
-    k, n = X.shape[0], X.shape[1]
-    m = len(F)
-    P = work.get("planes", (3, n, k))
-    P[...] = X.transpose(2, 1, 0)
-    out = work.get("offsets", (m, k, 3)) if out is None else out.reshape(m, k, 3)
-    # triangles in chunks whose temporaries stay in cache (the passes below are memory-bound
-    # on whole-mesh arrays: ~3x slower on a 1.4M-triangle source)
+    mt, w = len(T), Xv.shape[1]
+    k = w // 3
     step = max(1, _OFFSET_CHUNK // max(k, 1))
-    cs = min(step, m)
-    e1b, e2b = work.get("e1", (3, cs, k)), work.get("e2", (3, cs, k))
-    v1b, cb, rootb = work.get("v1", (cs, k)), work.get("c", (3, cs, k)), work.get("root", (cs, k))
-    for t0 in range(0, m, step):
-        Fc = F[t0:t0 + step]
-        q = len(Fc)
-        e1, e2, v1, c, root = e1b[:, :q], e2b[:, :q], v1b[:q], cb[:, :q], rootb[:q]
-        for a in range(3):
-            np.take(P[a], Fc[:, 0], axis=0, out=v1)
-            np.take(P[a], Fc[:, 1], axis=0, out=e1[a])
-            np.take(P[a], Fc[:, 2], axis=0, out=e2[a])
-            e1[a] -= v1
-            e2[a] -= v1
+    cs = min(step, mt)
+    r0b, e1b, e2b = work.get("r0", (cs, w)), work.get("e1", (cs, w)), work.get("e2", (cs, w))
+    tb, rootb = work.get("tmp", (cs * k,)), work.get("root", (cs * k,))
+    for t0 in range(0, mt, step):
+        Tc = T[t0:t0 + step]
+        q = len(Tc)
+        r0, e1, e2, tmp, root = r0b[:q], e1b[:q], e2b[:q], tb[:q * k], rootb[:q * k]
+        # mode="clip": no buffered copy of the result (the indices are valid by construction)
+        np.take(Xv, Tc[:, 0], axis=0, out=r0, mode="clip")
+        np.take(Xv, Tc[:, 1], axis=0, out=e1, mode="clip")
+        np.take(Xv, Tc[:, 2], axis=0, out=e2, mode="clip")
+        e1 -= r0
+        e2 -= r0
+        # (triangle, frame) pairs as rows of xyz: each pass below is one strided 1-D loop
+        a1, a2 = e1.reshape(q * k, 3), e2.reshape(q * k, 3)
+        c = out[t0:t0 + q].reshape(q * k, 3)
         for a in range(3):
             i, j = (a + 1) % 3, (a + 2) % 3
-            np.multiply(e1[i], e2[j], out=c[a])
-            np.multiply(e1[j], e2[i], out=v1)
-            c[a] -= v1
-        np.multiply(c[0], c[0], out=root)
+            np.multiply(a1[:, i], a2[:, j], out=c[:, a])
+            np.multiply(a1[:, j], a2[:, i], out=tmp)
+            c[:, a] -= tmp
+        np.multiply(c[:, 0], c[:, 0], out=root)
         for a in (1, 2):
-            np.multiply(c[a], c[a], out=v1)
-            root += v1
+            np.multiply(c[:, a], c[:, a], out=tmp)
+            root += tmp
         np.sqrt(root, out=root)
         np.sqrt(root, out=root)
         root[root == 0] = np.inf  # zero-area posed triangles: zero offset, never NaN
-        for a in range(3):
-            np.divide(c[a], root, out=out[t0:t0 + q, :, a])
-    return out.reshape(m, 3 * k)
+        c /= root[:, None]
+    return out
+
+
+def _locality_order(P):
+    """A permutation (n,) int64 of the points P (n, 3) along a Morton (Z-order) curve of a
+    1024^3 grid over their bounding box: points close in the order are close in space."""
+    P = np.asarray(P, dtype=np.float64)
+    if len(P) == 0:
+        return np.zeros(0, dtype=np.int64)
+    lo = P.min(axis=0)
+    span = float((P.max(axis=0) - lo).max())
+    q = np.clip(((P - lo) * (1023.0 / span if span > 0 else 0.0)).astype(np.int64), 0, 1023)
+    code = np.zeros(len(P), dtype=np.int64)
+    for a in range(3):  # spread 10 bits to every third bit
+        x = q[:, a]
+        x = (x | (x << 16)) & 0x30000FF
+        x = (x | (x << 8)) & 0x300F00F
+        x = (x | (x << 4)) & 0x30C30C3
+        x = (x | (x << 2)) & 0x9249249
+        code |= x << a
+    return np.argsort(code, kind="stable")
 
 
 _XYZ = np.dtype((np.void, 24))  # one (x, y, z) float64 triple as a single element
@@ -132,6 +184,14 @@ def _frames_major(X, n, k, out):
         out.view(_XYZ)[..., 0] = Xc.view(_XYZ)[..., 0].T
     else:
         out[...] = Xc.transpose(1, 0, 2)
+    return out
+
+
+def _vertex_rows(X, out):
+    """Write frames X (k, n, 3) into ``out`` (n, 3k) (C-contiguous; columns ordered (frame,
+    axis)): the inverse of :func:`_frames_major`, the same transpose of whole xyz triples."""
+    k, n = X.shape[0], X.shape[1]
+    out.reshape(n, k, 3).view(_XYZ)[..., 0] = np.ascontiguousarray(X).view(_XYZ)[..., 0].T
     return out
 
 
@@ -168,6 +228,9 @@ class _TransferSystem:
         frames = self._setup_frames(target_frames)
         # only the columns the operators read are kept (the reduced system: the two edges)
         c = self._FRAME_COLUMNS
+        self._P_kept = self._At_f_kept = None
+        self._released = False
+        self._own_frames = target_frames is None  # remade from the mesh on request once released
         self._frames = frames if frames.shape[2] <= c else np.ascontiguousarray(frames[:, :, :c])
         del frames
         self._setup_pairs(pairs, ok_source)
@@ -187,6 +250,7 @@ class _TransferSystem:
         self.backend = self._factor.name
         self._source_rhs_ready = False
         self._work = _Workspace()
+        self._work_helper = _Workspace()  # the right-hand sides' second thread
 
     # ----------------------------------------------------------------- inputs
     def _setup_source(self, source_vertices, source_triangles):
@@ -406,12 +470,7 @@ class _TransferSystem:
             self._factor = BackgroundFactor(self._split.K_ff, self._backend, self.timings,
                                             self._unknown_positions()[self._free])
 
-        # A^T restricted to the free unknowns: (Nf, m*nj), entry G[t, j, a] at (loc[t, a], t*nj + j).
-        row_ids = (ok_idx[:, None] * nj + np.arange(nj)[None, :]).astype(loc.dtype)  # (mo, nj)
-        ar = np.broadcast_to(loc[:, None, :], G.shape).reshape(-1)
-        ac = np.broadcast_to(row_ids[:, :, None], G.shape).reshape(-1)
-        keep = ar >= 0
-        self._At_f = sp.csr_matrix((G.reshape(-1)[keep], (ar[keep], ac[keep])), shape=(Nf, m * nj))
+        self._At_f = self._assemble_At_f(ok_idx, G, loc)
         # Identity right-hand side of unpaired triangles: S = I, so target columns are P itself.
         c0 = np.zeros((m, nj, 3))
         c0[self.unpaired] = np.transpose(P[self.unpaired], (0, 2, 1))
@@ -423,6 +482,69 @@ class _TransferSystem:
         self._fx_rows = np.flatnonzero(np.diff(K_fx.indptr)) if len(self._fixed) else np.zeros(0, np.int64)
         self._K_fx_rows = K_fx[self._fx_rows]
         self.system_size = Nf
+
+    def _assemble_At_f(self, ok_idx, G, loc):
+        """A^T restricted to the free unknowns: (Nf, m*nj) CSR, entry G[t, j, a] at
+        (loc[t, a], t*nj + j) (see :meth:`_elements`; ``loc`` as FixedFreeSplit.of_elements)."""
+        nj = G.shape[1]
+        row_ids = (ok_idx[:, None] * nj + np.arange(nj)[None, :]).astype(loc.dtype)  # (mo, nj)
+        ar = np.broadcast_to(loc[:, None, :], G.shape).reshape(-1)
+        ac = np.broadcast_to(row_ids[:, :, None], G.shape).reshape(-1)
+        keep = ar >= 0
+        return sp.csr_matrix((G.reshape(-1)[keep], (ar[keep], ac[keep])),
+                             shape=(len(self._free), self.m * nj))
+
+    # The set-up's per-triangle arrays -- the reference frames (when they are the mesh's own),
+    # the projections P and A^T's free rows -- are released by the first transfer(), whose
+    # precomputed right-hand sides no longer read them (~0.5 GB at 2.8M target triangles), and
+    # remade on request (solve() with gradients, editing), the same values from the same inputs.
+    def _release_setup_arrays(self):
+        if self._released:  # once: a caller that goes on to solve() keeps what it remade
+            return
+        self._released = True
+        if self._own_frames:
+            self._frames_kept = None
+        self._P_kept = self._At_f_kept = None
+
+    @property
+    def _frames(self):
+        """(m, 3, c) reference frames (the columns the operators read)."""
+        if self._frames_kept is None:
+            c = self._FRAME_COLUMNS
+            self._frames_kept = np.ascontiguousarray(
+                triangle_frames(self.target_vertices, self.target_triangles)[:, :, :c])
+        return self._frames_kept
+
+    @_frames.setter
+    def _frames(self, frames):
+        self._frames_kept = frames
+
+    @property
+    def _P(self):
+        """(m, 3, nj) per-triangle projections (see :meth:`_elements`)."""
+        if self._P_kept is None:
+            self._P_kept = self._operators(self._frames)[1]
+        return self._P_kept
+
+    @_P.setter
+    def _P(self, P):
+        self._P_kept = P
+
+    @property
+    def _At_f(self):
+        """A^T's free rows (Nf, m*nj) CSR (see :meth:`_build_system`)."""
+        if self._At_f_kept is None:
+            ok_idx, tri_cols, G, _, _ = self._elements()
+            N, Nf, Nx = self._n_unknowns(), len(self._free), len(self._fixed)
+            where = np.full(N, np.iinfo(np.int64).min, dtype=np.int64)
+            where[self._free] = np.arange(Nf)
+            where[self._fixed] = -1 - np.arange(Nx)
+            self._At_f_kept = self._assemble_At_f(ok_idx, G, where[tri_cols])
+        return self._At_f_kept
+
+    @_At_f.setter
+    def _At_f(self, At):
+        self._At_f_kept = At
 
     @property
     def normal_matrix(self):
@@ -472,18 +594,87 @@ class _TransferSystem:
         C = sp.csr_matrix((cvals, (np.tile(rows, 4), ccols)), shape=(m * nj, len(Vs) + len(Fs)))
         del cvals, ccols, rows
         # B1 (on the source vertices) and B2 (on the fourth-vertex offsets) side by side: one
-        # product per batch; _B1/_B2 are column blocks of it, made on request
-        self._B = (self._At_f @ C).tocsr()
+        # product per batch, kept reordered for locality (_setup_source_layout); _B, _B1, _B2
+        # (the matrix in the unknowns' and the source's own order) are made on request
+        B = (self._At_f @ C).tocsr()
         del C
-        self._B.sort_indices()
+        self._setup_source_layout(B)
+        del B
         self._B_split = None
         self._setup_source_displacements()
         self._source_rhs_ready = True
         # one-off (first transfer() call), reported apart from the per-frame cost
         self.timings["prepare"] = time.perf_counter() - t_prepare
 
+    def _setup_source_layout(self, B):
+        """Keep ``B`` (Nf, n_s + m_s) in the order its per-batch product reads memory fastest.
+
+        ``b = B @ [Xs; Ns]`` reads, per row, the stacked rows of a dozen source vertices and
+        triangles; in the meshes' own orders (subdivided meshes number their vertices level by
+        level) those reads land all over a 100-400 MB array and the product waits on memory
+        (~60 ns a nonzero at 700k target triangles). So the stored ``_Bp`` has its rows in a
+        Morton order of the free unknowns' positions (row i is free unknown ``_rhs_rows[i]``; the
+        product is scattered back) and, after the source vertices (in their own order: a
+        reordering gather of every frame costs more than it saves), only the source triangles B
+        reads, numbered by first use (``_src_torder`` (t,): position -> triangle; their corners
+        ``_src_tri`` (t, 3)). Measured at 700k target triangles (4 frames): the product 4x
+        faster than in the meshes' orders, and triangles no pair reads get no offsets.
+        ``_B_blocks``: row blocks of ``_Bp`` of about equal nonzeros, views of its arrays, one
+        product per thread."""
+        ns, ms = len(self.source_vertices), self.m_source
+        Nf = B.shape[0]
+        ro = _locality_order(self._unknown_positions()[self._free])
+        Br = B[ro]
+        Bc = Br[:, ns:].tocsc()
+        used = np.diff(Bc.indptr) > 0
+        first = np.full(ms, Nf, dtype=np.int64)  # the first (reordered) row reading a triangle
+        if used.any():
+            first[used] = np.minimum.reduceat(Bc.indices, Bc.indptr[:-1][used])
+        del Bc
+        tused = np.flatnonzero(used)
+        torder = tused[np.argsort(first[tused], kind="stable")]
+        newcol = np.concatenate([np.arange(ns), np.full(ms, -1)])
+        newcol[ns + torder] = ns + np.arange(len(torder))
+        self._Bp = sp.csr_matrix((Br.data, newcol[Br.indices].astype(Br.indices.dtype), Br.indptr),
+                                 shape=(Nf, ns + len(torder)))
+        del Br
+        self._Bp.sort_indices()
+        self._rhs_rows = ro
+        self._src_torder = torder
+        self._src_tri = self.source_triangles[torder].astype(np.intp)
+        self._B_blocks = self._row_blocks(self._Bp, _RHS_THREADS)
+
+    @staticmethod
+    def _row_blocks(A, parts):
+        """[(r0, r1, CSR rows r0:r1 of A)] of about equal nonzeros; the blocks' data and indices
+        are views of A's (no copy)."""
+        cuts = np.searchsorted(A.indptr, np.linspace(0, A.nnz, parts + 1)[1:-1])
+        edges = [0] + sorted(set(int(c) for c in cuts if 0 < c < A.shape[0])) + [A.shape[0]]
+        blocks = []
+        for r0, r1 in zip(edges[:-1], edges[1:]):
+            p0, p1 = A.indptr[r0], A.indptr[r1]
+            blk = sp.csr_matrix((A.data[p0:p1], A.indices[p0:p1], A.indptr[r0:r1 + 1] - p0),
+                                shape=(r1 - r0, A.shape[1]), copy=False)
+            blocks.append((r0, r1, blk))
+        return blocks
+
+    @property
+    def _B(self):
+        """B = [B1 B2] (Nf, n_s + m_s) in the free unknowns' and the source's own orders (made on
+        request from the stored ``_Bp``)."""
+        self._prepare_source_rhs()
+        ns, ms = len(self.source_vertices), self.m_source
+        oldcol = np.concatenate([np.arange(ns), ns + self._src_torder])
+        Bp = self._Bp
+        A = sp.csr_matrix((Bp.data, oldcol[Bp.indices], Bp.indptr), shape=(Bp.shape[0], ns + ms))
+        inv = np.empty_like(self._rhs_rows)
+        inv[self._rhs_rows] = np.arange(len(inv))
+        A = A[inv]
+        A.sort_indices()
+        return A
+
     def _source_blocks(self):
-        """(B1 (Nf, n_s), B2 (Nf, m_s)): the column blocks of the precomputed ``_B``."""
+        """(B1 (Nf, n_s), B2 (Nf, m_s)): the column blocks of ``_B``."""
         if self._B_split is None:
             ns = len(self.source_vertices)
             B = self._B.tocsc()
@@ -683,6 +874,7 @@ class _TransferSystem:
 
     def _transfer(self, source_frames, pinned_positions=None, progress=None):
         self._prepare_source_rhs()
+        self._release_setup_arrays()
         Xs, single = self._checked_source_frames(source_frames)
         X = np.empty((len(Xs), self.n, 3))
         done = [0]
@@ -702,7 +894,9 @@ class _TransferSystem:
         # cholespy holds the GIL in its solves: a second thread would only add hand-overs
         if len(starts) < 2 or self._factor.name != "superlu":
             for start in starts:
-                b, d, g, kb = self._batch_rhs(Xs, start)
+                kb = min(self._batch, len(Xs) - start)  # b: reused (the solve is done with it
+                b = self._work.get("rhs", (self.system_size, 3 * kb))  # before the next batch)
+                b, d, g, kb = self._batch_rhs(Xs, start, out=b)
                 U = self._work.get("unknowns", (self._n_unknowns(), 3 * kb))
                 place(start, kb, d, g, self._solve_free(b, kb, pins(start, kb), into=U), U)
         else:
@@ -710,8 +904,14 @@ class _TransferSystem:
         return X[0] if single else X
 
     def _frames_per_batch(self):
-        """Frames per batch of :meth:`transfer` (see ``_BATCH_BYTES``)."""
-        k = int(_BATCH_BYTES // (24.0 * max(self._n_unknowns(), 1)))
+        """Frames per batch of :meth:`transfer` (see ``_BATCH_BYTES``): the (unknowns, 3k) arrays
+        and the stacked source rows (vertices and the triangles the right-hand sides read, made
+        once a batch) each within the budget."""
+        rows = self._n_unknowns()
+        if self.source_vertices is not None:
+            tri = getattr(self, "_src_tri", self.source_triangles)
+            rows = max(rows, len(self.source_vertices) + len(tri))
+        k = int(_BATCH_BYTES // (24.0 * max(rows, 1)))
         block = max(1, RHS_BLOCK // 3)
         if k >= block:
             k -= k % block
@@ -729,7 +929,7 @@ class _TransferSystem:
             raise MeshError("source frames contain non-finite coordinates")
         return Xs, single
 
-    def _batch_rhs(self, Xs, start):
+    def _batch_rhs(self, Xs, start, out=None):
         """Right-hand sides of the frames ``Xs[start:start + batch]`` (``self._batch`` frames,
         set by :meth:`transfer`): ``(b (Nf, 3kb),
         component displacements (kb, c, 3), global displacement (kb, 3), kb)``; adds to
@@ -739,13 +939,33 @@ class _TransferSystem:
         if self.source_map is not None:  # per batch: memory stays bounded
             batch = batch @ self.source_map.T
         kb, ns = len(batch), batch.shape[1]
-        # one sparse product b = [B1 B2] @ [Xs; Ns]: the stacked columns are written in place
-        # (source vertices, then the fourth-vertex offsets), and b is made in one pass
-        S = self._work.get("stacked", (ns + self.m_source, 3 * kb))
+        # one sparse product b = [B1 B2] @ [Xs; Ns] in the layout of _setup_source_layout: the
+        # stacked rows are written in place (the source vertices, then the fourth-vertex offsets
+        # of the triangles B reads, in its order), and b is made in one pass; the offsets and
+        # the product run in halves on two threads (numpy's and scipy's loops release the GIL)
+        tri = self._src_tri
+        S = self._work.get("stacked", (ns + len(tri), 3 * kb))
         cols_x = S[:ns]
-        cols_x.reshape(ns, kb, 3)[...] = batch.transpose(1, 0, 2)
-        _fourth_vertex_offsets_columns(batch, self.source_triangles, self._work, out=S[ns:])
-        b = self._B @ S
+        _vertex_rows(batch, cols_x)
+        b = np.empty((self.system_size, 3 * kb)) if out is None else out
+        rows = self._rhs_rows
+        threads = len(tri) * kb >= _RHS_THREAD_MIN
+        h = len(tri) // 2 if threads else 0
+        works = (self._work_helper, self._work)
+
+        def offsets(i):
+            lo, hi = (0, h) if i == 0 else (h, len(tri))
+            _fourth_vertex_offsets_rows(cols_x, tri[lo:hi], S[ns + lo:ns + hi], works[i])
+
+        brows = b.view(np.dtype((np.void, b.itemsize * b.shape[1])))[:, 0]  # b's rows as elements
+
+        def product(i):  # rows r0:r1 of the reordered product, put back in the unknowns' order
+            r0, r1, blk = self._B_blocks[i]
+            y = np.ascontiguousarray(blk @ S)
+            np.put(brows, rows[r0:r1], y.view(brows.dtype)[:, 0], mode="clip")
+
+        _in_parallel(offsets, 2, threads)
+        _in_parallel(product, len(self._B_blocks), threads)
         if len(self._b0_rows):  # unpaired triangles' identity part: only the rows it touches
             b.reshape(-1, kb, 3)[self._b0_rows] += self._b0[self._b0_rows, None, :]
         d = (self._D @ cols_x).reshape(self.n_components, kb, 3) - self._D_ref[:, None, :]

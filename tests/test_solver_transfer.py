@@ -275,9 +275,10 @@ def test_editing_frames_are_exact_next_to_a_sliver_triangle():
 
 
 def test_fourth_vertex_offsets_in_cache_sized_chunks(monkeypatch):
-    """The right-hand side's fourth-vertex offsets, computed in triangle chunks (issue 14),
-    equal c / sqrt(|c|) from np.cross for every frame (independent formula), including a
-    zero-area posed triangle (offset 0, never NaN) and chunk edges."""
+    """The right-hand side's fourth-vertex offsets, computed in triangle chunks from the stacked
+    vertex rows (issue 14), equal c / sqrt(|c|) from np.cross for every frame (independent
+    formula), including a zero-area posed triangle (offset 0, never NaN), chunk edges and
+    triangles given in any order (rows of the result follow the given triangles)."""
     from deformation_transfer.solver import transfer as tr
     V, F = icosphere(2)
     rng = np.random.default_rng(8)
@@ -290,11 +291,15 @@ def test_fourth_vertex_offsets_in_cache_sized_chunks(monkeypatch):
     n = np.linalg.norm(c, axis=-1, keepdims=True)
     want = np.where(n > 0, c / np.sqrt(np.where(n > 0, n, 1.0)), 0.0)   # (k, m, 3)
     want = want.transpose(1, 0, 2).reshape(len(F), -1)
+    rows = np.ascontiguousarray(X.transpose(1, 0, 2).reshape(len(V), -1))  # (n, 3k) vertex rows
+    pick = rng.permutation(len(F))[:200]
     for chunk in (1 << 14, 7 * 5, 1):
         monkeypatch.setattr(tr, "_OFFSET_CHUNK", chunk)
-        got = tr._fourth_vertex_offsets_columns(X, F, tr._Workspace())
+        got = tr._fourth_vertex_offsets_rows(rows, F, np.empty((len(F), rows.shape[1])), tr._Workspace())
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
         assert np.isfinite(got).all()
+        sub = tr._fourth_vertex_offsets_rows(rows, F[pick], np.empty((len(pick), rows.shape[1])))
+        np.testing.assert_allclose(sub, want[pick], rtol=1e-12, atol=1e-15)
 
 
 def test_superlu_out_of_memory_is_a_memory_error_not_singular(monkeypatch):
