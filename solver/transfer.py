@@ -494,17 +494,23 @@ class _TransferSystem:
         return sp.csr_matrix((G.reshape(-1)[keep], (ar[keep], ac[keep])),
                              shape=(len(self._free), self.m * nj))
 
-    # The set-up's per-triangle arrays -- the reference frames (when they are the mesh's own),
-    # the projections P and A^T's free rows -- are released by the first transfer(), whose
-    # precomputed right-hand sides no longer read them (~0.5 GB at 2.8M target triangles), and
-    # remade on request (solve() with gradients, editing), the same values from the same inputs.
+    # The set-up's per-triangle arrays -- the reference frames (when they are the mesh's own)
+    # and the projections P once the source operators are made, A^T's free rows by the first
+    # transfer() -- are released: the precomputed right-hand sides no longer read them (~0.5 GB
+    # at 2.8M target triangles). They are remade on request (solve() with gradients, editing),
+    # the same values from the same inputs.
     def _release_setup_arrays(self):
-        if self._released:  # once: a caller that goes on to solve() keeps what it remade
-            return
-        self._released = True
+        """Release A^T's free rows (the first transfer(); once: a caller that goes on to
+        solve() keeps what it remade)."""
+        if not self._released:
+            self._released = True
+            self._At_f_kept = None
+
+    def _release_triangle_arrays(self):
+        """Release the own reference frames and P (the source operators have been made)."""
         if self._own_frames:
             self._frames_kept = None
-        self._P_kept = self._At_f_kept = None
+        self._P_kept = None
 
     @property
     def _frames(self):
@@ -581,6 +587,8 @@ class _TransferSystem:
         nj, m = self._nj, self.m
         inv_s, _ = invert_frames(triangle_frames(Vs, Fs))
         Q = np.einsum("kab,kbj->kaj", inv_s[ps], self._P[pt])  # (K, 3, nj): S P = Vtilde_s Q
+        del inv_s
+        self._release_triangle_arrays()  # before the assembly's peak
         # C (m nj, n_s + m_s): coefficients on the source vertices a, b, c and on the source
         # fourth-vertex offset (columns n_s + triangle), one COO assembly (int32 indices when
         # they fit) instead of two matrices and their side-by-side copy
