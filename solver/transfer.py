@@ -122,33 +122,36 @@ def _fourth_vertex_offsets_rows(Xv, T, out, work=None):
     step = max(1, _OFFSET_CHUNK // max(k, 1))
     cs = min(step, mt)
     r0b, e1b, e2b = work.get("r0", (cs, w)), work.get("e1", (cs, w)), work.get("e2", (cs, w))
-    tb, rootb = work.get("tmp", (cs * k,)), work.get("root", (cs * k,))
+    tb, rootb, cpb = work.get("tmp", (cs * k,)), work.get("root", (cs * k,)), work.get("cross", (3, cs * k))
     for t0 in range(0, mt, step):
         Tc = T[t0:t0 + step]
         q = len(Tc)
-        r0, e1, e2, tmp, root = r0b[:q], e1b[:q], e2b[:q], tb[:q * k], rootb[:q * k]
+        n = q * k
+        r0, e1, e2, tmp, root, cp = r0b[:q], e1b[:q], e2b[:q], tb[:n], rootb[:n], cpb[:, :n]
         # mode="clip": no buffered copy of the result (the indices are valid by construction)
         np.take(Xv, Tc[:, 0], axis=0, out=r0, mode="clip")
         np.take(Xv, Tc[:, 1], axis=0, out=e1, mode="clip")
         np.take(Xv, Tc[:, 2], axis=0, out=e2, mode="clip")
         e1 -= r0
         e2 -= r0
-        # (triangle, frame) pairs as rows of xyz: each pass below is one strided 1-D loop
-        a1, a2 = e1.reshape(q * k, 3), e2.reshape(q * k, 3)
-        c = out[t0:t0 + q].reshape(q * k, 3)
+        # (triangle, frame) pairs as rows of xyz; the cross product c goes into contiguous
+        # coordinate planes, so only its inputs and the final quotients are strided
+        a1, a2 = e1.reshape(n, 3), e2.reshape(n, 3)
         for a in range(3):
             i, j = (a + 1) % 3, (a + 2) % 3
-            np.multiply(a1[:, i], a2[:, j], out=c[:, a])
+            np.multiply(a1[:, i], a2[:, j], out=cp[a])
             np.multiply(a1[:, j], a2[:, i], out=tmp)
-            c[:, a] -= tmp
-        np.multiply(c[:, 0], c[:, 0], out=root)
+            cp[a] -= tmp
+        np.multiply(cp[0], cp[0], out=root)
         for a in (1, 2):
-            np.multiply(c[:, a], c[:, a], out=tmp)
+            np.multiply(cp[a], cp[a], out=tmp)
             root += tmp
         np.sqrt(root, out=root)
         np.sqrt(root, out=root)
         root[root == 0] = np.inf  # zero-area posed triangles: zero offset, never NaN
-        c /= root[:, None]
+        c = out[t0:t0 + q].reshape(n, 3)
+        for a in range(3):
+            np.divide(cp[a], root, out=c[:, a])
     return out
 
 

@@ -124,3 +124,64 @@ def test_smaller_batches_on_large_targets_give_the_same_frames(monkeypatch):
         X = s.transfer(frames, progress=lambda f, msg: seen.append(f))
         assert len(seen) == -(-len(frames) // expect)
         assert np.abs(X - whole).max() < 1e-12 * bounding_box_diagonal(Vt)
+
+
+def test_right_hand_sides_in_locality_order_on_two_threads():
+    """The stored product (rows in a Morton order, source triangles by first use, two row blocks
+    on two threads, offsets in two halves) gives the frames of the per-pair gradient path
+    (independent: np.einsum on the frames' gradients), with one thread and with two; source
+    triangles no pair names get no stacked row. The target is a subdivided copy of the source
+    wobbled out of its planes (else every offset column cancels)."""
+    Vs, Fs, Vt, Ft, pairs = _two_spheres()
+    frames = wobble(Vs, 7, amplitude=0.1)
+    half = pairs[pairs[:, 0] % 3 != 0]                      # a third of the source unpaired
+    Vt = wobble(Vt, 1, amplitude=0.05)[0]
+    s = TransferSolver(Vt, Ft, half, source_vertices=Vs, source_triangles=Fs)
+    truth = s.solve(deformation_gradients(Vs, Fs, frames), displacements=s.source_displacements(frames))
+    s._prepare_source_rhs()
+    # (a paired triangle whose offset column cancels exactly -- a target triangle in its plane --
+    # needs no row either)
+    assert set(s._src_torder) <= set(np.unique(half[:, 0])) and len(s._src_torder) > len(Fs) // 2
+    assert np.array_equal(np.sort(s._rhs_rows), np.arange(s.system_size))
+    assert len(s._B_blocks) == 2 and sum(blk.nnz for _, _, blk in s._B_blocks) == s._Bp.nnz
+    one = s.transfer(frames)                                # tiny: one thread
+    assert np.abs(one - truth).max() < 1e-9 * bounding_box_diagonal(Vt)
+    mp = pytest.MonkeyPatch()
+    try:
+        mp.setattr(transfer, "_RHS_THREAD_MIN", 0)
+        two = s.transfer(frames)
+    finally:
+        mp.undo()
+    assert np.array_equal(one, two)                         # the same arithmetic per row
+
+
+def test_locality_order_is_a_permutation_that_keeps_neighbours_close():
+    rng = np.random.default_rng(5)
+    P = rng.random((5000, 3)) * [3.0, 1.0, 0.5]
+    order = transfer._locality_order(P)
+    assert np.array_equal(np.sort(order), np.arange(len(P)))
+    step = np.linalg.norm(np.diff(P[order], axis=0), axis=1).mean()
+    assert step < 0.2 * np.linalg.norm(np.diff(P, axis=0), axis=1).mean()   # random order: far
+    assert np.array_equal(transfer._locality_order(np.ones((4, 3))), np.arange(4))
+    assert transfer._locality_order(np.zeros((0, 3))).size == 0
+
+
+def test_set_up_arrays_released_by_transfer_are_remade_identically():
+    """After the source operators and the first transfer() the own frames, P and A^T's free
+    rows are released (memory, issue 14); solve() and editing remake the same arrays."""
+    Vs, Fs, Vt, Ft, pairs = _two_spheres()
+    frames = wobble(Vs, 3, amplitude=0.1)
+    s = TransferSolver(Vt, Ft, pairs, source_vertices=Vs, source_triangles=Fs, pinned=[3, 40])
+    keep = s._frames.copy(), s._P.copy(), s._At_f.copy()
+    X = s.transfer(frames, pinned_positions=Vt[[3, 40]])
+    assert s._frames_kept is None and s._P_kept is None and s._At_f_kept is None
+    assert np.array_equal(s._frames, keep[0]) and np.array_equal(s._P, keep[1])
+    assert (s._At_f != keep[2]).nnz == 0 and s._At_f.shape == keep[2].shape
+    Y = s.solve(deformation_gradients(Vs, Fs, frames), displacements=s.source_displacements(frames),
+                pinned_positions=Vt[[3, 40]])
+    assert np.abs(X - Y).max() < 1e-9 * bounding_box_diagonal(Vt)
+    # given frames (editing) are the caller's: kept
+    given = transfer.triangle_frames(Vt, Ft) * 1.01
+    e = TransferSolver(Vt, Ft, pairs, source_vertices=Vs, source_triangles=Fs, target_frames=given)
+    e.transfer(frames)
+    assert e._frames_kept is not None and np.array_equal(e._frames, given[:, :, :2])
