@@ -33,7 +33,7 @@ from .sparse import RHS_BLOCK, BackgroundFactor, FixedFreeSplit, factorize, sing
 
 # Frames per right-hand-side batch: bounds memory on long shots (k x K x 3 x 3 doubles per batch).
 FRAME_BATCH = 16
-_OFFSET_CHUNK = 1 << 14      # (triangle, frame) entries per chunk of fourth-vertex offsets
+_OFFSET_CHUNK = 1 << 15      # (triangle, frame) entries per chunk of fourth-vertex offsets
 _IN_FLIGHT = 4               # frame batches queued for the solving thread of transfer() ...
 _IN_FLIGHT_BYTES = 64 << 20  # ... within this many bytes of right-hand sides (at least one batch)
 # transfer() on large targets: fewer frames per batch so that one (unknowns, 3 x frames) array of
@@ -42,6 +42,11 @@ _IN_FLIGHT_BYTES = 64 << 20  # ... within this many bytes of right-hand sides (a
 # (right-hand sides, the solution, CHOLMOD's copies): 1.4M target vertices -> 4 frames a batch,
 # one block, ~0.5 GB less at the peak than 8 frames; up to ~350k vertices all FRAME_BATCH.
 _BATCH_BYTES = 192 << 20
+# ... and the stacked source rows of a batch (source vertices and the triangles its right-hand
+# sides read: one array) within this many: a 1.4M-triangle source onto a 1.4M-triangle target
+# -> 4 frames (8 would add ~0.35 GB at the peak), 700k onto 700k -> 8 (4 costs ~40% more per
+# frame in the right-hand sides: the sparse product's per-entry work spread over fewer columns)
+_STACKED_BYTES = 256 << 20
 # The right-hand sides of transfer() run in two halves on two threads (the offsets' numpy loops
 # and scipy's sparse product release the GIL) when a batch has this many (triangle, frame) pairs
 _RHS_THREADS = 2
@@ -915,14 +920,13 @@ class _TransferSystem:
         return X[0] if single else X
 
     def _frames_per_batch(self):
-        """Frames per batch of :meth:`transfer` (see ``_BATCH_BYTES``): the (unknowns, 3k) arrays
-        and the stacked source rows (vertices and the triangles the right-hand sides read, made
-        once a batch) each within the budget."""
-        rows = self._n_unknowns()
+        """Frames per batch of :meth:`transfer`: one (unknowns, 3k) array within ``_BATCH_BYTES``
+        and the stacked source rows (vertices and the triangles the right-hand sides read, one
+        array a batch) within ``_STACKED_BYTES``."""
+        k = int(_BATCH_BYTES // (24.0 * max(self._n_unknowns(), 1)))
         if self.source_vertices is not None:
-            tri = getattr(self, "_src_tri", self.source_triangles)
-            rows = max(rows, len(self.source_vertices) + len(tri))
-        k = int(_BATCH_BYTES // (24.0 * max(rows, 1)))
+            rows = len(self.source_vertices) + len(getattr(self, "_src_tri", self.source_triangles))
+            k = min(k, int(_STACKED_BYTES // (24.0 * max(rows, 1))))
         block = max(1, RHS_BLOCK // 3)
         if k >= block:
             k -= k % block

@@ -185,3 +185,22 @@ def test_set_up_arrays_released_by_transfer_are_remade_identically():
     e = TransferSolver(Vt, Ft, pairs, source_vertices=Vs, source_triangles=Fs, target_frames=given)
     e.transfer(frames)
     assert e._frames_kept is not None and np.array_equal(e._frames, given[:, :, :2])
+
+
+def test_batches_bounded_by_the_stacked_source_rows(monkeypatch):
+    """A source larger than the target bounds the batch by its stacked rows (source vertices and
+    the triangles the right-hand sides read); the frames do not depend on it."""
+    Vt, Ft, Vs, Fs, _ = _two_spheres()                        # the dense mesh is the source
+    m = len(Ft)
+    pairs = np.stack([np.arange(4 * m), np.tile(np.arange(m), 4)], axis=1)
+    frames = wobble(Vs, 9, amplitude=0.1)
+    s = TransferSolver(Vt, Ft, pairs, source_vertices=Vs, source_triangles=Fs)
+    whole = s.transfer(frames)
+    rows = len(Vs) + len(s._src_tri)
+    assert rows > s.n
+    monkeypatch.setattr(transfer, "_STACKED_BYTES", 24 * rows * 2 + 1)
+    assert s._frames_per_batch() == 2
+    seen = []
+    X = s.transfer(frames, progress=lambda f, msg: seen.append(f))
+    assert len(seen) == 5
+    assert np.abs(X - whole).max() < 1e-12 * bounding_box_diagonal(Vt)
