@@ -50,6 +50,10 @@ _STACKED_BYTES = 256 << 20
 # The right-hand sides of transfer() run in two halves on two threads (the offsets' numpy loops
 # and scipy's sparse product release the GIL) when a batch has this many (triangle, frame) pairs
 _RHS_THREADS = 2
+# Sources with at least this many stacked rows (vertices + triangles) get the product's rows in
+# a locality order (see _setup_source_layout); smaller ones stay in cache in any order, and
+# the scatter back would only cost (measured: 2.8M-triangle target, 17k-triangle source)
+_LOCALITY_MIN_ROWS = 1 << 16
 _RHS_THREAD_MIN = 1 << 15
 _rhs_pool_lock = threading.Lock()
 _rhs_pool_executor = None
@@ -630,7 +634,8 @@ class _TransferSystem:
         level) those reads land all over a 100-400 MB array and the product waits on memory
         (~60 ns a nonzero at 700k target triangles). So the stored ``_Bp`` has its rows in a
         Morton order of the free unknowns' positions (row i is free unknown ``_rhs_rows[i]``; the
-        product is scattered back) and, after the source vertices (in their own order: a
+        product is scattered back; None, the unknowns' own order, for a source of fewer than
+        ``_LOCALITY_MIN_ROWS`` stacked rows, which stays in cache anyway) and, after the source vertices (in their own order: a
         reordering gather of every frame costs more than it saves), only the source triangles B
         reads, numbered by first use (``_src_torder`` (t,): position -> triangle; their corners
         ``_src_tri`` (t, 3)). Measured at 700k target triangles (4 frames): the product 4x
@@ -639,8 +644,9 @@ class _TransferSystem:
         product per thread."""
         ns, ms = len(self.source_vertices), self.m_source
         Nf = B.shape[0]
-        ro = _locality_order(self._unknown_positions()[self._free])
-        Br = B[ro]
+        big = ns + ms >= _LOCALITY_MIN_ROWS  # a small source's rows stay in cache in any order
+        ro = _locality_order(self._unknown_positions()[self._free]) if big else None
+        Br = B[ro] if big else B
         Bc = Br[:, ns:].tocsc()
         used = np.diff(Bc.indptr) > 0
         first = np.full(ms, Nf, dtype=np.int64)  # the first (reordered) row reading a triangle
@@ -682,10 +688,11 @@ class _TransferSystem:
         ns, ms = len(self.source_vertices), self.m_source
         oldcol = np.concatenate([np.arange(ns), ns + self._src_torder])
         Bp = self._Bp
-        A = sp.csr_matrix((Bp.data, oldcol[Bp.indices], Bp.indptr), shape=(Bp.shape[0], ns + ms))
-        inv = np.empty_like(self._rhs_rows)
-        inv[self._rhs_rows] = np.arange(len(inv))
-        A = A[inv]
+        A = sp.csr_matrix((Bp.data.copy(), oldcol[Bp.indices], Bp.indptr.copy()), shape=(Bp.shape[0], ns + ms))
+        if self._rhs_rows is not None:
+            inv = np.empty_like(self._rhs_rows)
+            inv[self._rhs_rows] = np.arange(len(inv))
+            A = A[inv]
         A.sort_indices()
         return A
 
@@ -976,6 +983,9 @@ class _TransferSystem:
 
         def product(i):  # rows r0:r1 of the reordered product, put back in the unknowns' order
             r0, r1, blk = self._B_blocks[i]
+            if rows is None:
+                b[r0:r1] = blk @ S
+                return
             y = np.ascontiguousarray(blk @ S)
             np.put(brows, rows[r0:r1], y.view(brows.dtype)[:, 0], mode="clip")
 

@@ -136,9 +136,17 @@ def test_right_hand_sides_in_locality_order_on_two_threads():
     frames = wobble(Vs, 7, amplitude=0.1)
     half = pairs[pairs[:, 0] % 3 != 0]                      # a third of the source unpaired
     Vt = wobble(Vt, 1, amplitude=0.05)[0]
+    small = TransferSolver(Vt, Ft, half, source_vertices=Vs, source_triangles=Fs)
+    small._prepare_source_rhs()
+    assert small._rhs_rows is None                          # a small source: the unknowns' order
+    mp = pytest.MonkeyPatch()
+    mp.setattr(transfer, "_LOCALITY_MIN_ROWS", 0)           # as a large one
     s = TransferSolver(Vt, Ft, half, source_vertices=Vs, source_triangles=Fs)
     truth = s.solve(deformation_gradients(Vs, Fs, frames), displacements=s.source_displacements(frames))
     s._prepare_source_rhs()
+    mp.undo()
+    assert not np.array_equal(s._rhs_rows, np.arange(s.system_size))
+    assert np.abs(small.transfer(frames) - truth).max() < 1e-9 * bounding_box_diagonal(Vt)
     # (a paired triangle whose offset column cancels exactly -- a target triangle in its plane --
     # needs no row either)
     assert set(s._src_torder) <= set(np.unique(half[:, 0])) and len(s._src_torder) > len(Fs) // 2
