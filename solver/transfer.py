@@ -50,11 +50,11 @@ _STACKED_BYTES = 256 << 20
 # The right-hand sides of transfer() run in two halves on two threads (the offsets' numpy loops
 # and scipy's sparse product release the GIL) when a batch has this many (triangle, frame) pairs
 _RHS_THREADS = 2
+_RHS_THREAD_MIN = 1 << 15
 # Sources with at least this many stacked rows (vertices + triangles) get the product's rows in
 # a locality order (see _setup_source_layout); smaller ones stay in cache in any order, and
 # the scatter back would only cost (measured: 2.8M-triangle target, 17k-triangle source)
 _LOCALITY_MIN_ROWS = 1 << 16
-_RHS_THREAD_MIN = 1 << 15
 _rhs_pool_lock = threading.Lock()
 _rhs_pool_executor = None
 
@@ -131,7 +131,8 @@ def _fourth_vertex_offsets_rows(Xv, T, out, work=None):
     step = max(1, _OFFSET_CHUNK // max(k, 1))
     cs = min(step, mt)
     r0b, e1b, e2b = work.get("r0", (cs, w)), work.get("e1", (cs, w)), work.get("e2", (cs, w))
-    tb, rootb, cpb = work.get("tmp", (cs * k,)), work.get("root", (cs * k,)), work.get("cross", (3, cs * k))
+    tb, rootb = work.get("tmp", (cs * k,)), work.get("root", (cs * k,))
+    cpb = work.get("cross", (3, cs * k))
     for t0 in range(0, mt, step):
         Tc = T[t0:t0 + step]
         q = len(Tc)
@@ -633,13 +634,14 @@ class _TransferSystem:
         triangles; in the meshes' own orders (subdivided meshes number their vertices level by
         level) those reads land all over a 100-400 MB array and the product waits on memory
         (~60 ns a nonzero at 700k target triangles). So the stored ``_Bp`` has its rows in a
-        Morton order of the free unknowns' positions (row i is free unknown ``_rhs_rows[i]``; the
-        product is scattered back; None, the unknowns' own order, for a source of fewer than
-        ``_LOCALITY_MIN_ROWS`` stacked rows, which stays in cache anyway) and, after the source vertices (in their own order: a
-        reordering gather of every frame costs more than it saves), only the source triangles B
-        reads, numbered by first use (``_src_torder`` (t,): position -> triangle; their corners
-        ``_src_tri`` (t, 3)). Measured at 700k target triangles (4 frames): the product 4x
-        faster than in the meshes' orders, and triangles no pair reads get no offsets.
+        Morton order of the free unknowns' positions (row i is free unknown ``_rhs_rows[i]``;
+        the product is put back; None, the unknowns' own order, for a source of fewer than
+        ``_LOCALITY_MIN_ROWS`` stacked rows, which stays in cache anyway) and, after the source
+        vertices (in their own order: a reordering gather of every frame costs more than it
+        saves), only the source triangles B reads, numbered by first use (``_src_torder`` (t,):
+        position -> triangle; their corners ``_src_tri`` (t, 3)). Measured at 700k target
+        triangles (4 frames): the product 4x faster than in the meshes' orders (7 against 50 ms
+        a frame), and triangles no pair reads get no offsets.
         ``_B_blocks``: row blocks of ``_Bp`` of about equal nonzeros, views of its arrays, one
         product per thread."""
         ns, ms = len(self.source_vertices), self.m_source
@@ -688,7 +690,8 @@ class _TransferSystem:
         ns, ms = len(self.source_vertices), self.m_source
         oldcol = np.concatenate([np.arange(ns), ns + self._src_torder])
         Bp = self._Bp
-        A = sp.csr_matrix((Bp.data.copy(), oldcol[Bp.indices], Bp.indptr.copy()), shape=(Bp.shape[0], ns + ms))
+        A = sp.csr_matrix((Bp.data.copy(), oldcol[Bp.indices], Bp.indptr.copy()),
+                          shape=(Bp.shape[0], ns + ms))
         if self._rhs_rows is not None:
             inv = np.empty_like(self._rhs_rows)
             inv[self._rhs_rows] = np.arange(len(inv))
