@@ -47,6 +47,11 @@ _BATCH_BYTES = 192 << 20
 # -> 4 frames (8 would add ~0.35 GB at the peak), 700k onto 700k -> 8 (4 costs ~40% more per
 # frame in the right-hand sides: the sparse product's per-entry work spread over fewer columns)
 _STACKED_BYTES = 256 << 20
+# Scratch arrays of transfer() at least this large are released when the call returns (its
+# batches share them): between calls (a caller streaming its frames, a solver kept for later)
+# they would add to whatever the caller makes meanwhile (1.4M both-dense: ~0.33 GB); their
+# first touch in the next call costs ~4% of its time there (8-frame calls, page faults)
+_KEEP_SCRATCH_BYTES = 32 << 20
 # The right-hand sides of transfer() run in two halves on two threads (the offsets' numpy loops
 # and scipy's sparse product release the GIL) when a batch has this many (triangle, frame) pairs
 _RHS_THREADS = 2
@@ -113,6 +118,11 @@ class _Workspace:
         if arr is None or arr.shape != tuple(shape):
             arr = self._arrays[name] = np.empty(shape)
         return arr
+
+    def drop_large(self, nbytes):
+        """Release the arrays of at least ``nbytes`` bytes."""
+        for name in [k for k, a in self._arrays.items() if a.nbytes >= nbytes]:
+            del self._arrays[name]
 
 
 def _fourth_vertex_offsets_rows(Xv, T, out, work=None):
@@ -917,16 +927,20 @@ class _TransferSystem:
 
         self._batch = self._frames_per_batch()
         starts = range(0, len(Xs), self._batch)
-        # cholespy holds the GIL in its solves: a second thread would only add hand-overs
-        if len(starts) < 2 or self._factor.name != "superlu":
-            for start in starts:
-                kb = min(self._batch, len(Xs) - start)  # b: reused (the solve is done with it
-                b = self._work.get("rhs", (self.system_size, 3 * kb))  # before the next batch)
-                b, d, g, kb = self._batch_rhs(Xs, start, out=b)
-                U = self._work.get("unknowns", (self._n_unknowns(), 3 * kb))
-                place(start, kb, d, g, self._solve_free(b, kb, pins(start, kb), into=U), U)
-        else:
-            self._pipelined(Xs, starts, pins, place)
+        try:
+            # cholespy holds the GIL in its solves: a second thread would only add hand-overs
+            if len(starts) < 2 or self._factor.name != "superlu":
+                for start in starts:
+                    kb = min(self._batch, len(Xs) - start)  # b: reused (the solve is done with
+                    b = self._work.get("rhs", (self.system_size, 3 * kb))  # it before the next)
+                    b, d, g, kb = self._batch_rhs(Xs, start, out=b)
+                    U = self._work.get("unknowns", (self._n_unknowns(), 3 * kb))
+                    place(start, kb, d, g, self._solve_free(b, kb, pins(start, kb), into=U), U)
+            else:
+                self._pipelined(Xs, starts, pins, place)
+        finally:  # the batches of one call share the scratch; a kept solver holds no large one
+            for work in (self._work, self._work_helper):
+                work.drop_large(_KEEP_SCRATCH_BYTES)
         return X[0] if single else X
 
     def _frames_per_batch(self):

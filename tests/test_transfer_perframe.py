@@ -212,3 +212,17 @@ def test_batches_bounded_by_the_stacked_source_rows(monkeypatch):
     X = s.transfer(frames, progress=lambda f, msg: seen.append(f))
     assert len(seen) == 5
     assert np.abs(X - whole).max() < 1e-12 * bounding_box_diagonal(Vt)
+
+
+def test_large_scratch_is_released_when_transfer_returns(monkeypatch):
+    """transfer()'s batches share their scratch arrays; the large ones are released when the
+    call returns (a kept solver holds none between calls), and the frames do not change."""
+    Vs, Fs, Vt, Ft, pairs = _two_spheres()
+    frames = wobble(Vs, 5, amplitude=0.1)
+    s = TransferSolver(Vt, Ft, pairs, source_vertices=Vs, source_triangles=Fs)
+    X1 = s.transfer(frames)
+    assert "stacked" in s._work._arrays                      # small: kept for the next call
+    monkeypatch.setattr(transfer, "_KEEP_SCRATCH_BYTES", 1)
+    X2 = s.transfer(frames)
+    assert not s._work._arrays and not s._work_helper._arrays
+    assert np.array_equal(X1, X2)
