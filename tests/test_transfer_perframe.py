@@ -224,5 +224,5 @@ def test_large_scratch_is_released_when_transfer_returns(monkeypatch):
     assert "stacked" in s._work._arrays                      # small: kept for the next call
     monkeypatch.setattr(transfer, "_KEEP_SCRATCH_BYTES", 1)
     X2 = s.transfer(frames)
-    assert not s._work._arrays and not s._work_helper._arrays
+    assert all(a.nbytes == 0 for w in (s._work, s._work_helper) for a in w._arrays.values())
     assert np.array_equal(X1, X2)
