@@ -36,25 +36,45 @@ BACKENDS = ("auto", "multifrontal", "cholespy", "superlu")
 RHS_BLOCK = 12
 
 _blas_controller = None
+_blas_lock = threading.Lock()
+_blas_users = 0          # threads inside single_threaded_blas() now
+_blas_limiter = None     # the limit they share, restored by the last one out
 
 
+@contextlib.contextmanager
 def single_threaded_blas():
     """Context limiting BLAS to one thread, if threadpoolctl is available (else a no-op).
 
     The factor kernels here call BLAS on small blocks (SuperLU's supernodes, the multifrontal
     fronts), where threads only add synchronisation: on two cores one thread is about three
-    times faster. The controller (library discovery) is made once.
+    times faster. The limit is process-wide, so it is shared: the first thread in sets it and
+    the last one out restores the caller's setting (nested save-and-restore from two threads,
+    a background factorization beside a solve, could otherwise leave BLAS at one thread after
+    both are done). The controller (library discovery) is made once.
     """
-    global _blas_controller
-    if _blas_controller is None:
-        try:
-            from threadpoolctl import ThreadpoolController
-            _blas_controller = ThreadpoolController()
-        except Exception:  # absent in some Blender installs
-            _blas_controller = False
+    global _blas_controller, _blas_users, _blas_limiter
+    with _blas_lock:
+        if _blas_controller is None:
+            try:
+                from threadpoolctl import ThreadpoolController
+                _blas_controller = ThreadpoolController()
+            except Exception:  # absent in some Blender installs
+                _blas_controller = False
+        if _blas_controller is not False:
+            if _blas_users == 0:
+                _blas_limiter = _blas_controller.limit(limits=1, user_api="blas")
+            _blas_users += 1
     if _blas_controller is False:
-        return contextlib.nullcontext()
-    return _blas_controller.limit(limits=1, user_api="blas")
+        yield
+        return
+    try:
+        yield
+    finally:
+        with _blas_lock:
+            _blas_users -= 1
+            if _blas_users == 0:
+                _blas_limiter.restore_original_limits()
+                _blas_limiter = None
 
 
 def cholespy_available():

@@ -137,3 +137,42 @@ def test_superlu_pipeline_leaves_the_blas_thread_limits_as_they_were(cancel):
         assert np.abs(X - frames).max() < 1e-8
     after = [(i["filepath"], i["num_threads"]) for i in threadpoolctl.threadpool_info()]
     assert after == before
+
+
+@pytest.mark.parametrize("first_out", ["first_in", "second_in"])
+def test_blas_limit_of_two_overlapping_threads_is_restored_once_both_leave(first_out):
+    """The one-thread BLAS limit is process-wide: two threads whose limits overlap (a
+    background factorization beside a solve) share it, and the caller's setting comes back
+    when the last one leaves, whichever leaves first; inside, BLAS has one thread."""
+    import threading
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    from deformation_transfer.solver.sparse import single_threaded_blas
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
+
+    with threadpoolctl.threadpool_limits(2, user_api="blas"):
+        before = blas_threads()
+        entered = [threading.Event(), threading.Event()]
+        leave = [threading.Event(), threading.Event()]
+        inside = []
+
+        def hold(k):
+            with single_threaded_blas():
+                entered[k].set()
+                leave[k].wait(10)
+                inside.append(blas_threads())
+
+        threads = [threading.Thread(target=hold, args=(k,)) for k in (0, 1)]
+        threads[0].start()
+        assert entered[0].wait(10)
+        threads[1].start()
+        assert entered[1].wait(10)
+        order = (0, 1) if first_out == "first_in" else (1, 0)
+        leave[order[0]].set()
+        threads[order[0]].join(10)
+        assert blas_threads() == [1] * len(before)       # the other one is still inside
+        leave[order[1]].set()
+        threads[order[1]].join(10)
+        assert inside == [[1] * len(before)] * 2
+        assert blas_threads() == before
