@@ -1,5 +1,7 @@
 """Registration of the Blender side (called by the package's register()/unregister(), which also
 registers the headless command of frontends/headless/)."""
+import sys
+
 import bpy
 
 from . import live, overlay, properties
@@ -23,6 +25,10 @@ def unregister():
         if cls.is_registered:
             bpy.utils.unregister_class(cls)
     properties.unregister()
+    # the transfer's right-hand-side thread ends with the add-on (if a transfer ever made it)
+    transfer = sys.modules.get(__name__.rsplit(".", 2)[0] + ".solver.transfer")
+    if transfer is not None:
+        transfer.release_worker_threads()
 
 
 def ensure_registered() -> bool:

@@ -74,6 +74,16 @@ def _rhs_pool():
         return _rhs_pool_executor
 
 
+def release_worker_threads():
+    """End the right-hand sides' worker thread(s), if made (the add-on's ``unregister`` leaves no
+    thread of its own behind); the next transfer makes them again."""
+    global _rhs_pool_executor
+    with _rhs_pool_lock:
+        pool, _rhs_pool_executor = _rhs_pool_executor, None
+    if pool is not None:
+        pool.shutdown(wait=True)
+
+
 def _in_parallel(task, parts, threads=True):
     """``task(i)`` for i in range(parts): all but the last on the shared worker thread(s) when
     ``threads`` (and the machine has more than one CPU), the last on this thread; waits for all

@@ -226,3 +226,21 @@ def test_large_scratch_is_released_when_transfer_returns(monkeypatch):
     X2 = s.transfer(frames)
     assert all(a.nbytes == 0 for w in (s._work, s._work_helper) for a in w._arrays.values())
     assert np.array_equal(X1, X2)
+
+
+def test_the_right_hand_sides_worker_thread_ends_when_released():
+    """release_worker_threads() (the add-on's unregister) ends the right-hand sides' worker
+    thread; the next transfer makes it again and gives the same answer."""
+    import os
+    import threading
+    from deformation_transfer.solver import transfer as tr
+    V, F = icosphere(4)
+    solver = TransferSolver(V, F, None, source_vertices=V, source_triangles=F)
+    frames = wobble(V, 40)
+    first = solver.transfer(frames)
+    if (os.cpu_count() or 1) > 1:   # one CPU: the halves run on this thread, none is made
+        assert [t for t in threading.enumerate() if t.name.startswith("deformation-transfer-rhs")]
+    tr.release_worker_threads()
+    assert not [t for t in threading.enumerate() if t.name.startswith("deformation-transfer-rhs")]
+    np.testing.assert_array_equal(solver.transfer(frames), first)
+    tr.release_worker_threads()
