@@ -84,21 +84,7 @@ def write_shape_keys(obj, frames_local, frame_numbers, prefix: str = DEFAULT_PRE
     value) is refused before anything changes. Returns the list of key names.
     """
     frame_numbers = [int(f) for f in frame_numbers]
-    n = len(obj.data.vertices)
-    if isinstance(frames_local, list):
-        rows = frames_local
-        shapes = {np.shape(r) for r in rows}
-        shape = (len(rows),) + (shapes.pop() if len(shapes) == 1 else (-1,) if rows else (n, 3))
-    else:
-        frames_local = np.asarray(frames_local)
-        rows, shape = None, frames_local.shape
-    if len(shape) != 3 or shape[1:] != (n, 3) or len(frame_numbers) != shape[0]:
-        raise BlenderInputError(f"Shape-key data has shape {shape}, expected ({len(frame_numbers)}, {n}, 3)")
-
-    def flat(i):  # frame i as float32 (3 n,) (no copy when float32)
-        return np.asarray(rows[i] if rows is not None else frames_local[i], dtype=np.float32).reshape(-1)
-    if not all(np.isfinite(flat(i)).all() for i in range(shape[0])):  # (key by key: no (k, n, 3) mask)
-        raise BlenderInputError("The transferred positions contain NaN or infinite values")
+    rows, flat = _checked_frames(frames_local, len(frame_numbers), len(obj.data.vertices))
     wanted = [key_name(prefix, f) for f in frame_numbers]
     previous = transfer_keys(obj, prefix)
     wanted_set = set(wanted)
@@ -107,8 +93,44 @@ def write_shape_keys(obj, frames_local, frame_numbers, prefix: str = DEFAULT_PRE
     if obj.data.shape_keys is None:
         obj.shape_key_add(name="Basis", from_mix=False)
     key = obj.data.shape_keys
-    basis = key.reference_key
     reuse = {name: key.key_blocks[name] for name in reuse}  # (fresh references after the removals)
+    names, clashes = _write_keys(obj, key, wanted, reuse, rows, flat)
+    _key_frames(key, names, frame_numbers, prefix)
+    obj.data.update()
+    if clashes and warnings is not None:
+        shown = ", ".join(f"'{a}' -> '{b}'" for a, b in clashes[:3]) + (" ..." if len(clashes) > 3 else "")
+        warnings.append(f"{len(clashes)} shape key name(s) on '{obj.name}' belong to keys the add-on did not "
+                        f"make (left untouched); its keys were named {shown}")
+    return names
+
+
+def _checked_frames(frames_local, k, n):
+    """(rows, flat) for the frames of :func:`write_shape_keys`: rows the caller's list (or None
+    for an array) and ``flat(i)`` frame i as float32 (3 n,) (no copy when float32). Refuses a
+    wrong shape or a non-finite value (BlenderInputError) before anything changes."""
+    if isinstance(frames_local, list):
+        rows = frames_local
+        shapes = {np.shape(r) for r in rows}
+        shape = (len(rows),) + (shapes.pop() if len(shapes) == 1 else (-1,) if rows else (n, 3))
+    else:
+        frames_local = np.asarray(frames_local)
+        rows, shape = None, frames_local.shape
+    if len(shape) != 3 or shape[1:] != (n, 3) or k != shape[0]:
+        raise BlenderInputError(f"Shape-key data has shape {shape}, expected ({k}, {n}, 3)")
+
+    def flat(i):
+        return np.asarray(rows[i] if rows is not None else frames_local[i], dtype=np.float32).reshape(-1)
+    if not all(np.isfinite(flat(i)).all() for i in range(shape[0])):  # (key by key: no (k, n, 3) mask)
+        raise BlenderInputError("The transferred positions contain NaN or infinite values")
+    return rows, flat
+
+
+def _write_keys(obj, key, wanted, reuse, rows, flat):
+    """Write frame i into the key named ``wanted[i]`` (a reused key of the previous run, or a new
+    one), each marked as the add-on's while its frame is in the cache; a listed frame is let go
+    once its key holds it. Returns (the keys' names, [(wanted, given)] for names taken by keys
+    the add-on did not make)."""
+    basis = key.reference_key
     names, made, marks, clashes = [], [], [], []
     for i, name in enumerate(wanted):
         kb = reuse.get(name)
@@ -117,7 +139,7 @@ def write_shape_keys(obj, frames_local, frame_numbers, prefix: str = DEFAULT_PRE
         _reset_key(kb, basis)
         co = flat(i)
         getattr(kb, "points", kb.data).foreach_set("co", co)  # ``points``: the fast path (4.1+)
-        marks.append(safety.coordinate_mark(co))  # (while the frame is in the cache)
+        marks.append(safety.coordinate_mark(co))
         del co
         if rows is not None:
             rows[i] = None  # (this frame's memory goes back for the next key)
@@ -129,6 +151,12 @@ def write_shape_keys(obj, frames_local, frame_numbers, prefix: str = DEFAULT_PRE
     if rows is not None:
         rows.clear()
     safety.mark_keys(key, made, marks=marks)
+    return names, clashes
+
+
+def _key_frames(key, names, frame_numbers, prefix):
+    """Key each named key to 1 at its frame and 0 at the frames either side (constant); the
+    first and last stay at 1 before/after the range."""
     container = animation.fcurve_collection(key, 'KEY', create=True)
     group = prefix.strip() or "DT"
     last = len(frame_numbers) - 1
@@ -143,9 +171,3 @@ def write_shape_keys(obj, frames_local, frame_numbers, prefix: str = DEFAULT_PRE
         else:
             fr, vals = [f - 1, f, f + 1], [0.0, 1.0, 0.0]
         animation.set_keyframes(fc, fr, vals, 'CONSTANT')
-    obj.data.update()
-    if clashes and warnings is not None:
-        shown = ", ".join(f"'{a}' -> '{b}'" for a, b in clashes[:3]) + (" ..." if len(clashes) > 3 else "")
-        warnings.append(f"{len(clashes)} shape key name(s) on '{obj.name}' belong to keys the add-on did not "
-                        f"make (left untouched); its keys were named {shown}")
-    return names
