@@ -12,11 +12,13 @@ creatures costs more than holding them, and is printed apart as the child's own 
 
 Per case it prints: correspondence time and peak memory; transfer setup (build + factor +
 one-off source operators) and factor time; per-frame time over 48 frames streamed in
-batches (split into right-hand sides, back-substitution and placement) and peak memory; the
-memory-bandwidth floor of the back-substitution and the ratio to it: the factor the solver
-actually uses (with cholespy, CHOLMOD's own symbolic analysis of the same matrix, run through
-ctypes on the CHOLMOD cholespy bundles: its ordering, the exact nonzeros of L and the entries its
-supernodes store), bytes streamed per frame = 2 sweeps x (8 bytes per stored entry + 4 per
+batches of 8 (``TransferSolver.streaming()`` and one reused output array, as the pipeline and
+the command line stream a shot; split into right-hand sides, back-substitution and placement)
+and peak memory; the memory-bandwidth floor of the back-substitution and the ratio to it: the
+factor the solver actually uses (the CHOLMOD factor itself when the solver calls CHOLMOD through
+ctypes, ``solver/cholmod.py``: simplicial, its exact nonzeros; with cholespy's own API, CHOLMOD's
+symbolic analysis of the same matrix run through ctypes: its ordering, the exact nonzeros of L
+and the entries supernodes would store), bytes streamed per frame = 2 sweeps x (8 bytes per stored entry + 4 per
 row index) / frames per right-hand-side block (``RHS_BLOCK`` / 3), at the measured copy
 bandwidth; with another backend no floor is printed.
 
@@ -239,8 +241,12 @@ def _floor(solver):
     """The memory-bandwidth floor of the back-substitution for the factor the solver uses: its
     stored values (8 bytes) and row indices (4 bytes) streamed twice (L, then L^T) per block of
     RHS_BLOCK right-hand-side columns (RHS_BLOCK / 3 frames), at the measured copy bandwidth."""
-    from deformation_transfer.solver.sparse import RHS_BLOCK
-    size = cholmod_factor_size(solver._split.K_ff) if solver.backend == "cholespy" else None
+    from deformation_transfer.solver.sparse import RHS_BLOCK, BackgroundFactor
+    factor = solver._factor.result() if isinstance(solver._factor, BackgroundFactor) else solver._factor
+    if hasattr(factor, "factor_size"):  # CHOLMOD through ctypes (solver/cholmod.py): its own factor
+        size = factor.factor_size()
+    else:
+        size = cholmod_factor_size(solver._split.K_ff) if solver.backend == "cholespy" else None
     if size is None:
         return {}
     per_block = RHS_BLOCK / 3                          # frames per right-hand-side block
@@ -270,14 +276,20 @@ def child_transfer(size, mode, corr_path, frames, floor):
         solver.timings.pop(k, None)
     batch = 8                         # frames stream: memory does not grow with their number
     t_frames = 0.0
-    for s0 in range(0, frames, batch):
-        X = linear_blend_skin(src.vertices, src.weights, anim.deform_matrices[s0:s0 + batch])
-        t1 = time.perf_counter()
-        Y = solver.transfer(X)
-        t_frames += time.perf_counter() - t1
-        assert np.isfinite(Y).all()
-        del X, Y
-    res = {"setup_s": setup, "factor_s": solver.timings["factor"], "backend": solver.backend,
+    out = np.empty((batch, len(tgt.vertices), 3))  # one output buffer for every batch, as a
+    with solver.streaming():                       # streaming caller (pipeline, CLI) uses it
+        for s0 in range(0, frames, batch):
+            X = linear_blend_skin(src.vertices, src.weights, anim.deform_matrices[s0:s0 + batch])
+            t1 = time.perf_counter()
+            Y = solver.transfer(X, out=out[:len(X)])
+            t_frames += time.perf_counter() - t1
+            assert np.isfinite(Y).all()
+            del X, Y
+    from deformation_transfer.solver.sparse import BackgroundFactor
+    factor = solver._factor.result() if isinstance(solver._factor, BackgroundFactor) else solver._factor
+    threads = getattr(factor, "threads", None)   # set by the ctypes CHOLMOD factor only
+    res = {"setup_s": setup, "factor_s": solver.timings["factor"],
+           "backend": solver.backend + (f", CHOLMOD via ctypes, {threads} solve threads" if threads else ""),
            "build_s": solver.timings["build"], "prepare_s": solver.timings["prepare"],
            "per_frame": t_frames / frames,
            "rhs": solver.timings.get("rhs", 0.0) / frames,

@@ -6,6 +6,7 @@ the last step.
 """
 from __future__ import annotations
 
+import contextlib
 import time
 
 import numpy as np
@@ -457,10 +458,13 @@ def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sin
     to_local[:3, :3] = np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world)[:3, :3])
     step = batch_frames(n, nt, len(frames))
     buffer = np.empty((min(step, len(frames)), n, 3))
+    solved = np.empty((min(step, len(frames)), len(inputs.Vt), 3))  # reused by every batch
     solver, core_timings = None, {}
     # no live-preview solve for the source frames the job steps through; one reader scene for all
-    # the batches (removed when the job ends, fails or is cancelled)
-    with live_guard.paused(), geometry.frame_reader(scene, view_layer, src, "source") as reader:
+    # the batches (removed when the job ends, fails or is cancelled); the solver keeps its
+    # scratch from batch to batch (streaming) and frees it when the job ends
+    with live_guard.paused(), geometry.frame_reader(scene, view_layer, src, "source") as reader, \
+            contextlib.ExitStack() as stack:
         for b0 in range(0, len(frames), step):
             batch = frames[b0:b0 + step]
             share = (b0, len(batch), len(frames))
@@ -472,12 +476,13 @@ def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sin
             times["read_frames_s"] += time.perf_counter() - tr
             if solver is None:  # factor once, after the first batch was read
                 solver, times["factor_s"] = yield Work(inputs.factor, "Factoring")
+                stack.enter_context(solver.streaming())
                 recheck_counts(settings, src, tgt, n, nt)
 
             def solve(progress, X=X, share=share):
                 t1 = time.perf_counter()
                 sub = lambda f, m="": progress(0.1 + 0.8 * (share[0] + f * share[1]) / share[2], m)  # noqa: E731
-                return solver.transfer(X, progress=sub), time.perf_counter() - t1
+                return solver.transfer(X, progress=sub, out=solved[:len(X)]), time.perf_counter() - t1
             world_rel, dt = yield Work(solve, "Solving transfer")
             times["solve_s"] += dt
             core_timings.update(solver.timings)

@@ -392,23 +392,27 @@ def _transfer_batches(args, rep, solver, frames, batch, staged, obj_tmps, faces,
     from ..fileio import FileFormatError, write_obj
     k = len(frames)
     report = rep.callback("transfer")
-    for start in range(0, k, batch):
-        stop = min(k, start + batch)
-        with rep.phase("read"):
-            X = frames[start:stop]
-        with rep.phase("solve"):
-            def progress(fraction, message="", start=start, kb=stop - start):
-                done = start + int(round(float(fraction) * kb))
-                report(done / k, f"solved frame {done} of {k}")
-            result = solver.transfer(X, progress=progress)
-        if not np.isfinite(result).all():  # the solver guarantees this; never write NaN
-            raise FileFormatError("the transfer produced non-finite coordinates")
-        with rep.phase("write"):
-            for j, tmp in enumerate(obj_tmps[start:stop]):
-                staged.write(tmp, lambda t, Y=result[j]: write_obj(t, Y, faces_text=faces))
-            if pc2 is not None:
-                _pc2_step(args.pc2, lambda: pc2.write(result))
-        del X, result
+    # one output array for every batch, and the solver's scratch kept between them (streaming):
+    # after the first batch no solve touches new memory; both are written out before the next
+    solved = np.empty((min(batch, k), solver.n, 3))
+    with solver.streaming():
+        for start in range(0, k, batch):
+            stop = min(k, start + batch)
+            with rep.phase("read"):
+                X = frames[start:stop]
+            with rep.phase("solve"):
+                def progress(fraction, message="", start=start, kb=stop - start):
+                    done = start + int(round(float(fraction) * kb))
+                    report(done / k, f"solved frame {done} of {k}")
+                result = solver.transfer(X, progress=progress, out=solved[:stop - start])
+            if not np.isfinite(result).all():  # the solver guarantees this; never write NaN
+                raise FileFormatError("the transfer produced non-finite coordinates")
+            with rep.phase("write"):
+                for j, tmp in enumerate(obj_tmps[start:stop]):
+                    staged.write(tmp, lambda t, Y=result[j]: write_obj(t, Y, faces_text=faces))
+                if pc2 is not None:
+                    _pc2_step(args.pc2, lambda: pc2.write(result))
+            del X, result
 
 
 def _finish_transfer(args, rep, src, tgt, corr, solver, outs, written, identity) -> int:

@@ -252,7 +252,10 @@ def factorize(A, backend="auto", positions=None, refactored=False):
         return _EmptyFactor()
     if backend == "multifrontal":
         return MultifrontalFactor(A, positions)
-    return CholespyFactor(A) if backend == "cholespy" else SuperLUFactor(A)
+    if backend == "cholespy":
+        from . import cholmod  # the same CHOLMOD without cholespy's GIL, where its library checks out
+        return cholmod.CholmodFactor(A) if cholmod.library() is not None else CholespyFactor(A)
+    return SuperLUFactor(A)
 
 
 class FixedFreeSplit:

@@ -16,6 +16,7 @@ coordinate is a right-hand-side column of one batched back-substitution. Each co
 component has one vertex fixed internally (so the matrix is never singular) and is then translated so
 that its area-weighted centroid moves like the centroid of the source triangles paired with it.
 """
+import contextlib
 import os
 import threading
 import time
@@ -284,6 +285,7 @@ class _TransferSystem:
         self._source_rhs_ready = False
         self._work = _Workspace()
         self._work_helper = _Workspace()  # the right-hand sides' second thread
+        self._streaming = 0  # depth of streaming() contexts: scratch kept between transfer() calls
 
     # ----------------------------------------------------------------- inputs
     def _setup_source(self, source_vertices, source_triangles):
@@ -909,20 +911,30 @@ class _TransferSystem:
         d = self._D @ (Xs - self.source_vertices).transpose(1, 0, 2).reshape(len(self.source_vertices), 3 * k)
         return self.motion_scale * d.reshape(self.n_components, k, 3).transpose(1, 0, 2)
 
-    def transfer(self, source_frames, pinned_positions=None, progress=None):
+    def transfer(self, source_frames, pinned_positions=None, progress=None, out=None):
         """Target vertices (k, n, 3) for posed source vertices (k, n_s, 3) (or (n_s, 3) -> (n, 3)).
 
         The source gradients are taken from the source reference mesh; each target component follows
         the centroid motion of the source triangles it is paired with. ``progress(fraction, message)``
-        is called per batch and may raise to cancel.
+        is called per batch and may raise to cancel. ``out``: an optional C-contiguous float64
+        array of the result's shape the frames are written into (and returned): a caller that
+        streams a long shot batch by batch reuses one, so no batch touches new memory (a first
+        write to fresh pages costs more than the placement itself on a large target).
         """
-        return self._transfer(source_frames, pinned_positions, progress)
+        return self._transfer(source_frames, pinned_positions, progress, out)
 
-    def _transfer(self, source_frames, pinned_positions=None, progress=None):
+    def _transfer(self, source_frames, pinned_positions=None, progress=None, out=None):
         self._prepare_source_rhs()
         self._release_setup_arrays()
         Xs, single = self._checked_source_frames(source_frames)
-        X = np.empty((len(Xs), self.n, 3))
+        shape = (len(Xs), self.n, 3)
+        if out is None:
+            X = np.empty(shape)
+        else:
+            X = out[None] if single else out
+            if X.shape != shape or X.dtype != np.float64 or not X.flags.c_contiguous:
+                raise MeshError(f"out must be a C-contiguous float64 array of shape "
+                                f"{shape[1:] if single else shape}, got {np.shape(out)}")
         done = [0]
 
         def pins(start, kb):
@@ -938,7 +950,8 @@ class _TransferSystem:
         self._batch = self._frames_per_batch()
         starts = range(0, len(Xs), self._batch)
         try:
-            # cholespy holds the GIL in its solves: a second thread would only add hand-overs
+            # cholespy's own solve holds the GIL, and the CHOLMOD factor (solver/cholmod.py) already
+            # solves on both cores: a second thread here would only add hand-overs
             if len(starts) < 2 or self._factor.name != "superlu":
                 for start in starts:
                     kb = min(self._batch, len(Xs) - start)  # b: reused (the solve is done with
@@ -949,9 +962,36 @@ class _TransferSystem:
             else:
                 self._pipelined(Xs, starts, pins, place)
         finally:  # the batches of one call share the scratch; a kept solver holds no large one
-            for work in (self._work, self._work_helper):
-                work.drop_large(_KEEP_SCRATCH_BYTES)
+            if not self._streaming:
+                self._drop_scratch()
+        if out is not None:
+            return out
         return X[0] if single else X
+
+    @contextlib.contextmanager
+    def streaming(self):
+        """Context for a caller that calls :meth:`transfer` batch after batch (a long shot): the
+        batches' scratch (right-hand sides, unknowns, stacked source rows, the factor's solve
+        buffers) is kept from one call to the next instead of freed after each, and freed on
+        exit. With ``transfer(..., out=buffer)`` reusing one output array, no batch after the
+        first touches new memory (at 1.4M target vertices first writes to fresh pages cost more
+        than the placement and the right-hand sides themselves)."""
+        self._streaming += 1
+        try:
+            yield self
+        finally:
+            self._streaming -= 1
+            if not self._streaming:
+                self._drop_scratch()
+
+    def _drop_scratch(self):
+        """Free the scratch arrays of at least ``_KEEP_SCRATCH_BYTES`` (also the factor's)."""
+        for work in (self._work, self._work_helper):
+            work.drop_large(_KEEP_SCRATCH_BYTES)
+        factor = self._factor.result() if isinstance(self._factor, BackgroundFactor) \
+            and self._factor.ready else self._factor
+        if getattr(factor, "workspace_bytes", lambda: 0)() >= _KEEP_SCRATCH_BYTES:
+            factor.drop_workspace()
 
     def _frames_per_batch(self):
         """Frames per batch of :meth:`transfer`: one (unknowns, 3k) array within ``_BATCH_BYTES``
