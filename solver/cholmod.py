@@ -140,6 +140,15 @@ def library():
         return _lib or None
 
 
+class _Memory:
+    """A (read-only use) numpy view of CHOLMOD-owned doubles, by the array interface (no ctypes
+    types or casts made per call, so no garbage left for the cycle collector)."""
+
+    def __init__(self, address, shape):
+        self.__array_interface__ = {"data": (address, False), "shape": shape, "typestr": "<f8",
+                                    "version": 3}
+
+
 class _Slot:
     """One thread's CHOLMOD state: its ``common`` and the solve's workspaces (X, Y, E handles,
     allocated and reused by ``cholmod_solve2``), and its copy of the right-hand sides in
@@ -165,11 +174,10 @@ class _Slot:
                                      ctypes.byref(self.Y), ctypes.byref(self.E), self.common)
         if not ok or not self.X:
             raise MemoryError("CHOLMOD could not allocate the back-substitution's workspace")
-        X = ctypes.cast(self.X, ctypes.POINTER(_Dense)).contents
+        X = _Dense.from_address(self.X.value)  # not ctypes.cast: its result holds a reference cycle
         if (X.nrow, X.ncol, X.d) != (n, w, n):
             raise MeshError("CHOLMOD returned a solution of an unexpected shape")
-        sol = np.ctypeslib.as_array(ctypes.cast(X.x, ctypes.POINTER(ctypes.c_double)), (w, n))
-        out[...] = sol.T
+        out[...] = np.asarray(_Memory(X.x, (w, n))).T
 
     def drop_workspace(self):
         self.B = None
@@ -296,8 +304,7 @@ class CholmodFactor:
             total += slot.B.nbytes if slot.B is not None else 0
             for h in (slot.X, slot.Y):
                 if h:
-                    d = ctypes.cast(h, ctypes.POINTER(_Dense)).contents
-                    total += 8 * d.nzmax
+                    total += 8 * _Dense.from_address(h.value).nzmax
         return total
 
     def drop_workspace(self):
