@@ -30,8 +30,9 @@ _SIMPLICIAL, _AMD, _GIVEN = 0, 2, 1
 _SYS_A = 0        # CHOLMOD_A: solve A x = b (permutations included)
 _REAL = 1         # CHOLMOD_REAL
 _PASS = 4         # columns CHOLMOD's simplicial solve takes per sweep of the factor
-#: columns a thread solves per call at most (its buffers: 2 x n x this x 8 bytes, plus CHOLMOD's 4 x n)
-_THREAD_BLOCK = 8
+#: columns a thread solves per CHOLMOD call (one sweep; its buffers: 2 x n x this x 8 bytes, plus
+#: CHOLMOD's 4 x n)
+_THREAD_BLOCK = 4
 #: below this many unknowns x columns a call stays on one thread (a thread costs more than it saves)
 _THREAD_MIN = 200_000
 
@@ -117,6 +118,7 @@ def _load():
                           ("cholmod_factorize", ctypes.c_int, [vp, vp, vp]),
                           ("cholmod_solve2", ctypes.c_int, [ctypes.c_int, vp, vp, vp, vp, vp, vp, vp, vp]),
                           ("cholmod_free_factor", ctypes.c_int, [vp, vp]),
+                          ("cholmod_free_work", ctypes.c_int, [vp]),
                           ("cholmod_free_dense", ctypes.c_int, [vp, vp])):
         f = getattr(lib, fn)
         f.restype, f.argtypes = res, args
@@ -206,34 +208,40 @@ class CholmodFactor:
         if self._lib is None:
             raise RuntimeError("CHOLMOD is not usable through ctypes here (see solver.cholmod.library)")
         A = sp.csc_matrix(A)
-        if not A.has_sorted_indices:
-            A = A.sorted_indices()
-        self.n = A.shape[0]
-        col = np.repeat(np.arange(self.n, dtype=np.int64), np.diff(A.indptr))
-        lower = A.indices >= col
-        self._lower = np.flatnonzero(lower)
-        counts = np.bincount(col[lower], minlength=self.n)
-        self._p = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
-        self._i = A.indices[lower].astype(np.int32)
+        self._A = A if A.has_sorted_indices else A.sorted_indices()  # a reference when the caller's
+        self.n = A.shape[0]                                          # is CSC and sorted: no copy
         self.threads = max(1, min(2, os.cpu_count() or 1) if threads is None else int(threads))
         self._lock = threading.Lock()
         self._slots = [_Slot(self._lib) for _ in range(self.threads)]
         c = _Common.from_buffer(self._slots[0].common)
         c.supernodal, c.final_ll = _SIMPLICIAL, 1   # what cholespy 2.2 makes; see the module docstring
         self._L = None
-        x = np.ascontiguousarray(A.data[self._lower], dtype=np.float64)
-        self._L = self._lib.cholmod_analyze(ctypes.byref(self._sparse(x)), self._slots[0].common)
+        lower = self._lower_part(self._A.data)
+        self._L = self._lib.cholmod_analyze(ctypes.byref(lower[0]), self._slots[0].common)
         if not self._L or self._L.contents.n != self.n:
             self._L = None
             raise MemoryError("CHOLMOD could not analyse the system")
-        self._factorize(x)
+        self._factorize(lower)
 
-    def _sparse(self, x):
-        return _Sparse(self.n, self.n, len(x), self._p.ctypes.data, self._i.ctypes.data, None,
-                       x.ctypes.data, None, -1, 0, _REAL, 0, 1, 1)  # lower part, int, double, sorted, packed
+    def _lower_part(self, data):
+        """``(cholmod_sparse, its arrays)``: the lower triangle of the pattern with values from
+        ``data`` (aligned with ``A.data``); the arrays must outlive every use of the struct."""
+        A = self._A
+        col = np.repeat(np.arange(self.n, dtype=np.int32), np.diff(A.indptr))
+        keep = A.indices >= col
+        p = np.zeros(self.n + 1, dtype=np.int32)
+        np.cumsum(np.bincount(col[keep], minlength=self.n), out=p[1:])
+        del col
+        i = np.ascontiguousarray(A.indices[keep], dtype=np.int32)
+        x = np.ascontiguousarray(np.asarray(data, dtype=np.float64)[keep])
+        struct = _Sparse(self.n, self.n, len(x), p.ctypes.data, i.ctypes.data, None, x.ctypes.data, None,
+                         -1, 0, _REAL, 0, 1, 1)  # lower part, int, double, sorted, packed
+        return struct, (p, i, x)
 
-    def _factorize(self, x):
-        ok = self._lib.cholmod_factorize(ctypes.byref(self._sparse(x)), self._L, self._slots[0].common)
+    def _factorize(self, lower):
+        common = self._slots[0].common
+        ok = self._lib.cholmod_factorize(ctypes.byref(lower[0]), self._L, common)
+        self._lib.cholmod_free_work(common)  # the analysis' and factorization's n-sized workspace
         F = self._L.contents
         if not ok and F.minor >= self.n:
             raise MemoryError("CHOLMOD could not allocate the factor")
@@ -242,7 +250,7 @@ class CholmodFactor:
 
     def refactor(self, data):
         with self._lock:
-            self._factorize(np.ascontiguousarray(np.asarray(data, dtype=np.float64)[self._lower]))
+            self._factorize(self._lower_part(data))
         return self
 
     def factor_size(self):
