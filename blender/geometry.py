@@ -157,21 +157,53 @@ def evaluated_vertices(obj, depsgraph, role: str = "source", out=None, shift=Non
     return affine_into(matrix_to_numpy(ob_eval.matrix_world), buf.reshape(n, 3), out, shift)
 
 
+#: fewest frames for which a reader of its own (``iter_frames`` without ``reader``) reads an
+#: armature-deformed object through its pose (``skinned.py``): the first frame is checked against a
+#: full evaluation, so reading one or two frames that way would cost more than it saves
+SKIN_MIN_FRAMES = 8
+
+
+class SceneReader:
+    """Frames of ``obj`` read by Blender's full evaluation in a reader scene ``(scene, view_layer)``
+    (``reading.reader_scene``): ``read(frame, out, shift)``; ``path`` = 'evaluation'."""
+    path, note = "evaluation", ""
+
+    def __init__(self, obj, role, scene, view_layer):
+        self.obj, self.role, self.scene, self.view_layer = obj, role, scene, view_layer
+        self._scratch = np.empty(len(obj.data.vertices) * 3, dtype=np.float32)
+
+    def read(self, frame, out, shift=None):
+        self.scene.frame_set(int(frame))
+        return evaluated_vertices(self.obj, self.view_layer.depsgraph, self.role, out=out, shift=shift,
+                                  scratch=self._scratch)
+
+
 @contextlib.contextmanager
-def frame_reader(scene, view_layer, obj, role: str = "source"):
-    """Context manager for a job that reads ``obj`` batch by batch: ``(temporary scene, its view
-    layer)`` (``reading.reader_scene``, made once for all the batches and removed on exit, error or
+def frame_reader(scene, view_layer, obj, role: str = "source", frames=None):
+    """Context manager for a job that reads ``obj`` batch by batch: a reader (``read(frame, out,
+    shift)``, made once for all the batches; its temporary scenes are removed on exit, error or
     cancel) when ``obj`` can be read apart, else None (read in the user's scene). Pass it to
     :func:`iter_frames` as ``reader``: a new reader scene per batch would build its depsgraph and
     evaluate the object from nothing again (at 700,000 vertices 70-130 ms a batch, 2-3 ms at
-    22,000: the add-on's share of reading would grow with the mesh)."""
-    from . import reading
+    22,000: the add-on's share of reading would grow with the mesh).
+
+    An object deformed by plain armature skinning is read through its pose
+    (``skinned.SkinnedReader``, checked against Blender on its first frame) unless ``frames`` (the
+    number the job reads; None: many) is below :data:`SKIN_MIN_FRAMES`; anything else by Blender's
+    full evaluation (:class:`SceneReader`). The reader's ``path`` says which."""
+    from . import reading, skinned
     if not reading.can_isolate(obj):
         yield None
         return
     _check_evaluated(obj, view_layer, role)
-    with reading.reader_scene(scene, obj) as reader:
-        yield reader
+
+    def full_reader(stack):
+        return SceneReader(obj, role, *stack.enter_context(reading.reader_scene(scene, obj)))
+    with contextlib.ExitStack() as stack:
+        reader = None
+        if frames is None or frames >= SKIN_MIN_FRAMES:
+            reader = skinned.skinned_reader(stack, scene, obj, role, full_reader)
+        yield reader if reader is not None else full_reader(stack)
 
 
 def _check_evaluated(obj, view_layer, role):
@@ -188,28 +220,27 @@ def iter_frames(scene, view_layer, obj, frames, role: str = "source", out=None, 
     ``(index, world vertices (n,3))``.  The caller restores the scene frame afterwards
     (see :func:`read_frames`). ``out`` ``(len(frames), n, 3)`` float64: frame ``i`` is written into
     ``out[i]`` (and ``out[i]`` yielded); ``shift`` ``(3,)`` is subtracted from every frame;
-    ``reader``: the job's :func:`frame_reader` (None: a reader scene of this call's own when the
+    ``reader``: the job's :func:`frame_reader` (None: a reader of this call's own when the
     object can be read apart)."""
     from . import reading
-    scratch = np.empty(len(obj.data.vertices) * 3, dtype=np.float32)
-
-    def read(i, depsgraph):
-        return evaluated_vertices(obj, depsgraph, role, out=None if out is None else out[i], shift=shift,
-                                  scratch=scratch)
-    if reader is not None or reading.can_isolate(obj):  # only what the job reads is evaluated (reading.py)
-        with contextlib.nullcontext(reader) if reader is not None else frame_reader(
-                scene, view_layer, obj, role) as (tmp, tmp_layer):
-            for i, f in enumerate(frames):
-                tmp.frame_set(int(f))
-                yield i, read(i, tmp_layer.depsgraph)
+    n = len(obj.data.vertices)
+    if reader is None and reading.can_isolate(obj):  # only what the job reads is evaluated (reading.py)
+        with frame_reader(scene, view_layer, obj, role, frames=len(frames)) as own:
+            yield from iter_frames(scene, view_layer, obj, frames, role, out, shift, own)
         return
+    if reader is not None:
+        for i, f in enumerate(frames):
+            yield i, reader.read(f, np.empty((n, 3)) if out is None else out[i], shift)
+        return
+    scratch = np.empty(n * 3, dtype=np.float32)
     for i, f in enumerate(frames):
         scene.frame_set(int(f))
         depsgraph = view_layer.depsgraph if view_layer is not None else None
         if depsgraph is None:
             import bpy
             depsgraph = bpy.context.evaluated_depsgraph_get()
-        yield i, read(i, depsgraph)
+        yield i, evaluated_vertices(obj, depsgraph, role, out=None if out is None else out[i], shift=shift,
+                                    scratch=scratch)
 
 
 def read_frames(scene, obj, frames, progress=None, view_layer=None, role: str = "source") -> np.ndarray:

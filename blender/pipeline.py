@@ -460,7 +460,8 @@ def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sin
     solver, core_timings = None, {}
     # no live-preview solve for the source frames the job steps through; one reader scene for all
     # the batches (removed when the job ends, fails or is cancelled)
-    with live_guard.paused(), geometry.frame_reader(scene, view_layer, src, "source") as reader:
+    with live_guard.paused(), geometry.frame_reader(scene, view_layer, src, "source",
+                                                    frames=len(frames)) as reader:
         for b0 in range(0, len(frames), step):
             batch = frames[b0:b0 + step]
             share = (b0, len(batch), len(frames))

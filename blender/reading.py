@@ -21,7 +21,7 @@ SIMULATION_MODIFIERS = frozenset({'CLOTH', 'SOFT_BODY', 'FLUID', 'DYNAMIC_PAINT'
                                   'COLLISION', 'NODES', 'EXPLODE', 'OCEAN', 'SURFACE'})
 
 
-def _reads_a_scene(idb) -> bool:
+def reads_a_scene(idb) -> bool:
     """A driver of ``idb`` reads a property of a Scene (its frame would not follow the reader's)."""
     adt = idb.animation_data if idb is not None else None
     if adt is None:
@@ -41,7 +41,7 @@ def can_isolate(obj) -> bool:
     if any(m.type in SIMULATION_MODIFIERS for m in obj.modifiers):
         return False
     data = obj.data
-    return not (_reads_a_scene(obj) or _reads_a_scene(data) or _reads_a_scene(data.shape_keys))
+    return not (reads_a_scene(obj) or reads_a_scene(data) or reads_a_scene(data.shape_keys))
 
 
 @contextlib.contextmanager
