@@ -19,7 +19,10 @@ first run's keys by their mark and replaces them (what pressing Transfer again d
 What it prints, per size and run: the job's phases in seconds and in ns per vertex per frame --
 read (the source frames: frame change, armature evaluation, ``foreach_get``; per source vertex;
 split into Blender's own evaluation -- ``frame_set`` over the same frames in the job's reader
-scene, timed apart after the runs -- and the add-on's part, the rest),
+scene, timed apart after the runs -- and the add-on's part, the rest; the path the reader took is
+printed: 'skinning' when the source is read through its pose, ``blender/skinned.py``, where
+Blender's part is the rig's evaluation and the add-on's the skinning, the weights' bulk read and
+the first frame's check; 'evaluation' otherwise, where Blender's part is the Armature modifier's),
 inputs (reference meshes, stored correspondence and its checks; once per job), solve (factor +
 48 back-substitutions; per target vertex), write (removing the previous keys, creating the keys,
 their data, the ownership mark, the F-curves; per target vertex) -- and the peak resident memory
@@ -91,19 +94,24 @@ def _scene(size, frames):
 
 
 def _blender_evaluation(scene, src, frames, repeats=2):
-    """Seconds Blender itself takes to evaluate the source over the frames (``frame_set`` in the
-    job's temporary reader scene, nothing read out): the part of "read frames" that is the
-    Armature modifier's own work, outside the add-on. Best of ``repeats``."""
-    from deformation_transfer.blender import reading
+    """Seconds Blender itself takes over the frames in the job's reader (``frame_set`` in its
+    temporary scene, nothing read out) and the reader's path: 'evaluation' (the scene holds the
+    source: the Armature modifier's work) or 'skinning' (it holds the armature: the pose's
+    evaluation only; ``blender/skinned.py``). Best of ``repeats``."""
+    import bpy
+    import numpy as np
+
+    from deformation_transfer.blender import geometry
     best = float("inf")
-    with reading.reader_scene(scene, src) as (tmp, _layer):
-        tmp.frame_set(frames)
+    with geometry.frame_reader(scene, bpy.context.view_layer, src) as reader:
+        reader.read(1, np.empty((len(src.data.vertices), 3)))  # (the skinning path checks its first frame)
+        reader.scene.frame_set(frames)
         for _ in range(repeats):
             t0 = time.perf_counter()
             for f in range(1, frames + 1):
-                tmp.frame_set(f)
+                reader.scene.frame_set(f)
             best = min(best, time.perf_counter() - t0)
-    return best
+        return best, reader.path
 
 
 def _phase_repeats(scene, src, tgt, frames, result, repeats=3):
@@ -176,7 +184,7 @@ def child(size, frames, profile):
             buf = io.StringIO()
             pstats.Stats(prof, stream=buf).sort_stats("cumulative").print_stats(35)
             print(buf.getvalue(), file=sys.stderr)
-    out["eval_s"] = _blender_evaluation(scene, src, frames)
+    out["eval_s"], out["path"] = _blender_evaluation(scene, src, frames)
     out["repeats"] = _phase_repeats(scene, src, tgt, frames, last)
     del last
     out["process_peak"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
@@ -222,7 +230,8 @@ def main():
         results.append(res)
         ns, nt, k = res["n_src"], res["n_tgt"], res["frames"]
         print(f"{ns:,} source / {nt:,} target vertices (scene built in {res['build_s']:.1f} s; "
-              f"process peak {res['process_peak'] / 2 ** 30:.2f} GiB)", flush=True)
+              f"process peak {res['process_peak'] / 2 ** 30:.2f} GiB); source read by "
+              f"{res.get('path', 'evaluation')}", flush=True)
         ev = 1e9 * res["eval_s"] / (ns * k)
         for run in res["runs"]:
             rd, inp, sv, wr = _phases(run["timings"])
@@ -252,7 +261,8 @@ def main():
             ea = 1e9 * lo["eval_s"] / (lo["n_src"] * lo["frames"])
             eb = 1e9 * hi["eval_s"] / (hi["n_src"] * hi["frames"])
             line(f"  of which the add-on's reading ({run})", a - ea, b - eb, lo["n_src"], hi["n_src"])
-        print(f"  (Blender's own evaluation of the Armature modifier: {eb:.1f} vs {ea:.1f} ns/vertex/frame, "
+        print(f"  (Blender's own evaluation in the reader ({hi.get('path', 'evaluation')} at {hi['n_src']:,}, "
+              f"{lo.get('path', 'evaluation')} at {lo['n_src']:,}): {eb:.1f} vs {ea:.1f} ns/vertex/frame, "
               f"{eb / ea:.2f}x)", flush=True)
         for run in ("first", "re-run"):
             line(f"write keys ({run})", per_vf(lo, 3, "n_tgt", run), per_vf(hi, 3, "n_tgt", run),

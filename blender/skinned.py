@@ -195,6 +195,7 @@ class SkinnedReader:
         basis = _matrix(obj.matrix_basis)
         self._basis = _matrix(obj.matrix_parent_inverse) @ basis if self._parented else basis
         self._tmp, self._layer = stack.enter_context(reading.reader_scene(scene, arm))
+        self.scene = self._tmp  # (the reader scene: only the armature)
         self._checked = False
 
     def _matrices(self, shift):
@@ -260,5 +261,5 @@ def skinned_reader(stack, scene, obj, role, full_reader):
         return None
     try:
         return SkinnedReader(stack, scene, obj, arm, role, full_reader)
-    except RuntimeError:  # (the weights' evaluation failed: Blender's own path)
-        return None
+    except (RuntimeError, KeyError, AttributeError, TypeError, ValueError):
+        return None  # (the weights' bulk read failed, e.g. a node API of another release: Blender's path)
