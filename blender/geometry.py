@@ -162,6 +162,13 @@ def evaluated_vertices(obj, depsgraph, role: str = "source", out=None, shift=Non
 #: full evaluation, so reading one or two frames that way would cost more than it saves
 SKIN_MIN_FRAMES = 8
 
+#: fewest vertices for which an armature-deformed object is read through its pose: the skinning
+#: costs ~40 ns a vertex and frame at any size plus its one-offs (the weights' bulk read, the first
+#: frame's check: ~0.4 microseconds a vertex a job); Blender's Armature modifier costs ~30 at
+#: 22,000 vertices, where its working set stays in the caches, and 55-65 at 700,000
+#: (bench/bench_blender_scale.py)
+SKIN_MIN_VERTICES = 100_000
+
 
 class SceneReader:
     """Frames of ``obj`` read by Blender's full evaluation in a reader scene ``(scene, view_layer)``
@@ -187,10 +194,11 @@ def frame_reader(scene, view_layer, obj, role: str = "source", frames=None):
     evaluate the object from nothing again (at 700,000 vertices 70-130 ms a batch, 2-3 ms at
     22,000: the add-on's share of reading would grow with the mesh).
 
-    An object deformed by plain armature skinning is read through its pose
-    (``skinned.SkinnedReader``, checked against Blender on its first frame) unless ``frames`` (the
-    number the job reads; None: many) is below :data:`SKIN_MIN_FRAMES`; anything else by Blender's
-    full evaluation (:class:`SceneReader`). The reader's ``path`` says which."""
+    An object of at least :data:`SKIN_MIN_VERTICES` vertices deformed by plain armature skinning is
+    read through its pose (``skinned.SkinnedReader``, checked against Blender on its first frame)
+    unless ``frames`` (the number the job reads; None: many) is below :data:`SKIN_MIN_FRAMES`;
+    anything else by Blender's full evaluation (:class:`SceneReader`). The reader's ``path`` says
+    which."""
     from . import reading, skinned
     if not reading.can_isolate(obj):
         yield None
@@ -201,7 +209,7 @@ def frame_reader(scene, view_layer, obj, role: str = "source", frames=None):
         return SceneReader(obj, role, *stack.enter_context(reading.reader_scene(scene, obj)))
     with contextlib.ExitStack() as stack:
         reader = None
-        if frames is None or frames >= SKIN_MIN_FRAMES:
+        if (frames is None or frames >= SKIN_MIN_FRAMES) and len(obj.data.vertices) >= SKIN_MIN_VERTICES:
             reader = skinned.skinned_reader(stack, scene, obj, role, full_reader)
         yield reader if reader is not None else full_reader(stack)
 

@@ -39,14 +39,14 @@ def _matrix(m) -> np.ndarray:
 
 
 def _rest_positions(mesh) -> np.ndarray:
-    """The mesh's own vertex coordinates ``(n, 3)`` float64 (its ``position`` attribute)."""
+    """The mesh's own vertex coordinates ``(n, 3)`` float32 (its ``position`` attribute)."""
     buf = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
     attr = mesh.attributes.get("position")
     if attr is not None and attr.domain == 'POINT' and attr.data_type == 'FLOAT_VECTOR':
         attr.data.foreach_get("vector", buf)
     else:
         mesh.vertices.foreach_get("co", buf)
-    return buf.reshape(-1, 3).astype(np.float64)
+    return buf.reshape(-1, 3)
 
 
 def _animated(idb) -> bool:
@@ -241,7 +241,9 @@ class SkinnedReader:
             full.close()
             raise
         diff = float(np.abs(blender - out).max()) if len(out) else 0.0
-        tol = CHECK_TOLERANCE * max(bounding_box_diagonal(blender), 1e-12)
+        # (the box of every 8th vertex: within the whole box, so the tolerance only gets stricter;
+        # the whole box's min/max over (n, 3) cost as much as the rest of the check)
+        tol = CHECK_TOLERANCE * max(bounding_box_diagonal(blender[::8]), 1e-12)
         if diff <= tol:
             full.close()
             return

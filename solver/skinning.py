@@ -29,6 +29,14 @@ MIN_CONTRIBUTION = 1e-4
 SKIN_ROWS = 2048
 
 
+try:  # scipy's CSR x dense kernel, called without the per-call checks and result allocation of
+    # ``csr @ dense`` (a block of 2048 rows takes ~50 microseconds; the wrapper adds ~15 and fresh
+    # memory); the public product is the fallback should a scipy release move it
+    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
+except ImportError:  # pragma: no cover
+    _csr_matvecs = None
+
+
 class SkinningWeights:
     """Normalised skinning weights of ``n_vertices`` vertices over ``n_bones`` bones.
 
@@ -37,9 +45,10 @@ class SkinningWeights:
     weights of 0 are ignored; entries of the same vertex and bone add up. A vertex whose weights of
     deforming bones sum to at most :data:`MIN_CONTRIBUTION` is not moved (``unmoved``).
 
-    Attributes: ``n``, ``n_bones``, ``unmoved`` ``(u,)`` int64 (sorted vertex indices), ``blocks``: a
-    list of ``(start, stop, csr)`` with ``csr`` the ``(stop - start, n_bones)`` rows of the
-    normalised weights (a ``scipy.sparse.csr_matrix``; the rows of unmoved vertices are empty).
+    Attributes: ``n``, ``n_bones``, ``nnz``, ``unmoved`` ``(u,)`` int64 (sorted vertex indices),
+    ``rows`` (vertices a block), ``blocks``: a list of ``(start, stop, indptr, indices, data)``, the
+    CSR arrays of the ``(stop - start, n_bones)`` rows of the normalised weights (float32, as
+    Blender's; ``indptr`` relative to the block; the rows of unmoved vertices are empty).
     """
 
     def __init__(self, n_vertices: int, vertices, bones, weights, n_bones: int, rows: int = SKIN_ROWS):
@@ -59,44 +68,77 @@ class SkinningWeights:
         self.unmoved = np.flatnonzero(~moved)
         keep = moved[v]
         v, b, w = v[keep], b[keep], w[keep] / contrib[v[keep]]
-        W = sp.csr_matrix((w, (v, b)), shape=(self.n, self.n_bones))
-        W.sum_duplicates()
-        self.rows = int(rows)
-        self.blocks = [(a, min(a + self.rows, self.n), W[a:a + self.rows]) for a in range(0, self.n, self.rows)]
+        # (scipy's COO -> CSR is a linear counting sort; duplicates stay, the product adds them)
+        W = sp.coo_matrix((w.astype(np.float32), (v, b)), shape=(self.n, max(self.n_bones, 1))).tocsr()
         self.nnz = int(W.nnz)
+        self.rows = int(rows)
+        ip = W.indptr
+        self.blocks = []
+        for a in range(0, self.n, self.rows):
+            e = min(a + self.rows, self.n)
+            s0, s1 = int(ip[a]), int(ip[e])
+            self.blocks.append((a, e, ip[a:e + 1] - ip[a], W.indices[s0:s1], W.data[s0:s1]))
 
 
 #: fewest blocks for which :func:`skin` works on two threads (the sparse products and ``einsum``
-#: release the GIL; a thread costs ~0.1 ms to start, a block ~0.1 ms to skin)
-THREAD_BLOCKS = 8
+#: release the GIL; measured: at 22,000 vertices (11 blocks) two threads cost more than one --
+#: 46 vs 39 ns a vertex -- at 700,000 less, 32 vs 38)
+THREAD_BLOCKS = 32
 
 
-def _skin_blocks(blocks, rest, Bflat, out):
-    for a, b, W in blocks:
-        M = W @ Bflat  # (rows, 12): each vertex's weighted sum of its bones' [t | R] columns
-        o = out[a:b]
-        # (rows, 3, 3) view of the blended R (M3[v, j, i] = R[i, j]): o_i = sum_j x_j R[i, j]
-        np.einsum("rj,rji->ri", rest[a:b], M[:, 3:].reshape(-1, 3, 3), out=o)
-        o += M[:, :3]
+def _skin_blocks(blocks, n_bones, rest, Bflat, offset, out):
+    """Skin ``blocks`` (of :class:`SkinningWeights`) of ``rest`` (float32) into ``out`` (float64):
+    blended ``[t | R]`` rows of 12 per vertex, float32 (relative to ``offset``, added in float64)."""
+    import scipy.sparse as sp
+    rows = max((b - a for a, b, *_ in blocks), default=0)
+    M = np.empty((rows, 12), dtype=np.float32)
+    o = np.empty((rows, 3), dtype=np.float32)
+    x = np.empty((rows, 3), dtype=np.float32)
+    flat = Bflat.reshape(-1)
+    for a, b, ip, ix, data in blocks:
+        r = b - a
+        m = M[:r]
+        if _csr_matvecs is not None:
+            m.fill(0.0)
+            _csr_matvecs(r, n_bones, 12, ip, ix, data, flat, m.reshape(-1))
+        else:  # pragma: no cover
+            m[...] = sp.csr_matrix((data, ix, ip), shape=(r, n_bones)) @ Bflat
+        xr = rest[a:b]
+        if xr.dtype != np.float32:
+            xr = x[:r]
+            xr[...] = rest[a:b]
+        # (r, 3, 3) view of the blended R (m3[v, j, i] = R[i, j]): o_i = sum_j x_j R[i, j]
+        oo = o[:r]
+        np.einsum("rj,rji->ri", xr, m[:, 3:].reshape(-1, 3, 3), out=oo)
+        oo += m[:, :3]
+        np.add(oo, offset, out=out[a:b])
 
 
 def skin(rest: np.ndarray, weights: SkinningWeights, bone_matrices: np.ndarray, out: np.ndarray,
          rest_matrix=None) -> np.ndarray:
-    """Deform ``rest`` ``(n, 3)`` float64 into ``out`` ``(n, 3)`` float64 (written in place,
-    returned): vertex ``i`` goes to ``sum_b w_ib B_b [x_i; 1]`` with ``B_b`` = ``bone_matrices``
-    ``(n_bones, 4, 4)`` (affine; only the top three rows are used) and ``w`` the normalised weights
-    of ``weights``; the unmoved vertices go through ``rest_matrix`` ``(4, 4)`` (None: the identity,
-    they keep their rest coordinates). Block by block of ``weights.rows`` vertices (the work per
-    vertex does not grow with ``n``), the blocks in two halves on two threads when there are at
-    least :data:`THREAD_BLOCKS` of them."""
+    """Deform ``rest`` ``(n, 3)`` (float32, as Blender stores it; or float64) into ``out`` ``(n, 3)``
+    float64 (written in place, returned): vertex ``i`` goes to ``sum_b w_ib B_b [x_i; 1]`` with
+    ``B_b`` = ``bone_matrices`` ``(n_bones, 4, 4)`` (affine; only the top three rows are used) and
+    ``w`` the normalised weights of ``weights``; the unmoved vertices go through ``rest_matrix``
+    ``(4, 4)`` (None: the identity, they keep their rest coordinates).
+
+    Computed in float32 like Blender's Armature modifier, relative to the mean of the bones'
+    translations (added back in float64, so a mesh far from the origin keeps its precision), block
+    by block of ``weights.rows`` vertices (the work per vertex does not grow with ``n``), the
+    blocks in two halves on two threads when there are at least :data:`THREAD_BLOCKS` of them."""
     import threading
     B = np.asarray(bone_matrices, dtype=np.float64)
     if B.shape != (weights.n_bones, 4, 4):
         raise ValueError(f"bone_matrices must be ({weights.n_bones}, 4, 4), got {B.shape}")
-    if rest.shape != (weights.n, 3) or out.shape != (weights.n, 3) or rest.dtype != np.float64:
-        raise ValueError("rest and out must be (n, 3) float64 for the weights' n vertices")
-    # a row of 12 per bone: the translation, then the columns of R ([t | R^T] flattened)
-    Bflat = np.concatenate([B[:, :3, 3], B[:, :3, :3].transpose(0, 2, 1).reshape(len(B), 9)], axis=1)
+    if rest.shape != (weights.n, 3) or out.shape != (weights.n, 3):
+        raise ValueError("rest and out must be (n, 3) for the weights' n vertices")
+    offset = B[:, :3, 3].mean(axis=0) if len(B) else np.zeros(3)
+    # a row of 12 per bone: the translation (less the offset), then the columns of R
+    Bflat = np.zeros((max(len(B), 1), 12), dtype=np.float32)
+    if len(B):
+        Bflat[:, :3] = B[:, :3, 3] - offset
+        Bflat[:, 3:] = B[:, :3, :3].transpose(0, 2, 1).reshape(len(B), 9)
+    nb = Bflat.shape[0]
     blocks = weights.blocks
     if len(blocks) >= THREAD_BLOCKS:
         half = len(blocks) // 2
@@ -104,19 +146,19 @@ def skin(rest: np.ndarray, weights: SkinningWeights, bone_matrices: np.ndarray, 
 
         def other():
             try:
-                _skin_blocks(blocks[half:], rest, Bflat, out)
+                _skin_blocks(blocks[half:], nb, rest, Bflat, offset, out)
             except BaseException as exc:  # (raised again on the caller's thread)
                 failed.append(exc)
         worker = threading.Thread(target=other, name="skinning", daemon=True)
         worker.start()
         try:
-            _skin_blocks(blocks[:half], rest, Bflat, out)
+            _skin_blocks(blocks[:half], nb, rest, Bflat, offset, out)
         finally:
             worker.join()
         if failed:
             raise failed[0]
     else:
-        _skin_blocks(blocks, rest, Bflat, out)
+        _skin_blocks(blocks, nb, rest, Bflat, offset, out)
     if len(weights.unmoved):
         R = np.eye(4) if rest_matrix is None else np.asarray(rest_matrix, dtype=np.float64)
         u = weights.unmoved

@@ -18,7 +18,9 @@ LENGTH = 4.5
 
 
 @pytest.fixture
-def scene():
+def scene(monkeypatch):
+    """The default scene, empty; the pose path taken at any mesh size (the rig is small)."""
+    monkeypatch.setattr(geometry, "SKIN_MIN_VERTICES", 0)
     S.reset()
     yield bpy.context.scene
     S.reset()
@@ -242,6 +244,20 @@ def test_a_failed_check_falls_back_to_blender_for_the_whole_job(scene, monkeypat
     for a, b in zip(got, want):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
     assert _user_state(scene) == before
+
+
+def test_small_meshes_and_few_frames_take_blenders_path(scene, monkeypatch):
+    """Below SKIN_MIN_VERTICES vertices, or for a read of fewer than SKIN_MIN_FRAMES frames, the
+    reader is Blender's full evaluation (cheaper there: the skinning's one-offs)."""
+    obj, _arm = rig()
+    with geometry.frame_reader(scene, bpy.context.view_layer, obj, frames=geometry.SKIN_MIN_FRAMES - 1) as r:
+        assert r.path == "evaluation"
+    monkeypatch.setattr(geometry, "SKIN_MIN_VERTICES", len(obj.data.vertices) + 1)
+    with geometry.frame_reader(scene, bpy.context.view_layer, obj) as r:
+        assert r.path == "evaluation"
+    monkeypatch.setattr(geometry, "SKIN_MIN_VERTICES", len(obj.data.vertices))
+    with geometry.frame_reader(scene, bpy.context.view_layer, obj) as r:
+        assert r.path == "skinning"
 
 
 def test_reader_scenes_go_on_error_and_on_close(scene):

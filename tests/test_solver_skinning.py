@@ -31,7 +31,8 @@ def _direct(rest, vertices, bones, weights, B, R):
 def test_skin_equals_the_per_vertex_formula(rows):
     """Unnormalised weights, several groups per vertex, groups naming no bone, zero weights, a
     duplicated (vertex, bone) entry, and vertices with no or too little weight (unmoved: they go
-    through the rest matrix) give Blender's per-vertex result; blocks of any size agree."""
+    through the rest matrix) give Blender's per-vertex result to float32 round-off; blocks of any
+    size agree."""
     rng = np.random.default_rng(3)
     n, nb = 300, 6
     rest = rng.standard_normal((n, 3))
@@ -50,7 +51,8 @@ def test_skin_equals_the_per_vertex_formula(rows):
     out = np.full((n, 3), np.nan)
     got = skinning.skin(rest, W, B, out, rest_matrix=R)
     assert got is out
-    np.testing.assert_allclose(out, _direct(rest, v, b, w, B, R), rtol=0, atol=1e-12)
+    # (float32 arithmetic, as Blender's: round-off ~1e-7 of the coordinates, ~3 here)
+    np.testing.assert_allclose(out, _direct(rest, v, b, w, B, R), rtol=0, atol=2e-6)
     assert set(W.unmoved) >= set(range(30))
     # without a rest matrix the unmoved vertices keep their coordinates
     skinning.skin(rest, W, B, out)
@@ -63,12 +65,24 @@ def test_identity_bones_leave_the_mesh_and_one_bone_moves_it_rigidly():
     rest = rng.standard_normal((n, 3))
     v = np.repeat(np.arange(n), 2)
     b = rng.integers(0, nb, len(v))
-    W = skinning.SkinningWeights(n, v, b, rng.random(len(v)) + 0.1, nb)
+    w = rng.random(len(v)) + 0.1
+    W = skinning.SkinningWeights(n, v, b, w, nb)
     out = np.empty((n, 3))
-    np.testing.assert_allclose(skinning.skin(rest, W, np.tile(np.eye(4), (nb, 1, 1)), out), rest, atol=1e-14)
+    np.testing.assert_allclose(skinning.skin(rest, W, np.tile(np.eye(4), (nb, 1, 1)), out), rest, atol=2e-6)
     A = _random_affine(rng, 1)[0]
     np.testing.assert_allclose(skinning.skin(rest, W, np.tile(A, (nb, 1, 1)), out), rest @ A[:3, :3].T + A[:3, 3],
-                               atol=1e-12)
+                               atol=5e-6)
+    # far from the origin (bones carrying the mesh 10 km away): still float32 round-off of the
+    # mesh's own size, not of its distance (the common translation is added in float64)
+    A[:3, 3] += [1e4, -2e4, 5e3]
+    B = np.tile(A, (nb, 1, 1))
+    B[:, :3, 3] += 0.01 * rng.standard_normal((nb, 3))
+    D = np.zeros((n, nb))
+    np.add.at(D, (v, b), w)
+    D /= D.sum(axis=1, keepdims=True)
+    want = np.einsum("vb,bij,vj->vi", D, B[:, :3, :3], rest) + D @ B[:, :3, 3]
+    np.testing.assert_allclose(skinning.skin(rest.astype(np.float32), W, B, out), want, rtol=0, atol=5e-6)
+
 
 
 def test_two_threads_give_the_one_thread_result(monkeypatch):
