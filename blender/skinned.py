@@ -31,6 +31,7 @@ GROUPS_PER_PASS = 16
 
 #: name of the temporary object and node group of :func:`vertex_group_weights`
 WEIGHTS_NAME = ".DT weights"
+_ATTRIBUTE = "dt_w"  # prefix of the point attributes it stores
 
 
 def _matrix(m) -> np.ndarray:
@@ -70,7 +71,7 @@ def skinning_armature(obj):
     if mod.type != 'ARMATURE' or not mod.show_viewport:
         return None
     arm = mod.object
-    if arm is None or arm.type != 'ARMATURE' or arm.data is None:
+    if arm is None or arm.type != 'ARMATURE' or arm.data is None or arm.pose is None:
         return None
     if (not mod.use_vertex_groups or mod.use_bone_envelopes or mod.use_deform_preserve_volume
             or mod.use_multi_modifier or mod.vertex_group):
@@ -85,6 +86,8 @@ def skinning_armature(obj):
             or reading.reads_a_scene(arm.data)):
         return None
     names = {g.name for g in obj.vertex_groups}
+    if any(nm.startswith(_ATTRIBUTE) for nm in names):  # (the weights' read stores such names)
+        return None
     for pb in arm.pose.bones:
         bone = pb.bone
         if pb.name in names and bone.use_deform and (bone.bbone_segments > 1 or bone.use_envelope_multiply):
@@ -116,7 +119,8 @@ def _temporary_weights_evaluator(scene, obj):
 
 
 def _store_groups(ng, names):
-    """Make ``ng`` copy the vertex groups ``names`` into float point attributes ``dt_w<i>``."""
+    """Make ``ng`` copy the vertex groups ``names`` into float point attributes ``dt_w<i>``
+    (:data:`_ATTRIBUTE`)."""
     ng.nodes.clear()
     gi, go = ng.nodes.new('NodeGroupInput'), ng.nodes.new('NodeGroupOutput')
     sock = gi.outputs[0]
@@ -126,7 +130,7 @@ def _store_groups(ng, names):
         na.inputs["Name"].default_value = name
         st = ng.nodes.new('GeometryNodeStoreNamedAttribute')
         st.data_type, st.domain = 'FLOAT', 'POINT'
-        st.inputs["Name"].default_value = f"dt_w{i}"
+        st.inputs["Name"].default_value = f"{_ATTRIBUTE}{i}"
         ng.links.new(sock, st.inputs["Geometry"])
         ng.links.new(na.outputs["Attribute"], st.inputs["Value"])
         sock = st.outputs["Geometry"]
@@ -152,7 +156,7 @@ def vertex_group_weights(scene, obj, groups):
             if mesh is None or len(mesh.vertices) != n:
                 raise RuntimeError("the weights' evaluation changed the vertex count")
             for i in range(len(part)):
-                mesh.attributes[f"dt_w{i}"].data.foreach_get("value", buf)
+                mesh.attributes[f"{_ATTRIBUTE}{i}"].data.foreach_get("value", buf)
                 nz = np.flatnonzero(buf)
                 vs.append(nz)
                 gs.append(np.full(len(nz), g0 + i, dtype=np.int64))
@@ -200,11 +204,10 @@ class SkinnedReader:
 
     def _matrices(self, shift):
         """Bone matrices ``(nb, 4, 4)`` from the mesh's local space to world space minus ``shift``,
-        and the matrix of the unmoved vertices."""
-        from .errors import BlenderInputError
+        and the matrix of the unmoved vertices; None when the reader did not evaluate the pose."""
         arm_eval = self.arm.evaluated_get(self._layer.depsgraph)
-        if not arm_eval.is_evaluated or len(arm_eval.pose.bones) != self._n_pose:
-            raise BlenderInputError(f"The armature '{self.arm.name}' of the {self.role} could not be evaluated")
+        if not arm_eval.is_evaluated or arm_eval.pose is None or len(arm_eval.pose.bones) != self._n_pose:
+            return None  # (e.g. an armature disabled in viewports: only evaluated as a dependency)
         A = _matrix(arm_eval.matrix_world)
         arm_eval.pose.bones.foreach_get("matrix", self._pose_buf)
         pose = self._pose_buf.reshape(-1, 4, 4).transpose(0, 2, 1)[self._pose_index].astype(np.float64)
@@ -222,20 +225,37 @@ class SkinnedReader:
         if self.fallback is not None:
             return self.fallback.read(frame, out, shift)
         self._tmp.frame_set(int(frame))
-        G, R = self._matrices(shift)
-        skinning.skin(self.rest, self.weights, G, out, rest_matrix=R)
+        matrices = self._matrices(shift)
+        if matrices is None:
+            self._use_full(self._open_full(), "the armature was not evaluated in the reader scene")
+            return self.fallback.read(frame, out, shift)
+        skinning.skin(self.rest, self.weights, matrices[0], out, rest_matrix=matrices[1])
         if not self._checked:
             self._checked = True
             self._check(frame, out, shift)
         return out
 
+    def _open_full(self):
+        """``(exit stack, reader)``: a full-evaluation reader of the object."""
+        full = contextlib.ExitStack()
+        try:
+            return full, self._full_reader(full)
+        except BaseException:
+            full.close()
+            raise
+
+    def _use_full(self, opened, note):
+        """Read by full evaluation from now on (``opened``: :meth:`_open_full`'s), with ``note``."""
+        full, reader = opened
+        self._stack.push(full)  # (kept open until the job's reader closes)
+        self.fallback, self.path, self.note = reader, "evaluation", note
+
     def _check(self, frame, out, shift):
         """Blender's own result at ``frame`` against ``out``; on a difference, the full path from
         here on (``out`` then holds Blender's result)."""
         from ..solver.mesh import bounding_box_diagonal
-        full = contextlib.ExitStack()
+        full, reader = opened = self._open_full()
         try:
-            reader = self._full_reader(full)
             blender = reader.read(frame, np.empty_like(out), shift)
         except BaseException:
             full.close()
@@ -247,9 +267,7 @@ class SkinnedReader:
         if diff <= tol:
             full.close()
             return
-        self._stack.push(full)  # (kept open until the job's reader closes)
-        self.fallback, self.path = reader, "evaluation"
-        self.note = f"skinning differed from Blender's Armature by {diff:.3g} (tolerance {tol:.3g})"
+        self._use_full(opened, f"skinning differed from Blender's Armature by {diff:.3g} (tolerance {tol:.3g})")
         out[...] = blender
 
 

@@ -246,6 +246,23 @@ def test_a_failed_check_falls_back_to_blender_for_the_whole_job(scene, monkeypat
     assert _user_state(scene) == before
 
 
+def test_an_armature_the_reader_does_not_evaluate_falls_back(scene):
+    """An armature disabled in viewports is not evaluated in a reader scene of its own (only as
+    the mesh's dependency): the reader reads Blender's evaluation instead, no error."""
+    obj, arm = rig()
+    arm.hide_viewport = True
+    bpy.context.view_layer.update()
+    want = blender_frames(obj, FRAMES)
+    before = _user_state(scene)
+    n = len(obj.data.vertices)
+    with geometry.frame_reader(scene, bpy.context.view_layer, obj) as reader:
+        got = [reader.read(f, np.empty((n, 3))).copy() for f in FRAMES]
+        assert reader.path == "evaluation" and "not evaluated" in reader.note
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    assert _user_state(scene) == before
+
+
 def test_small_meshes_and_few_frames_take_blenders_path(scene, monkeypatch):
     """Below SKIN_MIN_VERTICES vertices, or for a read of fewer than SKIN_MIN_FRAMES frames, the
     reader is Blender's full evaluation (cheaper there: the skinning's one-offs)."""
