@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import MeshError
+
 #: Blender's threshold on a vertex's summed weight (``contrib > 0.0001f``)
 MIN_CONTRIBUTION = 1e-4
 
@@ -58,9 +60,9 @@ class SkinningWeights:
         b = np.asarray(bones, dtype=np.int64).ravel()
         w = np.asarray(weights, dtype=np.float64).ravel()
         if not (len(v) == len(b) == len(w)):
-            raise ValueError("vertices, bones and weights must have the same length")
+            raise MeshError("vertices, bones and weights must have the same length")
         if len(v) and (v.min() < 0 or v.max() >= self.n or b.max() >= self.n_bones):
-            raise ValueError("a vertex or bone index is out of range")
+            raise MeshError("a vertex or bone index is out of range")
         keep = (b >= 0) & (w != 0.0)
         v, b, w = v[keep], b[keep], w[keep]
         contrib = np.bincount(v, weights=w, minlength=self.n)
@@ -129,9 +131,9 @@ def skin(rest: np.ndarray, weights: SkinningWeights, bone_matrices: np.ndarray, 
     import threading
     B = np.asarray(bone_matrices, dtype=np.float64)
     if B.shape != (weights.n_bones, 4, 4):
-        raise ValueError(f"bone_matrices must be ({weights.n_bones}, 4, 4), got {B.shape}")
+        raise MeshError(f"bone_matrices must be ({weights.n_bones}, 4, 4), got {B.shape}")
     if rest.shape != (weights.n, 3) or out.shape != (weights.n, 3):
-        raise ValueError("rest and out must be (n, 3) for the weights' n vertices")
+        raise MeshError("rest and out must be (n, 3) for the weights' n vertices")
     offset = B[:, :3, 3].mean(axis=0) if len(B) else np.zeros(3)
     # a row of 12 per bone: the translation (less the offset), then the columns of R
     Bflat = np.zeros((max(len(B), 1), 12), dtype=np.float32)

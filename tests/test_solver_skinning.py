@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from deformation_transfer.solver import skinning
+from deformation_transfer.solver.errors import MeshError
 
 
 def _random_affine(rng, k):
@@ -101,10 +102,11 @@ def test_two_threads_give_the_one_thread_result(monkeypatch):
 
 
 def test_bad_shapes_are_refused():
+    """Shapes and indices that do not fit: the core's MeshError (one line), never a bare ValueError."""
     W = skinning.SkinningWeights(3, [0, 1], [0, 1], [1.0, 1.0], 2)
-    with pytest.raises(ValueError):
+    with pytest.raises(MeshError):
         skinning.skin(np.zeros((3, 3)), W, np.zeros((3, 4, 4)), np.zeros((3, 3)))
-    with pytest.raises(ValueError):
+    with pytest.raises(MeshError):
         skinning.skin(np.zeros((4, 3)), W, np.zeros((2, 4, 4)), np.zeros((4, 3)))
-    with pytest.raises(ValueError):
+    with pytest.raises(MeshError):
         skinning.SkinningWeights(3, [0, 5], [0, 1], [1.0, 1.0], 2)
