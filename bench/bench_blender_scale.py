@@ -255,12 +255,18 @@ def main():
             ratio = b / a
             print(f"{name}: {b:.1f} ns/vertex/frame at {n_hi:,} vs {a:.1f} at {n_lo:,}: ratio {ratio:.2f}x "
                   f"(target <= 1.1x: {'OK' if ratio <= 1.1 else 'MISSED'})", flush=True)
+        # (the add-on's share is comparable only when both sizes took the same path: on the
+        # skinning path it holds the work that Blender's Armature modifier does on the other)
+        same_path = lo.get("path", "evaluation") == hi.get("path", "evaluation")
         for run in ("first", "re-run"):
             a, b = per_vf(lo, 0, "n_src", run), per_vf(hi, 0, "n_src", run)
             line(f"read frames ({run})", a, b, lo["n_src"], hi["n_src"])
             ea = 1e9 * lo["eval_s"] / (lo["n_src"] * lo["frames"])
             eb = 1e9 * hi["eval_s"] / (hi["n_src"] * hi["frames"])
-            line(f"  of which the add-on's reading ({run})", a - ea, b - eb, lo["n_src"], hi["n_src"])
+            if same_path:
+                line(f"  of which the add-on's reading ({run})", a - ea, b - eb, lo["n_src"], hi["n_src"])
+        if not same_path:
+            print("  (the add-on's share is not compared: the sizes took different paths)", flush=True)
         print(f"  (Blender's own evaluation in the reader ({hi.get('path', 'evaluation')} at {hi['n_src']:,}, "
               f"{lo.get('path', 'evaluation')} at {lo['n_src']:,}): {eb:.1f} vs {ea:.1f} ns/vertex/frame, "
               f"{eb / ea:.2f}x)", flush=True)
@@ -272,8 +278,9 @@ def main():
         def rep(res, name, key):
             return 1e9 * res["repeats"][name] / (res[key] * res["frames"])
         line("  read frames", rep(lo, "read", "n_src"), rep(hi, "read", "n_src"), lo["n_src"], hi["n_src"])
-        line("    of which the add-on's reading", rep(lo, "read", "n_src") - ea, rep(hi, "read", "n_src") - eb,
-             lo["n_src"], hi["n_src"])
+        if same_path:
+            line("    of which the add-on's reading", rep(lo, "read", "n_src") - ea, rep(hi, "read", "n_src") - eb,
+                 lo["n_src"], hi["n_src"])
         line("  write keys (first)", rep(lo, "write_first", "n_tgt"), rep(hi, "write_first", "n_tgt"),
              lo["n_tgt"], hi["n_tgt"])
         line("  write keys (re-run)", rep(lo, "write_rerun", "n_tgt"), rep(hi, "write_rerun", "n_tgt"),
