@@ -108,6 +108,9 @@ def _tol(V):
 def _user_state(scene):
     return (scene.frame_current, sorted(o.name for o in scene.objects), sorted(s.name for s in bpy.data.scenes),
             sorted(o.name for o in bpy.data.objects), len(bpy.data.node_groups),
+            sorted(m.name for m in bpy.data.meshes),
+            {m.name: sorted(a.name for a in m.attributes) for m in bpy.data.meshes},
+            {o.name: [g.name for g in o.vertex_groups] for o in scene.objects if o.type == 'MESH'},
             {o.name: np.array(o.matrix_world).round(9).tolist() for o in scene.objects})
 
 
@@ -146,8 +149,10 @@ def test_pose_matrices_and_weights_are_read_as_blender_has_them(scene):
     """The weights read in bulk are the vertex groups' (every group, the non-zero weights), and
     the temporary object, node group and scene of that read are gone."""
     obj, _arm = rig()
+    before = _user_state(scene)
     groups = [g.name for g in obj.vertex_groups]
     v, g, w = skinned.vertex_group_weights(scene, obj, groups)
+    assert _user_state(scene) == before  # (no attribute stored on the user's mesh)
     dense = np.zeros((len(obj.data.vertices), len(groups)))
     dense[v, g] = w
     want = np.zeros_like(dense)
