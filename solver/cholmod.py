@@ -32,7 +32,7 @@ _REAL = 1         # CHOLMOD_REAL
 _PASS = 4         # columns CHOLMOD's simplicial solve takes per sweep of the factor
 #: columns a thread solves per CHOLMOD call (one sweep; its buffers: 2 x n x this x 8 bytes, plus
 #: CHOLMOD's 4 x n)
-_THREAD_BLOCK = 4
+_THREAD_BLOCK = _PASS
 #: below this many unknowns x columns a call stays on one thread (a thread costs more than it saves)
 _THREAD_MIN = 200_000
 
@@ -264,12 +264,13 @@ class CholmodFactor:
                 "ordering": names.get(F.ordering, str(F.ordering))}
 
     def _parts(self, c):
-        """Column ranges per thread: whole sweeps of _PASS columns shared out evenly."""
-        sweeps = -(-c // _PASS)
-        t = min(self.threads, sweeps) if self.n * c >= _THREAD_MIN else 1
-        per = -(-sweeps // t)
-        bounds = [min(c, i * per * _PASS) for i in range(t + 1)]
-        return [(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+        """Column ranges per thread: an even share each. A thread solves its share in sweeps of
+        at most _PASS columns, and a sweep of fewer columns costs less (1.4M unknowns, one
+        thread: 4 columns 350 ms, 2 columns 256 ms), so 12 columns as 6 + 6 (4 + 2 sweeps each)
+        beat 8 + 4 (the second thread idle for a sweep)."""
+        t = min(self.threads, c) if self.n * c >= _THREAD_MIN else 1
+        bounds = [(i * c) // t for i in range(t + 1)]
+        return [(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:]) if hi > lo]
 
     def solve(self, B, out=None):
         """Solutions of B (N,) or (N, c); ``out``: an optional (N, c) float64 array (any strides)."""

@@ -954,10 +954,14 @@ class _TransferSystem:
             # solves on both cores: a second thread here would only add hand-overs
             if len(starts) < 2 or self._factor.name != "superlu":
                 for start in starts:
-                    kb = min(self._batch, len(Xs) - start)  # b: reused (the solve is done with
-                    b = self._work.get("rhs", (self.system_size, 3 * kb))  # it before the next)
-                    b, d, g, kb = self._batch_rhs(Xs, start, out=b)
+                    kb = min(self._batch, len(Xs) - start)
                     U = self._work.get("unknowns", (self._n_unknowns(), 3 * kb))
+                    # the right-hand sides in the free unknowns' own rows when they come first: the
+                    # back-substitution reads all of a column block before it writes it, so the
+                    # solutions replace them in place (one (N, 3k) array a batch, not two)
+                    b = U[:self.system_size] if self._split.free_is_prefix else \
+                        self._work.get("rhs", (self.system_size, 3 * kb))
+                    b, d, g, kb = self._batch_rhs(Xs, start, out=b)
                     place(start, kb, d, g, self._solve_free(b, kb, pins(start, kb), into=U), U)
             else:
                 self._pipelined(Xs, starts, pins, place)
