@@ -13,7 +13,9 @@ creatures costs more than holding them, and is printed apart as the child's own 
 Per case it prints: correspondence time and peak memory; transfer setup (build + factor +
 one-off source operators) and factor time; per-frame time over 48 frames streamed in
 batches of 8 (``TransferSolver.streaming()`` and one reused output array, as the pipeline and
-the command line stream a shot; split into right-hand sides, back-substitution and placement)
+the command line stream a shot; the fastest of ``PASSES`` = 3 passes over the shot, the first
+pass paying the first writes to the batch arrays; split into right-hand sides,
+back-substitution and placement)
 and peak memory; the memory-bandwidth floor of the back-substitution and the ratio to it: the
 factor the solver actually uses (the CHOLMOD factor itself when the solver calls CHOLMOD through
 ctypes, ``solver/cholmod.py``: simplicial, its exact nonzeros; with cholespy's own API, CHOLMOD's
@@ -51,6 +53,7 @@ import time
 import numpy as np
 
 SOURCE_SMALL = 17_000
+PASSES = 3   # per-frame figures: the fastest of this many passes over the shot (the "min of 3")
 TARGETS = {"corr_both": {175_000: 10.0, 700_000: 30.0, 1_400_000: 60.0},
            "corr_one": {2_800_000: 30.0}, "per_frame": {2_800_000: 0.25}}
 
@@ -272,19 +275,24 @@ def child_transfer(size, mode, corr_path, frames, floor):
                             motion_scale=corr.motion_scale)
     solver._prepare_source_rhs()
     setup = time.perf_counter() - t0
-    for k in ("rhs", "solve", "place"):
-        solver.timings.pop(k, None)
     batch = 8                         # frames stream: memory does not grow with their number
-    t_frames = 0.0
     out = np.empty((batch, len(tgt.vertices), 3))  # one output buffer for every batch, as a
-    with solver.streaming():                       # streaming caller (pipeline, CLI) uses it
-        for s0 in range(0, frames, batch):
-            X = linear_blend_skin(src.vertices, src.weights, anim.deform_matrices[s0:s0 + batch])
-            t1 = time.perf_counter()
-            Y = solver.transfer(X, out=out[:len(X)])
-            t_frames += time.perf_counter() - t1
-            assert np.isfinite(Y).all()
-            del X, Y
+    best = None                                    # streaming caller (pipeline, CLI) uses it
+    with solver.streaming():
+        for _ in range(PASSES):       # the shot PASSES times; the fastest pass is reported
+            for k in ("rhs", "solve", "place"):
+                solver.timings.pop(k, None)
+            t_frames = 0.0
+            for s0 in range(0, frames, batch):
+                X = linear_blend_skin(src.vertices, src.weights, anim.deform_matrices[s0:s0 + batch])
+                t1 = time.perf_counter()
+                Y = solver.transfer(X, out=out[:len(X)])
+                t_frames += time.perf_counter() - t1
+                assert np.isfinite(Y).all()
+                del X, Y
+            if best is None or t_frames < best[0]:
+                best = (t_frames, {k: solver.timings.get(k, 0.0) for k in ("rhs", "solve", "place")})
+    t_frames, phase = best
     from deformation_transfer.solver.sparse import BackgroundFactor
     factor = solver._factor.result() if isinstance(solver._factor, BackgroundFactor) else solver._factor
     threads = getattr(factor, "threads", None)   # set by the ctypes CHOLMOD factor only
@@ -292,9 +300,8 @@ def child_transfer(size, mode, corr_path, frames, floor):
            "backend": solver.backend + (f", CHOLMOD via ctypes, {threads} solve threads" if threads else ""),
            "build_s": solver.timings["build"], "prepare_s": solver.timings["prepare"],
            "per_frame": t_frames / frames,
-           "rhs": solver.timings.get("rhs", 0.0) / frames,
-           "solve": solver.timings.get("solve", 0.0) / frames,
-           "place": solver.timings.get("place", 0.0) / frames,
+           "rhs": phase["rhs"] / frames, "solve": phase["solve"] / frames,
+           "place": phase["place"] / frames,
            "transfer_peak": (_peak_since_reset() if reset else None) or _peak_bytes(),
            "child_peak": max(made_peak, _peak_bytes()), "unknowns": int(solver.system_size)}
     if floor:
@@ -354,7 +361,7 @@ def run_case(size, mode, frames, guard, floor, phases=False, transfer=True):
         line = (f"    transfer ({t['backend']}, {t['unknowns']:,} unknowns): setup "
                 f"{t['setup_s']:.2f} s (build {t['build_s']:.2f}, factor {t['factor_s']:.2f}, source "
                 f"operators {t['prepare_s']:.2f} s), per frame "
-                f"{t['per_frame'] * 1e3:.1f} ms{_mark(t['per_frame'], plim)} over {frames} frames "
+                f"{t['per_frame'] * 1e3:.1f} ms{_mark(t['per_frame'], plim)} over {frames} frames (fastest of {PASSES} passes) "
                 f"(rhs {t['rhs'] * 1e3:.1f}, back-substitution {t['solve'] * 1e3:.1f}, placement "
                 f"{t['place'] * 1e3:.1f} ms), peak {_gib(t['transfer_peak'])}"
                 f"{_mark(t['transfer_peak'], 3e9)} (the child with the making of the creatures "
