@@ -393,9 +393,12 @@ def _transfer_batches(args, rep, solver, frames, batch, staged, obj_tmps, faces,
     k = len(frames)
     report = rep.callback("transfer")
     # one output array for every batch, and the solver's scratch kept between them (streaming):
-    # after the first batch no solve touches new memory; both are written out before the next
+    # after the first batch no solve touches new memory; both are written out before the next.
+    # One BLAS thread throughout: OpenBLAS's workers spin after a threaded product, on the cores
+    # the back-substitution's threads use next.
+    from ..solver.sparse import single_threaded_blas
     solved = np.empty((min(batch, k), solver.n, 3))
-    with solver.streaming():
+    with solver.streaming(), single_threaded_blas():
         for start in range(0, k, batch):
             stop = min(k, start + batch)
             with rep.phase("read"):

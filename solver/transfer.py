@@ -949,22 +949,28 @@ class _TransferSystem:
 
         self._batch = self._frames_per_batch()
         starts = range(0, len(Xs), self._batch)
+        # one BLAS thread for the whole call: after a threaded product OpenBLAS's idle workers spin
+        # for about 0.1 s on the cores the back-substitution's threads need (87k unknowns, 24
+        # columns: 87 ms right after a 136k x 3 matrix product, 47 ms without one). A caller that
+        # streams a shot holds it across its loop too (its own products then do not spin).
         try:
-            # cholespy's own solve holds the GIL, and the CHOLMOD factor (solver/cholmod.py) already
-            # solves on both cores: a second thread here would only add hand-overs
-            if len(starts) < 2 or self._factor.name != "superlu":
-                for start in starts:
-                    kb = min(self._batch, len(Xs) - start)
-                    U = self._work.get("unknowns", (self._n_unknowns(), 3 * kb))
-                    # the right-hand sides in the free unknowns' own rows when they come first: the
-                    # back-substitution reads all of a column block before it writes it, so the
-                    # solutions replace them in place (one (N, 3k) array a batch, not two)
-                    b = U[:self.system_size] if self._split.free_is_prefix else \
-                        self._work.get("rhs", (self.system_size, 3 * kb))
-                    b, d, g, kb = self._batch_rhs(Xs, start, out=b)
-                    place(start, kb, d, g, self._solve_free(b, kb, pins(start, kb), into=U), U)
-            else:
-                self._pipelined(Xs, starts, pins, place)
+            with single_threaded_blas():
+                # cholespy's own solve holds the GIL, and the CHOLMOD factor (solver/cholmod.py)
+                # already solves on both cores: a second thread here would only add hand-overs
+                if len(starts) < 2 or self._factor.name != "superlu":
+                    for start in starts:
+                        kb = min(self._batch, len(Xs) - start)
+                        U = self._work.get("unknowns", (self._n_unknowns(), 3 * kb))
+                        # the right-hand sides in the free unknowns' own rows when they come
+                        # first: the back-substitution reads all of a column block before it
+                        # writes it, so the solutions replace them in place (one (N, 3k) array a
+                        # batch, not two)
+                        b = U[:self.system_size] if self._split.free_is_prefix else \
+                            self._work.get("rhs", (self.system_size, 3 * kb))
+                        b, d, g, kb = self._batch_rhs(Xs, start, out=b)
+                        place(start, kb, d, g, self._solve_free(b, kb, pins(start, kb), into=U), U)
+                else:
+                    self._pipelined(Xs, starts, pins, place)
         finally:  # the batches of one call share the scratch; a kept solver holds no large one
             if not self._streaming:
                 self._drop_scratch()
