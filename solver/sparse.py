@@ -391,6 +391,11 @@ class BackgroundFactor:
         """True once the factorization has finished (successfully or not)."""
         return self._done.is_set()
 
+    @property
+    def finished(self):
+        """The factorization if it has finished without an error, else None (does not wait)."""
+        return self._factor if self._done.is_set() and self._error is None else None
+
     def result(self):
         """The factorization (waits for it); raises the factorization's error, if any."""
         self._done.wait()

@@ -931,9 +931,10 @@ class _TransferSystem:
         if out is None:
             X = np.empty(shape)
         else:
-            X = out[None] if single else out
-            if X.shape != shape or X.dtype != np.float64 or not X.flags.c_contiguous:
-                raise MeshError(f"out must be a C-contiguous float64 array of shape "
+            X = out[None] if single and isinstance(out, np.ndarray) else out
+            if not isinstance(X, np.ndarray) or X.shape != shape or X.dtype != np.float64 \
+                    or not X.flags.c_contiguous:
+                raise MeshError("out must be a C-contiguous float64 array of shape "
                                 f"{shape[1:] if single else shape}, got {np.shape(out)}")
         done = [0]
 
@@ -998,8 +999,7 @@ class _TransferSystem:
         """Free the scratch arrays of at least ``_KEEP_SCRATCH_BYTES`` (also the factor's)."""
         for work in (self._work, self._work_helper):
             work.drop_large(_KEEP_SCRATCH_BYTES)
-        factor = self._factor.result() if isinstance(self._factor, BackgroundFactor) \
-            and self._factor.ready else self._factor
+        factor = self._factor.finished if isinstance(self._factor, BackgroundFactor) else self._factor
         if getattr(factor, "workspace_bytes", lambda: 0)() >= _KEEP_SCRATCH_BYTES:
             factor.drop_workspace()
 

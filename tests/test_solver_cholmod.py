@@ -172,11 +172,14 @@ def test_streaming_with_one_output_array_gives_the_exact_frames(monkeypatch):
     assert np.abs(one - exact[3]).max() <= 1e-9 * diag
 
 
-@pytest.mark.parametrize("bad", [np.empty((2, 5, 3)), np.empty((3, 0, 3)), "float32", "fortran"])
+@pytest.mark.parametrize("bad", [np.empty((2, 5, 3)), np.empty((3, 0, 3)), "float32", "fortran", "list"])
 def test_a_wrong_output_array_is_refused_before_any_work(bad):
     solver, frames, _, _ = _problem(3)
     if isinstance(bad, str):
-        bad = np.empty((3, solver.n, 3), dtype=np.float32) if bad == "float32" else \
-            np.asfortranarray(np.empty((3, solver.n, 3)))
+        bad = {"float32": lambda: np.empty((3, solver.n, 3), dtype=np.float32),
+               "fortran": lambda: np.asfortranarray(np.empty((3, solver.n, 3))),
+               "list": lambda: np.zeros((3, solver.n, 3)).tolist()}[bad]()
     with pytest.raises(MeshError, match="out must be"):
         solver.transfer(frames, out=bad)
+    with pytest.raises(MeshError, match="out must be"):
+        solver.transfer(frames[0], out=[[0.0] * 3] * solver.n)  # one frame: an array or nothing
