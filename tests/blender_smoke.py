@@ -176,6 +176,8 @@ def run_operator_checks(mod):
     procedural = importlib.import_module(mod.__name__ + ".tooling.procedural")
     build = importlib.import_module(mod.__name__ + ".blender.build")
     solver_mod = importlib.import_module(mod.__name__ + ".solver")
+    cholmod = importlib.import_module(mod.__name__ + ".solver.cholmod")  # the "cholespy" backend's CHOLMOD
+    log("CHOLMOD through ctypes: " + ("yes" if cholmod.library() is not None else "no (cholespy's own API)"))
     Correspondence = importlib.import_module(mod.__name__ + ".correspondence").Correspondence
     storage = importlib.import_module(mod.__name__ + ".blender.storage")
     ops = bpy.ops.deformation_transfer
