@@ -279,7 +279,7 @@ def child_transfer(size, mode, corr_path, frames, floor):
     out = np.empty((batch, len(tgt.vertices), 3))  # one output buffer for every batch, as a
     best = None                                    # streaming caller (pipeline, CLI) uses it
     from deformation_transfer.solver.sparse import single_threaded_blas
-    with solver.streaming(), single_threaded_blas():  # as the pipeline and the command line
+    with solver.streaming(), single_threaded_blas():  # as the command line's batch loop
         for _ in range(PASSES):       # the shot PASSES times; the fastest pass is reported
             for k in ("rhs", "solve", "place"):
                 solver.timings.pop(k, None)

@@ -466,10 +466,6 @@ def _transfer_batches(scene, view_layer, settings, src, tgt, frames, inputs, sin
     with live_guard.paused(), geometry.frame_reader(scene, view_layer, src, "source",
                                                     frames=len(frames)) as reader, \
             contextlib.ExitStack() as stack:
-        # the job's own matrix products on one BLAS thread: OpenBLAS's workers would spin after
-        # each (reading a batch) on the cores the back-substitution's threads use next
-        from ..solver.sparse import single_threaded_blas
-        stack.enter_context(single_threaded_blas())
         for b0 in range(0, len(frames), step):
             batch = frames[b0:b0 + step]
             share = (b0, len(batch), len(frames))

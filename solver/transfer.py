@@ -953,7 +953,8 @@ class _TransferSystem:
         # one BLAS thread for the whole call: after a threaded product OpenBLAS's idle workers spin
         # for about 0.1 s on the cores the back-substitution's threads need (87k unknowns, 24
         # columns: 87 ms right after a 136k x 3 matrix product, 47 ms without one). A caller that
-        # streams a shot holds it across its loop too (its own products then do not spin).
+        # streams a shot may hold it across its loop too (the command line does; the Blender
+        # pipeline does not: its frames' transforms at 700k vertices want both BLAS threads).
         try:
             with single_threaded_blas():
                 # cholespy's own solve holds the GIL, and the CHOLMOD factor (solver/cholmod.py)
