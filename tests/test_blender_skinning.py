@@ -94,11 +94,11 @@ def blender_frames(obj, frames):
 
 
 def read_with_reader(scene, obj, frames, shift=None):
-    """``(path, frames read)`` through one ``geometry.frame_reader``."""
+    """``(path, note, frames read)`` through one ``geometry.frame_reader``."""
     n = len(obj.data.vertices)
     with geometry.frame_reader(scene, bpy.context.view_layer, obj) as reader:
         got = [reader.read(f, np.empty((n, 3)), shift).copy() for f in frames]
-        return reader.path, got
+        return reader.path, reader.note, got
 
 
 def _tol(V):
@@ -221,7 +221,7 @@ def test_excluded_setups_take_the_full_path_and_read_blenders_result(scene, chan
     assert skinned.skinning_armature(obj) is None
     want = blender_frames(obj, FRAMES)
     before = _user_state(scene)
-    path, got = read_with_reader(scene, obj, FRAMES)
+    path, _note, got = read_with_reader(scene, obj, FRAMES)
     assert path == "evaluation"
     for a, b in zip(got, want):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-5)
@@ -242,10 +242,8 @@ def test_a_failed_check_falls_back_to_blender_for_the_whole_job(scene, monkeypat
         out[5] += 1e-3
         return out
     monkeypatch.setattr(skinning, "skin", off)
-    n = len(obj.data.vertices)
-    with geometry.frame_reader(scene, bpy.context.view_layer, obj) as reader:
-        got = [reader.read(f, np.empty((n, 3))).copy() for f in FRAMES]
-        assert reader.path == "evaluation" and "differed" in reader.note
+    path, note, got = read_with_reader(scene, obj, FRAMES)
+    assert path == "evaluation" and "differed" in note
     for a, b in zip(got, want):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
     assert _user_state(scene) == before
@@ -259,10 +257,8 @@ def test_an_armature_the_reader_does_not_evaluate_falls_back(scene):
     bpy.context.view_layer.update()
     want = blender_frames(obj, FRAMES)
     before = _user_state(scene)
-    n = len(obj.data.vertices)
-    with geometry.frame_reader(scene, bpy.context.view_layer, obj) as reader:
-        got = [reader.read(f, np.empty((n, 3))).copy() for f in FRAMES]
-        assert reader.path == "evaluation" and "not evaluated" in reader.note
+    path, note, got = read_with_reader(scene, obj, FRAMES)
+    assert path == "evaluation" and "not evaluated" in note
     for a, b in zip(got, want):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
     assert _user_state(scene) == before
