@@ -6,6 +6,7 @@ timed).
 
     .venv/bin/python bench/bench_shapekeys.py [--keys 52] [--src-tris 16800] [--tgt-tris 44000]
                                               [--first-runs 5] [--reruns 3]
+    (a production-size target: --tgt-tris 700000 --first-runs 2 --reruns 1, about 40 s)
 
 What is measured, per Transfer (one ``shapekey_transfer.transfer_job`` run to completion on this
 thread, wall clock):
@@ -14,10 +15,11 @@ thread, wall clock):
 - solve: building the target's transfer system, then ``TransferSolver.transfer`` of the 52
   poses (waiting for the factorization, the source operators, right-hand sides,
   back-substitutions, placement).  Its phases are the solver's own seconds; they overlap: the
-  job factors with SuperLU on a worker thread, which then back-substitutes batch after batch
-  while the job's thread reads the keys and makes the source operators, right-hand sides and
-  placements (and solves the last queued batches itself), see solver/sparse.py (BackgroundFactor).  The
-  overlap needs a free second core: on a loaded machine the figures grow towards the sum;
+  job factors on a worker thread while its own thread reads the keys and makes the source
+  operators, see solver/sparse.py (BackgroundFactor; the backend is one that releases the GIL:
+  CHOLMOD through ctypes where it checks out, else SuperLU, whose worker thread then also
+  back-substitutes batch after batch beside the right-hand sides).  The overlap needs a free
+  second core: on a loaded machine the figures grow towards the sum;
 - write: the 52 target keys (numpy -> Blender); other: the rest of the job (world to local,
   checks); total: the whole Transfer.
 

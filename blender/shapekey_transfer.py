@@ -396,11 +396,12 @@ def cached_solver(Vt, Ft, Vs, Fs, corr):
     _solver_cache.clear()
     # Factored on a worker thread, which then also does the back-substitutions, while this
     # thread reads the keys and makes the source operators, right-hand sides and placements
-    # (issue 13's benchmark, the first run after Fit). SuperLU, not cholespy: cholespy holds the
-    # GIL while it factors and solves, so nothing runs beside it; SuperLU releases it. Measured
-    # (first run, 2-core machine with both cores free): 0.43 s with SuperLU, 0.47 s with cholespy.
+    # (issue 13's benchmark, the first run after Fit). "auto" in the background is a backend that
+    # releases the GIL (sparse.resolve_backend): CHOLMOD through ctypes where it checks out, else
+    # SuperLU. At production sizes CHOLMOD is the one that scales (52 keys on a 350k-vertex
+    # target, bench_shapekeys.py --tgt-tris 700000: see the README).
     solver = TransferSolver(Vt, Ft, corr.pairs, source_vertices=Vs, source_triangles=Fs,
-                            backend="superlu", motion_scale=scale, source_map=smap,
+                            backend="auto", motion_scale=scale, source_map=smap,
                             factor_in_background=True)
     _solver_cache[key] = solver
     return solver, False

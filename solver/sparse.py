@@ -85,7 +85,7 @@ def cholespy_available():
     return True
 
 
-def resolve_backend(backend, refactored=False):
+def resolve_backend(backend, refactored=False, in_background=False):
     """The backend for ``backend`` (one of :data:`BACKENDS`, or None = "auto"); raises
     DeformationTransferError (one line) for an unknown name or an unavailable cholespy.
 
@@ -99,10 +99,18 @@ def resolve_backend(backend, refactored=False):
     lion 5k v: cholespy 0.06 s / 0.95 ms, multifrontal 0.08 s / 1.3 ms; whole horse->camel fit:
     multifrontal 2.6 s, cholespy 4.5 s (the bundled cholespy wheel ships reference BLAS, slow in
     the fitting's repeated numeric factorizations).
+
+    **in_background**: the factor is made and solved on a worker thread while Python work runs
+    beside it (:class:`BackgroundFactor`); "auto" then takes cholespy only where its CHOLMOD is
+    called through ctypes (:mod:`.cholmod`, which releases the GIL), else SuperLU, which releases
+    it too (cholespy's own API holds it, so nothing would run beside it).
     """
     if backend in (None, "auto"):
         if refactored:
             return "multifrontal"
+        if in_background:
+            from . import cholmod
+            return "cholespy" if cholespy_available() and cholmod.library() is not None else "superlu"
         return "cholespy" if cholespy_available() else "superlu"
     if backend not in BACKENDS:
         raise DeformationTransferError(f"unknown solver backend {backend!r}; choose one of {', '.join(BACKENDS)}")
@@ -359,11 +367,12 @@ class BackgroundFactor:
     :meth:`result` returns). ``timings``: optional dict; ``timings["factor"]`` is set to the
     seconds the factorization took on the worker (not the wall time it cost the caller).
     The backend name is resolved (and an unknown or missing backend refused, ``ValueError``)
-    at once, on the caller's thread.
+    at once, on the caller's thread, with :func:`resolve_backend`'s ``in_background`` rule.
     """
 
     def __init__(self, L, backend="auto", timings=None, positions=None):
-        self.name = resolve_backend(backend) if L.shape[0] else "none"
+        self.name = resolve_backend(backend, in_background=True) if L.shape[0] else "none"
+        backend = self.name if L.shape[0] else backend
         self._timings = timings
         self._factor = None
         self._error = None

@@ -176,3 +176,26 @@ def test_blas_limit_of_two_overlapping_threads_is_restored_once_both_leave(first
         threads[order[1]].join(10)
         assert inside == [[1] * len(before)] * 2
         assert blas_threads() == before
+
+
+def test_auto_in_the_background_takes_a_backend_that_releases_the_gil(monkeypatch):
+    """The worker thread's factor must not hold the GIL (the caller's thread works beside it):
+    "auto" there is CHOLMOD through ctypes where its library checks out, else SuperLU, even when
+    cholespy's own API (which holds the GIL) is importable."""
+    from deformation_transfer.solver import cholmod
+    V, F = icosphere(2)
+    K = sp.csc_matrix(sp.eye(len(V)) * 2.0)
+    usable = sparse.cholespy_available() and cholmod.library() is not None
+    assert sparse.resolve_backend("auto", in_background=True) == ("cholespy" if usable else "superlu")
+    bg = BackgroundFactor(K, "auto")
+    assert bg.name == ("cholespy" if usable else "superlu")
+    if usable:
+        assert isinstance(bg.result(), cholmod.CholmodFactor)
+    monkeypatch.setattr(cholmod, "library", lambda: None)
+    bg = BackgroundFactor(K, "auto")
+    assert bg.name == "superlu" and isinstance(bg.result(), sparse.SuperLUFactor)
+    b = np.arange(len(V), dtype=float)
+    assert np.allclose(bg.solve(b), b / 2.0)
+    # the foreground rule is unchanged, and an explicit choice is kept in the background
+    assert sparse.resolve_backend("auto") == ("cholespy" if sparse.cholespy_available() else "superlu")
+    assert BackgroundFactor(K, "superlu").name == "superlu"
