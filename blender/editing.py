@@ -13,7 +13,7 @@ import time
 import bpy
 import numpy as np
 
-from . import geometry, pointcache, safety
+from . import geometry, live_guard, pointcache, safety
 from .errors import BlenderInputError
 from .jobs import Work, read_frames_stepwise
 
@@ -188,33 +188,41 @@ def _edit_pairs(scene, view_layer, obj, frames, edits, n):
 def _propagate_batches(scene, view_layer, s, obj, frames, V, ep, inv, sink, times):
     """Generator step of :func:`propagate_job`: read, propagate and hand to ``sink`` (result local
     space, ``inv`` its inverse world matrix) the frames batch by batch; ``times`` gets read_s and
-    solve_s added. Returns the core's timings. Refuses an object that does not move."""
+    solve_s added. Returns the core's timings. Refuses an object that does not move.
+
+    The batches are read into one buffer through one reader (``geometry.frame_reader``: one
+    reader scene -- or, for a large skinned object, one weights read and first-frame check -- for
+    the whole job, removed when it ends, fails or is cancelled)."""
     from ..solver.mesh import bounding_box_diagonal
     n = len(obj.data.vertices)
     scale = max(bounding_box_diagonal(V), 1e-12)
     first, moved, core = None, 0.0, {}
-    for b0 in range(0, len(frames), BATCH_FRAMES):
-        batch = frames[b0:b0 + BATCH_FRAMES]
-        tr = time.perf_counter()
-        X = yield from read_frames_stepwise(scene, view_layer, obj, batch, "animated object",
-                                            share=0.85 * len(batch) / len(frames),
-                                            start=0.1 + 0.85 * b0 / len(frames))
-        times["read_s"] += time.perf_counter() - tr
-        if first is None:
-            first = X[0].copy()
-        moved = max(moved, float(np.abs(X - first).max()))
+    buffer = np.empty((min(BATCH_FRAMES, len(frames)), n, 3))
+    with live_guard.paused(), geometry.frame_reader(scene, view_layer, obj, "animated object",
+                                                    frames=len(frames)) as reader:
+        for b0 in range(0, len(frames), BATCH_FRAMES):
+            batch = frames[b0:b0 + BATCH_FRAMES]
+            tr = time.perf_counter()
+            X = yield from read_frames_stepwise(scene, view_layer, obj, batch, "animated object",
+                                                share=0.85 * len(batch) / len(frames),
+                                                start=0.1 + 0.85 * b0 / len(frames), out=buffer,
+                                                reader=reader)
+            times["read_s"] += time.perf_counter() - tr
+            if first is None:
+                first = X[0].copy()
+            moved = max(moved, float(np.abs(X - first).max()))
 
-        def work(progress, X=X, b0=b0, k=len(batch)):
-            t1 = time.perf_counter()
-            out = ep.propagate(X, offset=b0,
-                               progress=lambda f, m="": progress(0.1 + 0.85 * (b0 + f * k) / len(frames), m))
-            return out, time.perf_counter() - t1, dict(ep.timings)
-        world, dt, core = yield Work(work, "Propagating the edit")
-        times["solve_s"] += dt
-        if s.obj != obj or len(obj.data.vertices) != n:
-            raise BlenderInputError("The animated object changed during the propagation; run it again")
-        sink.write(geometry.apply_matrix(inv, world))
-        del world, X
+            def work(progress, X=X, b0=b0, k=len(batch)):
+                t1 = time.perf_counter()
+                out = ep.propagate(X, offset=b0,
+                                   progress=lambda f, m="": progress(0.1 + 0.85 * (b0 + f * k) / len(frames), m))
+                return out, time.perf_counter() - t1, dict(ep.timings)
+            world, dt, core = yield Work(work, "Propagating the edit")
+            times["solve_s"] += dt
+            if s.obj != obj or len(obj.data.vertices) != n:
+                raise BlenderInputError("The animated object changed during the propagation; run it again")
+            sink.write(geometry.apply_matrix(inv, world))
+            del world, X
     if len(frames) > 1 and moved <= 1e-9 * scale and np.abs(first - V).max() <= 1e-9 * scale:
         raise BlenderInputError(f"'{obj.name}' has no animation in frames {frames[0]}-{frames[-1]}")
     return core

@@ -251,21 +251,24 @@ def iter_frames(scene, view_layer, obj, frames, role: str = "source", out=None, 
                                     scratch=scratch)
 
 
-def read_frames(scene, obj, frames, progress=None, view_layer=None, role: str = "source") -> np.ndarray:
+def read_frames(scene, obj, frames, progress=None, view_layer=None, role: str = "source", out=None,
+                reader=None) -> np.ndarray:
     """World-space evaluated vertices of ``obj`` at each frame: ``(k, n, 3)`` float64.
 
     ``progress(fraction, message)`` is called after each frame and may raise
-    (:class:`~.errors.Cancelled`).  The scene's current frame is always restored.
+    (:class:`~.errors.Cancelled`).  The scene's current frame is always restored. ``out``: a
+    float64 buffer of at least ``(k, n, 3)`` to read into (its first k frames are returned);
+    ``reader``: a :func:`frame_reader` kept for several calls (see :func:`iter_frames`).
     """
     frames = [int(f) for f in frames]
     if view_layer is None:
         import bpy
         view_layer = bpy.context.view_layer
     n = len(obj.data.vertices)
-    out = np.empty((len(frames), n, 3), dtype=np.float64)
+    out = np.empty((len(frames), n, 3), dtype=np.float64) if out is None else out[:len(frames)]
     old_frame, old_sub = scene.frame_current, scene.frame_subframe
     try:
-        for i, _ in iter_frames(scene, view_layer, obj, frames, role, out=out):
+        for i, _ in iter_frames(scene, view_layer, obj, frames, role, out=out, reader=reader):
             if progress is not None:
                 progress((i + 1) / max(len(frames), 1), f"Reading {role} frame {frames[i]}")
     finally:

@@ -136,12 +136,24 @@ def test_edit_streams_in_batches(demo, blend, tmp_path, monkeypatch):
     x = demo.edit_frame + 1
     args = ["edit", "--blend", blend, "--source", "Camel", "--target", "Camel Edit B",
             "--edit", f"{x}=Camel Sculpt (frame {x})", "-q"]
+    from deformation_transfer.blender import geometry
     whole, small = str(tmp_path / "whole.pc2"), str(tmp_path / "small.pc2")
+    readers = []
+    real_reader = geometry.frame_reader
+
+    def counted(*a, **kw):
+        readers.append(a[2].name)
+        return real_reader(*a, **kw)
+    monkeypatch.setattr(geometry, "frame_reader", counted)
     code, _, err = _run(args + ["--pc2", whole])
     assert code == 0, err
+    n_whole, readers[:] = len(readers), []
     monkeypatch.setattr(bed, "BATCH_FRAMES", 3)
     code, _, err = _run(args + ["--pc2", small])
     assert code == 0, err
+    # one reader for all the batches (a large skinned source would redo its weights read and
+    # check per reader): as many as with one batch
+    assert n_whole >= 1 and len(readers) == n_whole, (n_whole, readers)
     a, b = np.asarray(read_pc2(whole)[0]), np.asarray(read_pc2(small)[0])
     assert a.shape == b.shape and a.shape[0] > 3
     assert np.abs(a - b).max() <= 1e-6 * float(np.ptp(a, axis=(0, 1)).max())

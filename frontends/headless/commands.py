@@ -473,15 +473,22 @@ def _propagate_onto(args, rep, s, prop, tgt, frames):
     keep = []
     report = rep.callback("edit")
     start = frames[0]
+    n = len(s.source.data.vertices)
+    buffer = np.empty((min(BATCH_FRAMES, len(frames)), n, 3))
     with contextlib.ExitStack() as stack:
         stream = None
         if args.pc2:
-            stream = stack.enter_context(pointcache.Pc2Stream(
-                os.path.abspath(args.pc2), len(frames), len(s.source.data.vertices), start))
+            stream = stack.enter_context(pointcache.Pc2Stream(os.path.abspath(args.pc2), len(frames), n, start))
+        # one reader for every batch (one reader scene, or one weights read and check of a large
+        # skinned source's pose path), removed on exit, error or cancel
+        with rep.phase("read"):
+            reader = stack.enter_context(geometry.frame_reader(s.scene, s.view_layer, s.source, "source",
+                                                               frames=len(frames)))
         for b0 in range(0, len(frames), BATCH_FRAMES):
             batch = frames[b0:b0 + BATCH_FRAMES]
             with rep.phase("read"):
-                X = geometry.read_frames(s.scene, s.source, batch, view_layer=s.view_layer)
+                X = geometry.read_frames(s.scene, s.source, batch, view_layer=s.view_layer,
+                                         out=buffer, reader=reader)
             with rep.phase("edit"):
                 Y = prop.propagate(X, offset=b0, progress=lambda f, m="", b0=b0, k=len(batch):
                                    report((b0 + f * k) / len(frames), m))
