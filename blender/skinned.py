@@ -62,8 +62,9 @@ def skinning_armature(obj):
     a vertex-group mask off; no shape keys; no B-bones and no envelope-multiplied weights among the
     deforming bones its groups name; the object's world matrix follows from its parent chain
     without evaluation (no constraints, no animation or drivers; no parent, or the armature object
-    itself as an 'OBJECT' parent); the object and the armature can be read in a reader scene
-    (``reading.can_isolate``) and neither is in edit mode."""
+    itself as an 'OBJECT' parent); neither the mesh nor the armature's data animated or driven
+    (what is checked here then holds at every frame); the object and the armature can be read in
+    a reader scene (``reading.can_isolate``) and neither is in edit mode."""
     from . import reading
     if obj is None or obj.type != 'MESH' or obj.data.shape_keys is not None or len(obj.modifiers) != 1:
         return None
@@ -77,6 +78,10 @@ def skinning_armature(obj):
             or mod.use_multi_modifier or mod.vertex_group):
         return None
     if len(obj.constraints) or _animated(obj) or obj.mode != 'OBJECT' or arm.mode == 'EDIT':
+        return None
+    # bone flags and B-bone segments live on the armature's data: animated there, they could change
+    # after the one frame the reader checks (the pose itself is animated on the armature object)
+    if _animated(arm.data) or _animated(obj.data):
         return None
     if obj.parent is not None and not (obj.parent == arm and obj.parent_type == 'OBJECT'):
         return None

@@ -209,8 +209,33 @@ def _envelope_multiply(obj, arm):
     arm.data.bones["b2"].use_envelope_multiply = True
 
 
+def _bbones_keyed_later(obj, arm):
+    """Plain skinning on the first frame, B-bones from frame 7 on (the armature's data animated):
+    the first frame's check alone would not see it."""
+    bone = arm.data.bones["b1"]
+    bone.bbone_segments = 1
+    bone.keyframe_insert("bbone_segments", frame=1)
+    bone.bbone_segments = 6
+    bone.keyframe_insert("bbone_segments", frame=7)
+    pb = arm.pose.bones["b1"]
+    pb.bbone_curveinx, pb.bbone_curveoutx = 0.8, -0.8
+
+
+def _deform_flag_keyed_later(obj, arm):
+    bone = arm.data.bones["b2"]
+    bone.keyframe_insert("use_deform", frame=1)
+    bone.use_deform = False
+    bone.keyframe_insert("use_deform", frame=7)
+
+
+def _mesh_data_animated(obj, arm):
+    obj.data["dt_test"] = 0.0
+    obj.data.keyframe_insert('["dt_test"]', frame=1)
+
+
 EXCLUDED = [_shape_keys, _preserve_volume, _envelopes, _second_modifier, _bbones, _mask, _constraint,
-            _mesh_animated, _bone_parent, _envelope_multiply]
+            _mesh_animated, _bone_parent, _envelope_multiply, _bbones_keyed_later,
+            _deform_flag_keyed_later, _mesh_data_animated]
 
 
 @pytest.mark.parametrize("change", EXCLUDED, ids=[f.__name__.strip("_") for f in EXCLUDED])
