@@ -73,3 +73,18 @@ def registered():
     deformation_transfer.register()
     yield
     deformation_transfer.unregister()
+
+
+@pytest.fixture
+def frame_readers(monkeypatch):
+    """The names of the objects ``blender.geometry.frame_reader`` is entered for during a test, in
+    order (a job should make one reader for all its batches)."""
+    from deformation_transfer.blender import geometry
+    names = []
+    real = geometry.frame_reader
+
+    def counted(*a, **kw):
+        names.append(a[2].name)
+        return real(*a, **kw)
+    monkeypatch.setattr(geometry, "frame_reader", counted)
+    return names

@@ -127,7 +127,7 @@ def test_bad_input_exits_2_with_one_line(argv, blend, tmp_path):
     assert open(blend, "rb").read() == before
 
 
-def test_edit_streams_in_batches(demo, blend, tmp_path, monkeypatch):
+def test_edit_streams_in_batches(demo, blend, tmp_path, monkeypatch, frame_readers):
     """Headless edit reads, propagates and writes the point cache batch by batch (issue 10 case 5):
     batches of 3 frames give the same cache as one batch, and shape-key output above the frame
     limit is refused before any frame is read."""
@@ -136,15 +136,8 @@ def test_edit_streams_in_batches(demo, blend, tmp_path, monkeypatch):
     x = demo.edit_frame + 1
     args = ["edit", "--blend", blend, "--source", "Camel", "--target", "Camel Edit B",
             "--edit", f"{x}=Camel Sculpt (frame {x})", "-q"]
-    from deformation_transfer.blender import geometry
     whole, small = str(tmp_path / "whole.pc2"), str(tmp_path / "small.pc2")
-    readers = []
-    real_reader = geometry.frame_reader
-
-    def counted(*a, **kw):
-        readers.append(a[2].name)
-        return real_reader(*a, **kw)
-    monkeypatch.setattr(geometry, "frame_reader", counted)
+    readers = frame_readers
     code, _, err = _run(args + ["--pc2", whole])
     assert code == 0, err
     n_whole, readers[:] = len(readers), []

@@ -259,22 +259,15 @@ def test_point_cache_output(anim_scene, tmp_path):
     assert len(res.modifiers) == 0 and len(shapekeys.transfer_keys(res)) == 6
 
 
-def test_propagation_in_batches_reads_through_one_reader(anim_scene, monkeypatch):
+def test_propagation_in_batches_reads_through_one_reader(anim_scene, monkeypatch, frame_readers):
     """Batches of 2 frames give the frames of one batch, through one frame reader for the
     whole job (a large skinned object would redo its weights read and check per reader)."""
-    from deformation_transfer.blender import geometry
     scene, obj = anim_scene
     s = scene.deformation_editing
     scene.frame_set(6)
     assert bpy.ops.deformation_transfer.edit_make_copy() == {'FINISHED'}
     _sculpt(bpy.context.view_layer.objects.active)
-    readers = []
-    real_reader = geometry.frame_reader
-
-    def counted(*a, **kw):
-        readers.append(a[2].name)
-        return real_reader(*a, **kw)
-    monkeypatch.setattr(geometry, "frame_reader", counted)
+    readers = frame_readers
     assert bpy.ops.deformation_transfer.edit_propagate() == {'FINISHED'}
     whole = np.stack([S.evaluated_world(s.result, f) for f in range(1, 7)])
     n_whole, readers[:] = len(readers), []
