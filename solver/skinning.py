@@ -82,9 +82,9 @@ class SkinningWeights:
             self.blocks.append((a, e, ip[a:e + 1] - ip[a], W.indices[s0:s1], W.data[s0:s1]))
 
 
-#: fewest blocks for which :func:`skin` works on two threads (the sparse products and ``einsum``
-#: release the GIL; measured: at 22,000 vertices (11 blocks) two threads cost more than one --
-#: 46 vs 39 ns a vertex -- at 700,000 less, 32 vs 38)
+#: fewest blocks for which :func:`skin` works on two threads (the sparse products and numpy's
+#: component products release the GIL; measured: at 22,000 vertices (11 blocks) two threads cost
+#: more than one -- 46 vs 39 ns a vertex -- at 700,000 less, 32 vs 38)
 THREAD_BLOCKS = 32
 
 
