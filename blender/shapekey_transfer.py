@@ -394,12 +394,12 @@ def cached_solver(Vt, Ft, Vs, Fs, corr):
     if solver is not None:
         return solver, True
     _solver_cache.clear()
-    # Factored on a worker thread, which then also does the back-substitutions, while this
-    # thread reads the keys and makes the source operators, right-hand sides and placements
+    # Factored on a worker thread while this thread reads the keys and makes the source operators
     # (issue 13's benchmark, the first run after Fit). "auto" in the background is a backend that
-    # releases the GIL (sparse.resolve_backend): CHOLMOD through ctypes where it checks out, else
-    # SuperLU. At production sizes CHOLMOD is the one that scales (52 keys on a 350k-vertex
-    # target, bench_shapekeys.py --tgt-tris 700000: see the README).
+    # releases the GIL (sparse.resolve_backend): CHOLMOD through ctypes where it checks out (its
+    # back-substitutions then run on two threads of their own), else SuperLU (whose worker then
+    # back-substitutes batch after batch beside the right-hand sides). At production sizes CHOLMOD
+    # is the one that scales (52 keys onto 350k target vertices: see the README).
     solver = TransferSolver(Vt, Ft, corr.pairs, source_vertices=Vs, source_triangles=Fs,
                             backend="auto", motion_scale=scale, source_map=smap,
                             factor_in_background=True)
