@@ -13,8 +13,11 @@ What it builds, per size (one child process per size, so each peak memory is the
 
 What it runs: ``pipeline.transfer_job`` with shape-key output over the 48 frames, through
 ``jobs.run_sync`` -- the code path of the Transfer operator and of the headless ``transfer``
-command. Twice: the "first" run writes the keys on a target without any; the "re-run" finds the
-first run's keys by their mark and replaces them (what pressing Transfer again does).
+command. In pairs, ``--runs`` (3) times: the "first" run writes the keys on a target without any
+(its keys are cleared before each pair after the first); the "re-run" finds the first run's keys
+by their mark and replaces them (what pressing Transfer again does). One job run on this shared
+VM varies by up to a third from the next, so the ratios use each phase's minimum over the runs of
+its kind (every run is printed).
 
 What it prints, per size and run: the job's phases in seconds and in ns per vertex per frame --
 read (the source frames: frame change, armature evaluation, ``foreach_get``; per source vertex;
@@ -27,13 +30,14 @@ inputs (reference meshes, stored correspondence and its checks; once per job), s
 48 back-substitutions; per target vertex), write (removing the previous keys, creating the keys,
 their data, the ownership mark, the F-curves; per target vertex) -- and the peak resident memory
 of the job (``VmHWM`` reset just before it) and of the whole process. Last, the ratios of the
-largest to the smallest size for read (whole, and the add-on's part) and write, per kind of run,
-with the target line of issue 14: "no more per vertex" is OK when the ratio is <= 1.1, else MISSED;
+largest to the smallest size for read (whole, and the add-on's part) and write, per kind of run
+(the minimum over its runs), with the target line of issue 14: "no more per vertex" is OK when the ratio is <= 1.1, else MISSED;
 then the same ratios from the read and write phases repeated alone (the job's own functions and
 batches, no solve; min of 3 each), which are steadier than one job run on a shared machine.
 
     .venv/bin/python bench/bench_blender_scale.py [--sizes 22000,175000,700000] [--frames 48]
-        [--profile SIZE]   (cProfile of the first run at SIZE, top functions by cumulative time)
+        [--runs 3] [--profile SIZE]   (cProfile of the first run at SIZE, top functions by
+        cumulative time)
 
 Memory: at 700,000 vertices the 48 keys alone are 48 x 700,000 x 12 bytes = 400 MB in Blender;
 run the largest size under the machine's lock (``flock /tmp/bench.lock ...``).
@@ -153,17 +157,19 @@ def _phase_repeats(scene, src, tgt, frames, result, repeats=3):
     return best
 
 
-def child(size, frames, profile):
+def child(size, frames, profile, runs=3):
     from deformation_transfer.blender import jobs, pipeline
     t0 = time.perf_counter()
     scene, src, tgt = _scene(size, frames)
     out = {"size": size, "n_src": len(src.data.vertices), "n_tgt": len(tgt.data.vertices),
            "frames": frames, "build_s": time.perf_counter() - t0, "runs": []}
-    for run in ("first", "re-run"):
+    for rep, run in [(i, kind) for i in range(runs) for kind in ("first", "re-run")]:
+        if run == "first" and rep:
+            tgt.shape_key_clear()  # (the bench's own target back to no keys: a first run again)
         _reset_peak()
         base = _vm("VmRSS")
         prof = None
-        if profile and run == "first":
+        if profile and run == "first" and not rep:
             import cProfile
             prof = cProfile.Profile()
             prof.enable()
@@ -176,7 +182,7 @@ def child(size, frames, profile):
         last = res
         del res
         keys = [kb for kb in tgt.data.shape_keys.key_blocks if kb.name.startswith("DT ")]
-        out["runs"].append({"run": run, "wall_s": wall, "timings": t, "keys": len(keys),
+        out["runs"].append({"run": run, "rep": rep, "wall_s": wall, "timings": t, "keys": len(keys),
                             "job_peak": _vm("VmHWM") - base, "base": base})
         if prof is not None:
             import io
@@ -203,10 +209,11 @@ def main():
     ap.add_argument("--sizes", default="22000,175000,700000", help="vertex counts (comma-separated)")
     ap.add_argument("--frames", type=int, default=48)
     ap.add_argument("--profile", type=int, default=None, help="profile the first run of this size")
+    ap.add_argument("--runs", type=int, default=3, help="job runs of each kind per size (the ratios use the minimum)")
     ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child is not None:
-        child(args.child, args.frames, args.profile == args.child)
+        child(args.child, args.frames, args.profile == args.child, args.runs)
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(0)  # (bpy 4.2 crashes in its own teardown at interpreter exit: the figures are out)
@@ -216,7 +223,8 @@ def main():
           "camel of the same topology (identity correspondence), shape-key output", flush=True)
     results = []
     for size in [int(s) for s in args.sizes.split(",")]:
-        argv = [sys.executable, os.path.abspath(__file__), "--child", str(size), "--frames", str(args.frames)]
+        argv = [sys.executable, os.path.abspath(__file__), "--child", str(size), "--frames", str(args.frames),
+                "--runs", str(args.runs)]
         if args.profile is not None:
             argv += ["--profile", str(args.profile)]
         r = subprocess.run(argv, capture_output=True, text=True)
@@ -236,7 +244,7 @@ def main():
         for run in res["runs"]:
             rd, inp, sv, wr = _phases(run["timings"])
             per = lambda s, n: 1e9 * s / (n * k)  # noqa: E731
-            print(f"  {run['run']:7s}: read frames {rd:7.3f} s = {per(rd, ns):6.1f} ns/v/f (Blender's evaluation "
+            print(f"  {run['run'] + ' ' + str(run.get('rep', 0) + 1):9s}: read frames {rd:7.3f} s = {per(rd, ns):6.1f} ns/v/f (Blender's evaluation "
                   f"{ev:5.1f} + add-on {per(rd, ns) - ev:5.1f}) | inputs {inp:6.3f} s | solve {sv:7.3f} s = "
                   f"{per(sv, nt):6.1f} | write {wr:7.3f} s = {per(wr, nt):6.1f} ns/v/f | total {run['wall_s']:7.3f} s"
                   f" | {run['keys']} keys | job peak +{run['job_peak'] / 2 ** 20:,.0f} MiB", flush=True)
@@ -247,9 +255,9 @@ def main():
     if len(results) >= 2:
         lo, hi = results[0], results[-1]
 
-        def per_vf(res, i, key, run):
-            r = next(r for r in res["runs"] if r["run"] == run)
-            return 1e9 * _phases(r["timings"])[i] / (res[key] * res["frames"])
+        def per_vf(res, i, key, run):  # the phase's minimum over the job runs of this kind
+            best = min(_phases(r["timings"])[i] for r in res["runs"] if r["run"] == run)
+            return 1e9 * best / (res[key] * res["frames"])
 
         def line(name, a, b, n_lo, n_hi):
             ratio = b / a
@@ -258,6 +266,7 @@ def main():
         # (the add-on's share is comparable only when both sizes took the same path: on the
         # skinning path it holds the work that Blender's Armature modifier does on the other)
         same_path = lo.get("path", "evaluation") == hi.get("path", "evaluation")
+        print(f"in the job (each phase's minimum over {args.runs} job run(s) of each kind):", flush=True)
         for run in ("first", "re-run"):
             a, b = per_vf(lo, 0, "n_src", run), per_vf(hi, 0, "n_src", run)
             line(f"read frames ({run})", a, b, lo["n_src"], hi["n_src"])
