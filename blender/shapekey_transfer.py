@@ -307,12 +307,15 @@ def plan(tgt, order, info, overwrite_user_keys=False):
     return actions, owned
 
 
-def write_keys(tgt, src, order, info, poses_local, actions, owned):
+def write_keys(tgt, src, order, info, poses_local, actions, owned, to_local=None):
     """Write the transferred poses ``(k, n, 3)`` (target local space, in ``order``) as shape keys.
+    ``to_local`` ``(4, 4)``: the poses are in world space and each is taken to the target's local
+    space just before its key is written (no second (k, n, 3) array: at 350k vertices and 52
+    keys its fresh memory cost up to a second).
 
     Returns ``{"created", "updated", "skipped", "orphaned"}`` lists of names.
     """
-    from ..solver.blendshapes import data_checksum, key_data_for_poses
+    from ..solver.blendshapes import affine, data_checksum, key_data_for_poses
     n = len(tgt.data.vertices)
     if tgt.data.shape_keys is None:
         tgt.shape_key_add(name="Basis", from_mix=False)
@@ -330,7 +333,9 @@ def write_keys(tgt, src, order, info, poses_local, actions, owned):
         meta = info[name]
         rel_kb = ref if meta["relative"] is None else key.key_blocks[meta["relative"]]
         rel_co = basis if rel_kb == ref else _co(rel_kb, n, tgt.name).astype(np.float64)
-        data = key_data_for_poses(poses_local[i:i + 1], basis, rel_co[None])[0].astype(np.float32)
+        pose = poses_local[i:i + 1] if to_local is None else affine(to_local, poses_local[i:i + 1])
+        data = key_data_for_poses(pose, basis, rel_co[None])[0].astype(np.float32)
+        del pose
         if act == 'NEW':
             kb = tgt.shape_key_add(name=name, from_mix=False)
             if kb.name != name:  # cannot happen (the name was free); never write another key
@@ -451,11 +456,11 @@ def transfer_job(scene, view_layer=None, pattern=None):
     world = np.asarray(world)
     if not np.all(np.isfinite(world)):
         raise BlenderInputError("The transfer produced non-finite positions (degenerate meshes?)")
-    local = affine(np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world)), world)
+    to_local = np.linalg.inv(geometry.matrix_to_numpy(tgt.matrix_world))
     # ---- the scene changes only from here on
     t2 = time.perf_counter()
     live_guard.stop(tgt)  # as a Bake: a live target is restored (Live off) before its keys are written
-    res = write_keys(tgt, src, order, info, local, actions, owned)
+    res = write_keys(tgt, src, order, info, world, actions, owned, to_local=to_local)
     t_write = time.perf_counter() - t2
     timings = _timings(solver, cached, before, t0, read_s=t_read, solve_s=t_solve, build_s=t_build,
                        write_s=t_write, keys=len(order))
