@@ -31,8 +31,8 @@ inputs (reference meshes, stored correspondence and its checks; once per job), s
 their data, the ownership mark, the F-curves; per target vertex) -- and the peak resident memory
 of the job (``VmHWM`` reset just before it) and of the whole process. Last, the ratios of the
 largest to the smallest size for read (whole, and the add-on's part) and write, per kind of run
-(the minimum over its runs), with the target line of issue 14: "no more per vertex" is OK when the ratio is <= 1.1, else MISSED;
-then the same ratios from the read and write phases repeated alone (the job's own functions and
+(the minimum over its runs), with the target line of issue 14: "no more per vertex" is OK when the
+ratio is <= 1.1, else MISSED; then the same ratios from the read and write phases repeated alone (the job's own functions and
 batches, no solve; min of 3 each), which are steadier than one job run on a shared machine.
 
     .venv/bin/python bench/bench_blender_scale.py [--sizes 22000,175000,700000] [--frames 48]

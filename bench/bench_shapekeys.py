@@ -20,8 +20,8 @@ thread, wall clock):
   CHOLMOD through ctypes where it checks out, else SuperLU, whose worker thread then also
   back-substitutes batch after batch beside the right-hand sides).  The overlap needs a free
   second core: on a loaded machine the figures grow towards the sum;
-- write: the 52 target keys (numpy -> Blender); other: the rest of the job (world to local,
-  checks); total: the whole Transfer.
+- write: the 52 target keys (each pose to the target's local space, numpy -> Blender); other:
+  the rest of the job (checks); total: the whole Transfer.
 
 "first" runs build and factor the system and create the keys: the process's first Transfer
 after Fit, then ``--first-runs - 1`` fresh setups (the kept solver forgotten and the target's
