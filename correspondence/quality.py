@@ -61,20 +61,37 @@ def _paired(pairs, col, m):
     return out
 
 
+#: points per block of :func:`near_surface_distance`: its temporaries (about 12 candidate
+#: triangles a point, a few (candidates, 3) float64 arrays each) stay near 15 MB whatever the mesh
+#: size. The gap map of a 2.8M-triangle target: one block for all 1.4M points held 6.2 GiB at the
+#: peak and took 23 s; blocks of 4,096: 0.8 GiB, 6-8 s (blocks of 16k-64k: 7.5-9.5 s)
+NEAR_BLOCK = 1 << 12
+
+
 def near_surface_distance(P, V, F, k=2):
     """Distance of each point P (p, 3) to the surface (V, F), searched on the triangles around
     its ``k`` nearest vertices (their 1-rings): exact unless the closest triangle touches none
-    of them (then an upper bound). One k-d tree query and ~6 k point-triangle tests per point:
-    the gap map's cost stays a small part of the fit's. Returns (p,)."""
+    of them (then an upper bound). One k-d tree query and ~6 k point-triangle tests per point,
+    :data:`NEAR_BLOCK` points at a time (memory bounded by the block, not by the mesh): the gap
+    map's cost stays a small part of the fit's. Returns (p,)."""
     P = np.asarray(P, dtype=np.float64)
     k = int(min(k, len(V)))
-    _, nv = cKDTree(V).query(P, k=k)
-    nv = nv.reshape(len(P), k)
+    tree = cKDTree(V)
     # vertex -> incident triangles (CSR)
     order = np.argsort(F.ravel(), kind="stable")
     tri_of = order // 3
     start = np.searchsorted(F.ravel()[order], np.arange(len(V) + 1))
     deg = np.diff(start)
+    out = np.empty(len(P))
+    for a in range(0, len(P), NEAR_BLOCK):
+        out[a:a + NEAR_BLOCK] = _near_block(P[a:a + NEAR_BLOCK], V, F, k, tree, tri_of, start, deg)
+    return out
+
+
+def _near_block(P, V, F, k, tree, tri_of, start, deg):
+    """:func:`near_surface_distance` of one block of points."""
+    _, nv = tree.query(P, k=k)
+    nv = nv.reshape(len(P), k)
     cand_v = nv.ravel()
     cnt = deg[cand_v]
     owner = np.repeat(np.repeat(np.arange(len(P)), k), cnt)

@@ -86,6 +86,22 @@ def test_near_surface_distance_is_the_exact_distance_near_the_surface():
     assert np.all(near4 <= near + 1e-15) and np.mean(np.abs(near4 - exact) <= 1e-12) > 0.96
 
 
+def test_near_surface_distance_in_blocks_equals_one_block(monkeypatch):
+    """The points go through in blocks of NEAR_BLOCK (memory bounded by the block): any block
+    size, an uneven last block included, gives the one-block distances exactly."""
+    from deformation_transfer.correspondence import quality
+    from deformation_transfer.tooling.procedural.scanlike import scanlike_creature
+    c, V, F = scanlike_creature("horse", 1500, seed=4)
+    rng = np.random.default_rng(2)
+    P = V[rng.choice(len(V), 1000)] + rng.normal(size=(1000, 3)) * 0.01
+    monkeypatch.setattr(quality, "NEAR_BLOCK", 10 ** 6)
+    whole = quality.near_surface_distance(P, V, F)
+    for block in (1, 37, 512):
+        monkeypatch.setattr(quality, "NEAR_BLOCK", block)
+        np.testing.assert_array_equal(quality.near_surface_distance(P, V, F), whole)
+    assert np.all(np.isfinite(whole)) and whole.max() > 0
+
+
 def test_fit_quality_reuses_the_fits_own_distances():
     from deformation_transfer.correspondence import FitSettings, closest_points, fit_correspondence
     from deformation_transfer.tooling.procedural import make_creature, marker_pairs
