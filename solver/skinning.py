@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import MeshError
+from .workers import in_parallel
 
 #: Blender's threshold on a vertex's summed weight (``contrib > 0.0001f``)
 MIN_CONTRIBUTION = 1e-4
@@ -136,8 +137,8 @@ def skin(rest: np.ndarray, weights: SkinningWeights, bone_matrices: np.ndarray, 
     Computed in float32 like Blender's Armature modifier, relative to the mean of the bones'
     translations (added back in float64, so a mesh far from the origin keeps its precision), block
     by block of ``weights.rows`` vertices (the work per vertex does not grow with ``n``), the
-    blocks in two halves on two threads when there are at least :data:`THREAD_BLOCKS` of them."""
-    import threading
+    blocks in two halves on two threads when there are at least :data:`THREAD_BLOCKS` of them
+    (``workers.in_parallel``)."""
     B = np.asarray(bone_matrices, dtype=np.float64)
     if B.shape != (weights.n_bones, 4, 4):
         raise MeshError(f"bone_matrices must be ({weights.n_bones}, 4, 4), got {B.shape}")
@@ -151,25 +152,9 @@ def skin(rest: np.ndarray, weights: SkinningWeights, bone_matrices: np.ndarray, 
         Bflat[:, 3:] = B[:, :3, :3].transpose(0, 2, 1).reshape(len(B), 9)
     nb = Bflat.shape[0]
     blocks = weights.blocks
-    if len(blocks) >= THREAD_BLOCKS:
-        half = len(blocks) // 2
-        failed = []
-
-        def other():
-            try:
-                _skin_blocks(blocks[half:], nb, rest, Bflat, offset, out)
-            except BaseException as exc:  # (raised again on the caller's thread)
-                failed.append(exc)
-        worker = threading.Thread(target=other, name="skinning", daemon=True)
-        worker.start()
-        try:
-            _skin_blocks(blocks[:half], nb, rest, Bflat, offset, out)
-        finally:
-            worker.join()
-        if failed:
-            raise failed[0]
-    else:
-        _skin_blocks(blocks, nb, rest, Bflat, offset, out)
+    halves = (blocks[len(blocks) // 2:], blocks[:len(blocks) // 2])
+    in_parallel(lambda i: _skin_blocks(halves[i], nb, rest, Bflat, offset, out), 2,
+                threads=len(blocks) >= THREAD_BLOCKS)
     if len(weights.unmoved):
         R = np.eye(4) if rest_matrix is None else np.asarray(rest_matrix, dtype=np.float64)
         u = weights.unmoved

@@ -17,8 +17,6 @@ component has one vertex fixed internally (so the matrix is never singular) and 
 that its area-weighted centroid moves like the centroid of the source triangles paired with it.
 """
 import contextlib
-import os
-import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -31,6 +29,8 @@ from .gradients import invert_frames, triangle_frames
 from .mesh import (as_triangles, as_vertices, bounding_box_diagonal, degenerate_edges, degenerate_triangles,
                    sorted_unique, triangle_areas, triangle_centroids, vertex_components)
 from .sparse import RHS_BLOCK, BackgroundFactor, FixedFreeSplit, factorize, single_threaded_blas
+from .workers import THREADS as _RHS_THREADS, in_parallel as _in_parallel
+from .workers import release_worker_threads  # noqa: F401  (the add-on's unregister calls it here)
 
 # Frames per right-hand-side batch: bounds memory on long shots (k x K x 3 x 3 doubles per batch).
 FRAME_BATCH = 16
@@ -55,50 +55,11 @@ _STACKED_BYTES = 256 << 20
 _KEEP_SCRATCH_BYTES = 32 << 20
 # The right-hand sides of transfer() run in two halves on two threads (the offsets' numpy loops
 # and scipy's sparse product release the GIL) when a batch has this many (triangle, frame) pairs
-_RHS_THREADS = 2
 _RHS_THREAD_MIN = 1 << 15
 # Sources with at least this many stacked rows (vertices + triangles) get the product's rows in
 # a locality order (see _setup_source_layout); smaller ones stay in cache in any order, and
 # the scatter back would only cost (measured: 2.8M-triangle target, 17k-triangle source)
 _LOCALITY_MIN_ROWS = 1 << 16
-_rhs_pool_lock = threading.Lock()
-_rhs_pool_executor = None
-
-
-def _rhs_pool():
-    """The shared worker thread(s) of the right-hand sides (made on first use)."""
-    global _rhs_pool_executor
-    with _rhs_pool_lock:
-        if _rhs_pool_executor is None:
-            _rhs_pool_executor = ThreadPoolExecutor(max_workers=_RHS_THREADS - 1,
-                                                    thread_name_prefix="deformation-transfer-rhs")
-        return _rhs_pool_executor
-
-
-def release_worker_threads():
-    """End the right-hand sides' worker thread(s), if made (the add-on's ``unregister`` leaves no
-    thread of its own behind); the next transfer makes them again."""
-    global _rhs_pool_executor
-    with _rhs_pool_lock:
-        pool, _rhs_pool_executor = _rhs_pool_executor, None
-    if pool is not None:
-        pool.shutdown(wait=True)
-
-
-def _in_parallel(task, parts, threads=True):
-    """``task(i)`` for i in range(parts): all but the last on the shared worker thread(s) when
-    ``threads`` (and the machine has more than one CPU), the last on this thread; waits for all
-    and re-raises the first error."""
-    if not threads or parts < 2 or (os.cpu_count() or 1) < 2:
-        for i in range(parts):
-            task(i)
-        return
-    futures = [_rhs_pool().submit(task, i) for i in range(parts - 1)]
-    try:
-        task(parts - 1)
-    finally:
-        for f in futures:
-            f.result()
 
 
 def _in_plane_basis(E):
