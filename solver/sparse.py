@@ -110,7 +110,7 @@ def resolve_backend(backend, refactored=False, in_background=False):
             return "multifrontal"
         if in_background:
             from . import cholmod
-            return "cholespy" if cholespy_available() and cholmod.library() is not None else "superlu"
+            return "cholespy" if cholmod.library() is not None else "superlu"  # (None without cholespy)
         return "cholespy" if cholespy_available() else "superlu"
     if backend not in BACKENDS:
         raise DeformationTransferError(f"unknown solver backend {backend!r}; choose one of {', '.join(BACKENDS)}")
